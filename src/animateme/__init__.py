@@ -1,0 +1,17 @@
+"""animateme: 4D facial expressions via diffusion models on meshes (AnimateMe, ECCV 2024).
+
+Data flows one way: sequences -> prepare -> template hierarchy -> train -> checkpoint
+-> consistent-noise sampling -> animation -> export / evaluate.
+"""
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from .errors import AnimateMeError  # noqa: F401
+
+
+def generate(*args, **kwargs):
+    """Generate expression animations; see :func:`animateme.generate.generate`."""
+    from .generate import generate as _generate
+
+    return _generate(*args, **kwargs)

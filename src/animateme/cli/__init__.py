@@ -1,0 +1,38 @@
+"""The thin typer command-line app. Each sub-module registers its commands; logic lives in the API."""
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from ..errors import AnimateMeError
+
+app = typer.Typer(
+    name="animateme",
+    help="AnimateMe: 4D facial expressions via diffusion models on meshes.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+from . import data as _data  # noqa: E402
+from . import train as _train  # noqa: E402
+from . import generate as _generate  # noqa: E402
+from . import evaluate as _evaluate  # noqa: E402
+
+for _mod in (_data, _train, _generate, _evaluate):
+    _mod.register(app)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: bad input becomes one line on stderr and exit status 2."""
+    try:
+        app(args=argv)
+    except AnimateMeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+@app.callback()
+def _root() -> None:
+    """AnimateMe: 4D facial expressions via diffusion models on meshes."""

@@ -1,0 +1,1 @@
+"""animateme.mesh"""
