@@ -1,9 +1,72 @@
-"""CLI commands: generate. Parses arguments and calls the Python API; no logic here."""
+"""CLI commands: `animateme generate` and `animateme demo`. Parsing only; logic in the API."""
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
 
 def register(app: typer.Typer) -> None:
-    """Attach this module's commands to the main app."""
-    return None
+    """Attach `generate` and `demo` to the main app."""
+
+    @app.command("generate")
+    def generate_cmd(
+        neutral: Optional[Path] = typer.Argument(None, help="Neutral mesh (PLY/OBJ) of the model's topology; "
+                                                 "omit for a built-in synthetic subject."),
+        expression: str = typer.Option("high_smile", "--expression", "-e",
+                                       help="Expression name or a weighted mix, e.g. high_smile=0.8,eyebrow=0.4."),
+        intensity: float = typer.Option(1.0, "--intensity", "-i", help="Global intensity in [0, 1]."),
+        frames: int = typer.Option(40, "--frames", "-k", help="Number of frames K (2..1000)."),
+        progression: str = typer.Option("linear", help="linear | ease-in-out | FILE of values in [0, 1]."),
+        samples: int = typer.Option(1, "--samples", "-s", help="Number of different animations."),
+        seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
+        sampler: str = typer.Option("consistent", help="consistent | independent | shared | ddim."),
+        steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler; default 50)."),
+        branch_step: int = typer.Option(400, help="Branch step t_s of consistent noise sampling."),
+        eta: float = typer.Option(0.0, help="DDIM stochasticity (0 = deterministic)."),
+        ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
+        subject: Optional[str] = typer.Option(None, help="Use this subject's neutral from --data."),
+        data: Optional[Path] = typer.Option(None, help="Prepared dataset (for --subject)."),
+        builtin: int = typer.Option(0, help="Which built-in synthetic subject, when no neutral is given."),
+        out: Path = typer.Option(Path("out"), "--out", "-o", help="Output folder."),
+        mesh_format: str = typer.Option("ply", "--format", help="Per-frame mesh format: ply | obj."),
+        no_video: bool = typer.Option(False, "--no-video", help="Skip the MP4/GIF previews."),
+        device: Optional[str] = typer.Option(None, help="cpu | cuda (default: cuda when present)."),
+    ) -> None:
+        """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif."""
+        from ..errors import AnimateMeError
+        from ..generate import generate
+
+        if mesh_format not in ("ply", "obj"):
+            raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")
+        formats = [mesh_format, "npz", "glb"] + ([] if no_video else ["mp4", "gif"])
+        res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
+                       progression=progression, samples=samples, seed=seed, sampler=sampler, steps=steps,
+                       branch_step=branch_step, eta=eta, checkpoint=str(ckpt) if ckpt else None,
+                       subject=subject, data=str(data) if data else None, builtin_seed=builtin,
+                       device=device, out=out, formats=formats)
+        m = res.metadata
+        typer.echo(f"{samples} animation(s) of {frames} frames, {m['sampler']} sampler, "
+                   f"{m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
+        for kind, paths in res.files.items():
+            shown = paths[0] + (f" (+{len(paths) - 1} more)" if len(paths) > 1 else "")
+            typer.echo(f"  {kind:<8} {shown}")
+
+    @app.command("demo")
+    def demo_cmd(
+        out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
+        samples: int = typer.Option(2, help="Samples per expression."),
+        sampler: str = typer.Option("ddim", help="consistent | ddim | independent | shared."),
+        steps: int = typer.Option(50, help="DDIM steps."),
+        ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
+        device: Optional[str] = typer.Option(None, help="cpu | cuda."),
+    ) -> None:
+        """Generate a handful of expressions on built-in synthetic faces with the shipped model."""
+        from ..demo import run_demo
+
+        typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler == 'ddim' else ''} "
+                   f"sampler with consistent noise, {samples} samples per expression")
+        summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
+                           checkpoint=str(ckpt) if ckpt else None, device=device)
+        typer.echo(f"done in {summary['seconds']:.1f} s. Open {summary['index']} to see the previews.")
