@@ -1,0 +1,236 @@
+"""Animated glTF 2.0 binary (.glb) export with morph targets, and a decoder for it.
+
+Layout written by :func:`write_animated_glb` (one buffer, every bufferView 4-byte aligned):
+
+- one mesh / one primitive (TRIANGLES): ``POSITION`` = ``base`` (default frames[0]), ``indices``
+  (uint32), optional smooth ``NORMAL``; a material with a skin-like base colour;
+- K morph targets: target k has ``POSITION`` = frames[k] - base (and ``NORMAL`` deltas when normals
+  are written), accessor ``min``/``max`` set as the spec requires; ``mesh.extras.targetNames``
+  names them ``frame_000``... (Blender and three.js read these as shape key / morph names);
+- one animation: a ``weights`` channel on the mesh node whose sampler has input = K key times
+  (k / fps seconds) and output = K x K one-hot weights, so key frame k shows exactly frames[k] and
+  LINEAR interpolation blends consecutive frames (STEP holds them).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import AnimateMeError
+from ..utils import atomic_path
+
+__all__ = ["write_animated_glb", "read_glb_morph_targets", "decode_accessor"]
+
+_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32,
+              5126: np.float32}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    from .render import vertex_normals
+
+    return vertex_normals(v, f).astype(np.float32)
+
+
+def _check_inputs(frames, faces):
+    fr = np.asarray(frames)
+    if fr.ndim == 2:
+        fr = fr[None]
+    if fr.ndim != 3 or fr.shape[-1] != 3 or fr.shape[0] == 0 or fr.shape[1] == 0:
+        raise AnimateMeError(f"frames: expected float [K,N,3] with K>0, N>0, found shape {list(np.shape(frames))}")
+    if not np.issubdtype(fr.dtype, np.number):
+        raise AnimateMeError(f"frames: expected numbers, found dtype {fr.dtype}")
+    fr = fr.astype(np.float32)
+    if not np.all(np.isfinite(fr)):
+        raise AnimateMeError("frames: expected finite coordinates, found NaN/inf")
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0 or not np.issubdtype(f.dtype, np.integer):
+        raise AnimateMeError(f"faces: expected int [F,3] with F>0, found {f.dtype} shape {list(f.shape)}")
+    n = fr.shape[1]
+    if f.min() < 0 or f.max() >= n:
+        raise AnimateMeError(f"faces: expected vertex indices in [0, {n}), found [{f.min()}, {f.max()}]")
+    return fr, f.astype(np.int64)
+
+
+def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals: bool = True,
+                       interpolation: str = "LINEAR", color=(0.8, 0.68, 0.6),
+                       name: str = "animateme") -> Path:
+    """Write an animation as a .glb with one morph target per frame.
+
+    frames: float [K,N,3] metres; faces: int [F,3]; fps: key frames per second (key k at k/fps s);
+    base: float [N,3] rest shape (default frames[0]); normals: also write smooth NORMALs (base and
+    per-target deltas); interpolation: "LINEAR" or "STEP". Written atomically; returns the path.
+    """
+    import pygltflib as g
+
+    path = Path(path)
+    fr, f = _check_inputs(frames, faces)
+    k, n, _ = fr.shape
+    fps = float(fps)
+    if not (math.isfinite(fps) and fps > 0):
+        raise AnimateMeError(f"fps: expected a positive number, found {fps}")
+    interpolation = str(interpolation).upper()
+    if interpolation not in ("LINEAR", "STEP"):
+        raise AnimateMeError(f"interpolation: expected LINEAR or STEP, found {interpolation!r}")
+    if base is None:
+        b = fr[0].copy()
+    else:
+        b = np.asarray(base, dtype=np.float32)
+        if b.shape != (n, 3) or not np.all(np.isfinite(b)):
+            raise AnimateMeError(f"base: expected finite float [{n},3], found shape {list(b.shape)}")
+
+    blob = bytearray()
+    buffer_views: list = []
+    accessors: list = []
+
+    def add(arr: np.ndarray, atype: str, ctype: int, target: int | None, minmax: bool) -> int:
+        arr = np.ascontiguousarray(arr)
+        while len(blob) % 4:
+            blob.append(0)
+        offset = len(blob)
+        raw = arr.tobytes()
+        blob.extend(raw)
+        bv = g.BufferView(buffer=0, byteOffset=offset, byteLength=len(raw))
+        if target is not None:
+            bv.target = target
+        buffer_views.append(bv)
+        count = arr.shape[0]
+        acc = g.Accessor(bufferView=len(buffer_views) - 1, byteOffset=0, componentType=ctype,
+                         count=int(count), type=atype)
+        if minmax:
+            flat = arr.reshape(count, -1)
+            acc.min = [float(x) for x in flat.min(axis=0)]
+            acc.max = [float(x) for x in flat.max(axis=0)]
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    idx = add(f.reshape(-1).astype(np.uint32), "SCALAR", g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER, True)
+    pos = add(b, "VEC3", g.FLOAT, g.ARRAY_BUFFER, True)
+    attrs = g.Attributes(POSITION=pos)
+    base_n = None
+    if normals:
+        base_n = _vertex_normals(b, f)
+        attrs.NORMAL = add(base_n, "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
+    targets = []
+    for i in range(k):
+        t = g.Attributes(POSITION=add(fr[i] - b, "VEC3", g.FLOAT, g.ARRAY_BUFFER, True))
+        if normals:
+            t.NORMAL = add(_vertex_normals(fr[i], f) - base_n, "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
+        targets.append(t)
+    times = (np.arange(k, dtype=np.float64) / fps).astype(np.float32)
+    t_acc = add(times, "SCALAR", g.FLOAT, None, True)
+    w_acc = add(np.eye(k, dtype=np.float32).reshape(-1), "SCALAR", g.FLOAT, None, False)
+    while len(blob) % 4:
+        blob.append(0)
+
+    col = [float(c) for c in np.clip(np.asarray(color, dtype=np.float64).reshape(3), 0, 1)] + [1.0]
+    material = g.Material(
+        name="skin",
+        pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorFactor=col, metallicFactor=0.0,
+                                                    roughnessFactor=0.6),
+        doubleSided=False,
+    )
+    target_names = [f"frame_{i:03d}" for i in range(k)]
+    prim = g.Primitive(attributes=attrs, indices=idx, material=0, mode=g.TRIANGLES, targets=targets)
+    mesh = g.Mesh(name=name, primitives=[prim], weights=[0.0] * k,
+                  extras={"targetNames": target_names})
+    anim = g.Animation(
+        name="expression",
+        samplers=[g.AnimationSampler(input=t_acc, output=w_acc, interpolation=interpolation)],
+        channels=[g.AnimationChannel(sampler=0, target=g.AnimationChannelTarget(node=0, path="weights"))],
+    )
+    gltf = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="animateme"),
+        scene=0,
+        scenes=[g.Scene(nodes=[0])],
+        nodes=[g.Node(mesh=0, name=name)],
+        meshes=[mesh],
+        materials=[material],
+        accessors=accessors,
+        bufferViews=buffer_views,
+        buffers=[g.Buffer(byteLength=len(blob))],
+        animations=[anim],
+        extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f))},
+    )
+    gltf.set_binary_blob(bytes(blob))
+    with atomic_path(path) as tmp:
+        gltf.save_binary(str(tmp))
+    return path
+
+
+def decode_accessor(gltf, blob: bytes, index: int) -> np.ndarray:
+    """Decode accessor ``index`` of a loaded pygltflib.GLTF2 with binary ``blob`` into an array
+    [count, ncomp] (or [count] for SCALAR). Handles byteStride; sparse accessors are rejected."""
+    acc = gltf.accessors[index]
+    if acc.sparse is not None:
+        raise AnimateMeError(f"accessor {index}: expected a dense accessor, found sparse")
+    if acc.componentType not in _COMPONENT or acc.type not in _NCOMP:
+        raise AnimateMeError(f"accessor {index}: unsupported componentType/type {acc.componentType}/{acc.type}")
+    dtype = np.dtype(_COMPONENT[acc.componentType]).newbyteorder("<")
+    nc = _NCOMP[acc.type]
+    if acc.bufferView is None:
+        out = np.zeros((acc.count, nc), dtype=dtype)
+    else:
+        bv = gltf.bufferViews[acc.bufferView]
+        start = (bv.byteOffset or 0) + (acc.byteOffset or 0)
+        elem = dtype.itemsize * nc
+        stride = bv.byteStride or elem
+        need = stride * (acc.count - 1) + elem if acc.count else 0
+        if (acc.byteOffset or 0) + need > bv.byteLength or start + need > len(blob):
+            raise AnimateMeError(f"accessor {index}: expected data inside its bufferView/buffer, found overrun")
+        if stride == elem:
+            out = np.frombuffer(blob, dtype=dtype, count=acc.count * nc, offset=start).reshape(acc.count, nc)
+        else:
+            raw = np.frombuffer(blob, dtype=np.uint8, count=need, offset=start)
+            rows = np.lib.stride_tricks.as_strided(raw, shape=(acc.count, elem), strides=(stride, 1))
+            out = np.ascontiguousarray(rows).view(dtype).reshape(acc.count, nc)
+    out = out.astype(dtype.newbyteorder("="))
+    return out[:, 0] if nc == 1 else out
+
+
+def read_glb_morph_targets(path):
+    """Decode a .glb written by :func:`write_animated_glb` (or any with one morph-target mesh).
+
+    Returns ``(base float32 [N,3], targets float32 [K,N,3] ABSOLUTE positions (base + delta),
+    faces int64 [F,3], times float32 [K] (animation key times in s; empty if no animation))``.
+    """
+    import pygltflib as g
+
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateMeError(f"{path}: expected a .glb file, found nothing")
+    try:
+        gltf = g.GLTF2().load_binary(str(path))
+    except Exception as e:  # noqa: BLE001 - pygltflib raises many kinds
+        raise AnimateMeError(f"{path}: expected a glTF binary, found unreadable data ({type(e).__name__})") from None
+    blob = gltf.binary_blob()
+    if not gltf.meshes or not gltf.meshes[0].primitives or blob is None:
+        raise AnimateMeError(f"{path}: expected a mesh with a binary buffer, found none")
+    prim = gltf.meshes[0].primitives[0]
+    if prim.attributes.POSITION is None:
+        raise AnimateMeError(f"{path}: expected a POSITION attribute, found none")
+    base = decode_accessor(gltf, blob, prim.attributes.POSITION).astype(np.float32)
+    if prim.indices is not None:
+        faces = decode_accessor(gltf, blob, prim.indices).astype(np.int64).reshape(-1, 3)
+    else:
+        faces = np.arange(len(base), dtype=np.int64).reshape(-1, 3)
+    targets = []
+    for t in prim.targets or []:
+        pos = t.POSITION if not isinstance(t, dict) else t.get("POSITION")
+        if pos is None:
+            delta = np.zeros_like(base)
+        else:
+            delta = decode_accessor(gltf, blob, pos).astype(np.float32)
+        targets.append(base + delta)
+    targets = np.stack(targets) if targets else np.zeros((0,) + base.shape, np.float32)
+    times = np.zeros(0, np.float32)
+    for anim in gltf.animations or []:
+        for ch in anim.channels:
+            if ch.target is not None and ch.target.path == "weights":
+                times = decode_accessor(gltf, blob, anim.samplers[ch.sampler].input).astype(np.float32)
+                break
+        if len(times):
+            break
+    return base, targets, faces, times
