@@ -1,0 +1,87 @@
+"""End to end: synthesise a tiny dataset -> read -> prepare (API and CLI) -> load."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from animateme.cli import app
+from animateme.data.coma import read_dataset
+from animateme.data.prepare import PrepareConfig, PreparedDataset, prepare_dataset
+from animateme.data.synthetic import synthesize_dataset
+
+EXPRS = ["eyebrow", "high_smile", "mouth_open"]
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    meta = synthesize_dataset(root, subjects=3, seed=1, vertices=400, expressions=EXPRS, frames=40)
+    return root, meta
+
+
+def test_synthetic_read_prepare_load(synth, tmp_path):
+    root, meta = synth
+    raw = read_dataset(root)
+    ds = prepare_dataset(raw, PrepareConfig(frames=20, seed=0))
+    assert ds.num_animations == 9 and ds.num_frames == 20 and ds.classes == EXPRS
+    assert ds.num_vertices == meta["vertices"]
+    assert len(ds.test_subjects) == 1 and len(ds.train_subjects) == 2      # 0.25 of 3 -> 1
+    assert set(ds.test_subjects).isdisjoint(ds.train_subjects)
+    # apex near the synthetic ground truth (1-based file numbers in meta.json)
+    truth = {(s["subject"], s["expression"]): s for s in meta["sequences"]}
+    for name, apex in zip(ds.names, ds.apex_frame):
+        t = truth[tuple(name.split("/"))]
+        assert t["apex_start"] - 6 <= apex + 1 <= t["apex_end"], name
+    # rigid head motion was removed: reported rotation is of the size the synthesiser applied
+    rig = ds.stats["rigid"]
+    applied = max(s["head_rotation_deg_max"] for s in meta["sequences"])
+    assert 0.2 < rig["rotation_deg_max"] <= applied + 0.3
+    for c in range(3):
+        assert ds.extremeness[ds.label == c].max() == 1.0
+    p = ds.progression
+    assert np.all(p[:, 0] == 0) and np.all(p[:, -1] == 1) and np.all(np.diff(p, axis=1) >= 0)
+
+    path = ds.save(tmp_path / "prepared.npz")
+    back = PreparedDataset.load(path)
+    assert np.array_equal(back.deformations, ds.deformations)
+    assert back.names == ds.names and back.template == ds.template
+    sig = back.expression_signal("global")
+    assert sig.shape == (9, 20, 3) and sig.max() == 1.0
+
+
+def test_cli_prepare(synth, tmp_path):
+    root, meta = synth
+    names = [s["name"] for s in meta["subjects"]]
+    out = tmp_path / "p.npz"
+    runner = CliRunner()
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(out), "--frames", "12",
+                              "--test-subjects", names[2]])
+    assert res.exit_code == 0, res.output
+    for word in ("animations", "train subjects", "test subjects", "rigid motion removed",
+                 "rotation mean", "time"):
+        assert word in res.output
+    ds = PreparedDataset.load(out)
+    assert ds.test_subjects == [names[2]] and ds.num_frames == 12 and ds.config.align
+    side = json.loads((tmp_path / "p.npz.json").read_text())
+    assert side["stats"]["test_subjects"] == [names[2]]
+
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "n.npz"),
+                              "--no-align", "--test-fraction", "0.34", "--seed", "2"])
+    assert res.exit_code == 0, res.output
+    assert "none (--no-align)" in res.output
+    raw_ds = PreparedDataset.load(tmp_path / "n.npz")
+    assert not raw_ds.config.align and raw_ds.stats["rigid"]["rotation_deg_max"] == 0.0
+    # without alignment the head motion (mm) stays in the deformations: even the 10 % least
+    # displaced vertices move at the apex; aligned, they stay at the noise level (0.15 mm)
+    def p10_mm(d):
+        return np.percentile(np.linalg.norm(d.deformations[:, -1], axis=-1), 10, axis=1).mean() * 1e3
+
+    assert p10_mm(ds) < 0.5 and p10_mm(raw_ds) > 1.0
+
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "x.npz"),
+                              "--test-subjects", names[0], "--test-fraction", "0.3"])
+    assert res.exit_code != 0 and isinstance(res.exception, Exception)
+    assert "found both" in str(res.exception)
