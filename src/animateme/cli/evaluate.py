@@ -1,9 +1,155 @@
-"""CLI commands: evaluate. Parses arguments and calls the Python API; no logic here."""
+"""CLI commands: `animateme evaluate` and `animateme baseline train`. Parses arguments and calls
+the Python API (:mod:`animateme.evaluate`); no logic here."""
 from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Optional
 
 import typer
 
+from ..errors import AnimateMeError
+
+
+@contextlib.contextmanager
+def _progress_bars():
+    """Yield a ``progress(stage, done, total)`` callback backed by rich progress bars."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    tasks: dict[str, int] = {}
+    with Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TimeRemainingColumn(), transient=False) as bar:
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        yield progress
+
+
+def _landmarks_arg(text: Optional[str]):
+    if text is None:
+        return None
+    import numpy as np
+
+    p = Path(text)
+    if p.exists():
+        if p.suffix == ".json":  # e.g. the synthetic dataset's meta.json
+            import json
+
+            obj = json.loads(p.read_text())
+            if not isinstance(obj, dict) or "landmarks" not in obj:
+                raise AnimateMeError(f"{p}: expected a JSON object with a 'landmarks' list, found none")
+            return np.asarray(obj["landmarks"], dtype=np.int64).reshape(-1)
+        if p.suffix == ".npy":
+            return np.load(p, allow_pickle=False).astype(np.int64).reshape(-1)
+        return np.array([int(t) for t in p.read_text().replace(",", " ").split()], dtype=np.int64)
+    try:
+        return np.array([int(t) for t in text.split(",") if t.strip()], dtype=np.int64)
+    except ValueError:
+        raise AnimateMeError(f"--landmarks: expected a file (.npy/.txt) or comma list of vertex indices, found {text!r}") from None
+
+
+def _set_threads(threads: int) -> None:
+    if threads < 0:
+        raise AnimateMeError(f"--threads: expected >= 0, found {threads}")
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
 
 def register(app: typer.Typer) -> None:
-    """Attach this module's commands to the main app."""
-    return None
+    """Attach `evaluate` and the `baseline` sub-app to the main app."""
+    baseline_app = typer.Typer(help="Train the comparison baselines (lstm, mo3dgan, mean).", no_args_is_help=True)
+    app.add_typer(baseline_app, name="baseline")
+
+    @baseline_app.command("train")
+    def baseline_train(
+        kind: str = typer.Argument(..., help="lstm | mo3dgan | mean"),
+        data: Path = typer.Option(..., "--data", help="Prepared dataset (.npz from `animateme data prepare`)."),
+        out: Path = typer.Option(..., "--out", help="Output folder (baseline.pt + baseline.json)."),
+        steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps per training stage (default 3000)."),
+        seed: int = typer.Option(0, "--seed"),
+        device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda if present)."),
+        threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default)."),
+        landmarks: Optional[str] = typer.Option(None, "--landmarks",
+                                                help="mo3dgan: landmark vertex indices: .npy, .txt, a JSON with 'landmarks' (the synthetic meta.json) or a comma list."),
+    ) -> None:
+        """Train a baseline on the prepared data's training split."""
+        from rich.console import Console
+
+        from ..evaluate.baselines import KINDS, train_baseline
+        from ..evaluate.data import load_eval_data
+
+        _set_threads(threads)
+        kind = kind.lower()
+        if kind not in KINDS:
+            raise AnimateMeError(f"baseline kind: expected one of {', '.join(KINDS)}, found {kind!r}")
+        if steps is not None and steps < 0:
+            raise AnimateMeError(f"--steps: expected >= 0, found {steps}")
+        ds = load_eval_data(data)
+        kwargs = {}
+        if landmarks is not None:
+            if kind != "mo3dgan":
+                raise AnimateMeError(f"--landmarks: expected only with mo3dgan, found with {kind}")
+            kwargs["landmarks"] = _landmarks_arg(landmarks)
+        with _progress_bars() as progress:
+            path = train_baseline(kind, ds, out, steps=steps, seed=seed, device=device,
+                                  progress=lambda st, i, t: progress(f"{kind}/{st}", i, t), **kwargs)
+        Console().print(f"wrote {path}")
+
+    @app.command("evaluate")
+    def evaluate_cmd(
+        data: Path = typer.Option(..., "--data", help="Prepared dataset (.npz)."),
+        out: Path = typer.Option(Path("report"), "--out", help="Report folder."),
+        ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="AnimateMe checkpoint (global scaling)."),
+        local_ckpt: Optional[Path] = typer.Option(None, "--local-ckpt",
+                                                  help="Checkpoint trained with --scaling local (Ours-Local)."),
+        methods: str = typer.Option("ours-extreme,ours-varying,ours-local,lstm,mo3dgan,mean", "--methods",
+                                    help="Comma list of methods."),
+        baseline_ckpt: Optional[str] = typer.Option(None, "--baseline-ckpt", help="KIND=PATH[,KIND=PATH] (lstm, mo3dgan, mean)."),
+        samples: int = typer.Option(50, "--samples", help="Animations per test subject & expression (stochastic methods)."),
+        sampler: str = typer.Option("consistent", "--sampler", help="consistent | independent | shared | ddim."),
+        steps: Optional[int] = typer.Option(None, "--steps", help="Sampler steps (ddim)."),
+        seed: int = typer.Option(0, "--seed"),
+        classifier: Optional[Path] = typer.Option(None, "--classifier", help="Reuse a saved classifier.pt."),
+        classifier_steps: int = typer.Option(1500, "--classifier-steps"),
+        pca_dim: int = typer.Option(64, "--pca-dim", help="Classifier PCA dimension."),
+        train_baselines: bool = typer.Option(False, "--train-baselines/--no-train-baselines",
+                                             help="Train missing lstm/mo3dgan baselines into OUT/baselines."),
+        baseline_steps: Optional[int] = typer.Option(None, "--baseline-steps", help="Steps per stage for --train-baselines."),
+        max_items: Optional[int] = typer.Option(None, "--max-items", help="Only the first N test animations (quick runs)."),
+        device: Optional[str] = typer.Option(None, "--device"),
+        threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default)."),
+        landmarks: Optional[str] = typer.Option(None, "--landmarks",
+                                                help="Landmarks for a MO3DGAN trained by --train-baselines (as in `baseline train`)."),
+    ) -> None:
+        """Evaluate AnimateMe and the baselines: accuracy, specificity, diversity, smoothness, FD, time."""
+        from rich.console import Console
+        from rich.table import Table
+
+        from ..evaluate.classifier import ClassifierConfig
+        from ..evaluate.data import load_eval_data
+        from ..evaluate.pipeline import evaluate
+        from ..evaluate.report import fmt_num
+
+        _set_threads(threads)
+        ds = load_eval_data(data)
+        with _progress_bars() as progress:
+            res = evaluate(ds, out, ckpt=ckpt, local_ckpt=local_ckpt, methods=methods, baseline_ckpts=baseline_ckpt,
+                           samples=samples, sampler=sampler, steps=steps, seed=seed, classifier=classifier,
+                           classifier_config=ClassifierConfig(pca_dim=pca_dim, steps=classifier_steps, seed=seed),
+                           train_baselines=train_baselines, baseline_steps=baseline_steps, max_items=max_items,
+                           device=device, landmarks=_landmarks_arg(landmarks), progress=progress)
+        table = Table(title=f"{out}/report.md")
+        for col in ("Method", "Accuracy (%)", "Specificity (mm)", "Diversity (mm)", "s / anim"):
+            table.add_column(col)
+        for r in res["rows"]:
+            sp = r["specificity_mm"]
+            table.add_row(r["name"], fmt_num(r["accuracy"]), f"{fmt_num(sp['mean'])} ± {fmt_num(sp['std'])}",
+                          fmt_num(r["diversity_mm"]), fmt_num(r["seconds_per_animation"], 4))
+        con = Console()
+        con.print(table)
+        for s in res["skipped"]:
+            con.print(f"skipped {s['name']}: {s['reason']}")

@@ -1,0 +1,109 @@
+"""Methods under evaluation, all behind one calling convention:
+
+    fn(neutral [N,3] metres, label int, progression [K] in [0,1], intensity float,
+       n_samples int, seed int) -> deformations float32 [S,K,N,3] metres
+
+(:class:`Method` wraps such a callable with its name and whether it is stochastic). "Ours" goes
+through the lead's :mod:`animateme.generate`; the baselines through
+:func:`animateme.evaluate.baselines.load_baseline`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..errors import AnimateMeError
+
+__all__ = ["Method", "METHOD_NAMES", "from_baseline", "ours_method"]
+
+GenerateFn = Callable[[np.ndarray, int, np.ndarray, float, int, int], np.ndarray]
+
+#: CLI key -> display name (report rows, in the paper's order)
+METHOD_NAMES = {
+    "mo3dgan": "MO3DGAN",
+    "lstm": "LSTM",
+    "mean": "Mean interpolation",
+    "ours-extreme": "Ours-Extreme",
+    "ours-local": "Ours-Local",
+    "ours-varying": "Ours-Varying",
+}
+
+
+@dataclass
+class Method:
+    """A method to evaluate.
+
+    key: CLI key (e.g. "ours-varying"); name: display name; fn: see module doc; stochastic: draw
+    ``samples`` animations per test item (else 1); intensity: "extreme" (1.0), "varying" (the
+    held-out animation's own extremeness) or "ignored" (1.0 is passed; the method does not use it); sampler: free text for the report; notes: free text.
+    """
+
+    key: str
+    name: str
+    fn: GenerateFn
+    stochastic: bool = True
+    intensity: str = "extreme"
+    sampler: str = ""
+    notes: str = ""
+
+    def __post_init__(self):
+        if self.intensity not in ("extreme", "varying", "ignored"):
+            raise AnimateMeError(f"method {self.key} intensity: expected 'extreme', 'varying' or 'ignored', "
+                                 f"found {self.intensity!r}")
+
+
+def from_baseline(baseline, key: str | None = None) -> Method:
+    """Wrap a loaded baseline (see :mod:`animateme.evaluate.baselines`) as a :class:`Method`."""
+    key = key or baseline.kind
+    notes = {
+        "lstm": "spiral AE + LSTM on the expression signal (global scaling), deterministic",
+        "mo3dgan": "WGAN-GP landmark sequences + sparse-to-dense decoder; ignores progression/intensity",
+        "mean": "per-class mean training deformation curve; ignores progression/intensity",
+    }.get(baseline.kind, "")
+    if baseline.kind == "mo3dgan":
+        notes += f"; landmarks: {len(baseline.landmarks)} ({baseline.landmark_source})"
+    return Method(key=key, name=METHOD_NAMES.get(key, baseline.name), fn=baseline.generate,
+                  stochastic=bool(baseline.stochastic),
+                  intensity="extreme" if baseline.kind == "lstm" else "ignored", sampler="—", notes=notes)
+
+
+def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = None, sampler: str = "consistent",
+                steps: int | None = None, branch_step: int | None = None, device=None) -> Method:
+    """"Ours" through :func:`animateme.generate.generate`, with the model loaded once.
+
+    checkpoint: a path or an already loaded ``animateme.checkpoint.LoadedModel``.
+    key: ours-extreme (intensity 1), ours-varying (intensity = the held-out animation's own
+    extremeness) or ours-local (a model trained with ``--scaling local``; intensity 1).
+    The held-out animation's own progression curve [K] is passed as ``progression``; the S samples
+    of one item are drawn in one batched call (noise keys 0..S-1 of the item's seed).
+    """
+    try:
+        from ..generate import generate, load_checkpoint
+    except ImportError as exc:  # pragma: no cover - the lead's module
+        raise AnimateMeError(f"--ckpt: animateme.generate is not available ({exc})") from None
+    model = load_checkpoint(checkpoint, device)
+    model_classes = list(model.classes)
+    names = list(classes) if classes is not None else model_classes
+    missing = [c for c in names if c not in model_classes]
+    if missing:
+        raise AnimateMeError(f"{checkpoint}: expected a model trained on the classes {names}, found {model_classes}")
+    extra = {"steps": steps} if steps is not None else {}
+    if branch_step is not None:
+        extra["branch_step"] = branch_step
+
+    def fn(neutral, label, progression, intensity, n_samples, seed):
+        prog = np.asarray(progression, dtype=np.float32).reshape(-1)
+        res = generate(np.asarray(neutral, np.float32), names[int(label)], float(min(max(intensity, 0.0), 1.0)),
+                       frames=int(prog.shape[0]), progression=prog, samples=int(n_samples), seed=int(seed),
+                       sampler=sampler, checkpoint=model, **extra)
+        return np.asarray(res.deformations, dtype=np.float32)
+
+    intensity = "varying" if key == "ours-varying" else "extreme"
+    notes = {"ours-extreme": "intensity 1", "ours-varying": "intensity = the held-out animation's own extremeness",
+             "ours-local": "model trained with --scaling local; intensity 1"}.get(key, "")
+    notes += f"; progression = the held-out animation's own curve; checkpoint {getattr(model, 'path', '') or checkpoint}"
+    samp = sampler + (f" ({steps} steps)" if steps else "")
+    return Method(key=key, name=METHOD_NAMES.get(key, key), fn=fn, stochastic=True, intensity=intensity,
+                  sampler=samp, notes=notes)

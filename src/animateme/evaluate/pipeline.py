@@ -1,0 +1,152 @@
+"""``animateme evaluate`` as one function: classifier, methods, protocol, report."""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..errors import AnimateMeError
+from .classifier import ClassifierConfig, load_classifier, save_classifier, train_classifier
+from .data import as_eval_data
+from .methods import METHOD_NAMES, Method, from_baseline, ours_method
+from .report import write_report
+from .run import run_evaluation
+
+__all__ = ["evaluate", "DEFAULT_METHODS", "parse_methods", "parse_baseline_ckpts"]
+
+DEFAULT_METHODS = ("ours-extreme", "ours-varying", "ours-local", "lstm", "mo3dgan", "mean")
+
+
+def parse_methods(text: str | Sequence[str] | None) -> list[str]:
+    """"a,b,c" -> ["a","b","c"], validated against the known method keys."""
+    if text is None:
+        return list(DEFAULT_METHODS)
+    items = [t.strip().lower() for t in (text.split(",") if isinstance(text, str) else text) if t.strip()]
+    bad = [t for t in items if t not in METHOD_NAMES]
+    if bad or not items:
+        raise AnimateMeError(f"--methods: expected a comma list of {', '.join(DEFAULT_METHODS)}, found {text!r}")
+    return list(dict.fromkeys(items))
+
+
+def parse_baseline_ckpts(text: str | dict | None) -> dict[str, str]:
+    """"lstm=PATH,mo3dgan=PATH" -> {"lstm": PATH, ...}."""
+    if text is None or text == "":
+        return {}
+    if isinstance(text, dict):
+        return dict(text)
+    out = {}
+    for part in text.split(","):
+        if "=" not in part:
+            raise AnimateMeError(f"--baseline-ckpt: expected KIND=PATH[,KIND=PATH], found {part!r}")
+        k, v = part.split("=", 1)
+        k = k.strip().lower()
+        if k not in ("lstm", "mo3dgan", "mean"):
+            raise AnimateMeError(f"--baseline-ckpt: expected kind lstm|mo3dgan|mean, found {k!r}")
+        out[k] = v.strip()
+    return out
+
+
+def _check_baseline(b, data, path) -> None:
+    if list(b.classes) != list(data.classes):
+        raise AnimateMeError(f"{path}: expected classes {data.classes}, found {list(b.classes)}")
+    if int(b.frames) != data.num_frames or int(b.num_vertices) != data.num_vertices:
+        raise AnimateMeError(f"{path}: expected {data.num_frames} frames x {data.num_vertices} vertices, "
+                             f"found {b.frames} x {b.num_vertices}")
+
+
+def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts=None, samples: int = 50,
+             sampler: str = "consistent", steps: int | None = None, seed: int = 0, classifier=None,
+             classifier_config: ClassifierConfig | None = None, train_baselines: bool = False,
+             baseline_steps: int | None = None, max_items: int | None = None, device=None,
+             extra_methods: Sequence[Method] = (), landmarks=None, progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """Run the full evaluation and write ``out/report.{md,json}``, figures and the classifier.
+
+    data: PreparedDataset, EvalData or path. ckpt / local_ckpt: "ours" checkpoints (global /
+    ``--scaling local``). methods: keys (default all). baseline_ckpts: {kind: path}; missing
+    baselines are trained into ``out/baselines/<kind>`` when ``train_baselines`` (``baseline_steps``
+    per stage), else their rows are skipped with a note — except ``mean``, which is fitted on the
+    fly. landmarks: vertex indices for a MO3DGAN trained here. classifier: a saved classifier path to reuse (else trained with ``classifier_config``).
+    extra_methods: further :class:`Method` objects (any callable plugs in). Returns the results dict.
+    """
+    t_start = time.perf_counter()
+    data = as_eval_data(data)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    keys = parse_methods(methods)
+    bck = parse_baseline_ckpts(baseline_ckpts)
+    if samples < 1:
+        raise AnimateMeError(f"--samples: expected >= 1, found {samples}")
+
+    # 1. classifier
+    if classifier is not None and not hasattr(classifier, "predict"):
+        clf = load_classifier(classifier)
+        clf_src = str(classifier)
+    elif classifier is not None:
+        clf, clf_src = classifier, "given"
+    else:
+        cfg = classifier_config or ClassifierConfig(seed=seed)
+        clf = train_classifier(data.deformations, data.label, data.train_indices, data.classes, cfg, device=device,
+                               progress=(lambda i, t: progress("classifier", i, t)) if progress else None)
+        clf_src = "trained"
+    if clf.num_vertices != data.num_vertices or list(clf.classes) != list(data.classes):
+        raise AnimateMeError(f"classifier: expected {data.num_vertices} vertices and classes {data.classes}, "
+                             f"found {clf.num_vertices} and {list(clf.classes)}")
+    save_classifier(clf, out / "classifier.pt")
+    clf.cpu()
+    tr_pred, _ = clf.predict(data.deformations[data.train_indices])
+    clf_info = dict(asdict(clf.config), path="classifier.pt", source=clf_src,
+                    pca_dim=int(clf.pca_components.shape[0]),
+                    train_accuracy=float((tr_pred == data.label[data.train_indices]).mean() * 100))
+
+    # 2. methods
+    built: list[Method] = []
+    skipped: list[dict] = []
+    for key in keys:
+        name = METHOD_NAMES[key]
+        if key.startswith("ours"):
+            path = local_ckpt if key == "ours-local" else ckpt
+            if path is None:
+                why = ("no --local-ckpt given (a model trained with `--scaling local`)" if key == "ours-local"
+                       else "no --ckpt given")
+                skipped.append({"key": key, "name": name, "reason": why})
+                continue
+            built.append(ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device))
+            continue
+        from .baselines import load_baseline, train_baseline, fit_mean
+
+        if key in bck:
+            b = load_baseline(bck[key], device=device)
+            if b.kind != key:
+                raise AnimateMeError(f"--baseline-ckpt {key}: expected a {key} checkpoint, found kind {b.kind!r}")
+            _check_baseline(b, data, bck[key])
+        elif key == "mean":
+            b = fit_mean(data)
+        elif train_baselines:
+            kw = {"landmarks": landmarks} if key == "mo3dgan" and landmarks is not None else {}
+            p = train_baseline(key, data, out / "baselines" / key, steps=baseline_steps, seed=seed, device=device,
+                               progress=(lambda st, i, t, _k=key: progress(f"train {_k}/{st}", i, t)) if progress else None,
+                               **kw)
+            b = load_baseline(p, device=device)
+        else:
+            skipped.append({"key": key, "name": name,
+                            "reason": f"no --baseline-ckpt {key}=PATH given (train one with `animateme baseline train {key}`)"})
+            continue
+        built.append(from_baseline(b, key))
+    built.extend(extra_methods)
+
+    # 3. protocol + report
+    results, arrays = run_evaluation(data, built, clf, samples=samples, seed=seed, progress=progress,
+                                     max_items=max_items)
+    results["skipped"] = skipped
+    results["classifier"] = clf_info
+    results["config"] = {"ckpt": None if ckpt is None else str(ckpt), "local_ckpt": None if local_ckpt is None else str(local_ckpt),
+                         "methods": keys, "baseline_ckpts": bck, "samples": samples, "sampler": sampler, "steps": steps,
+                         "seed": seed, "max_items": max_items}
+    results["total_seconds"] = time.perf_counter() - t_start
+    mean_mesh = (data.template.vertices if data.template is not None else data.neutral.mean(0))
+    if data.template is not None and np.asarray(mean_mesh).shape[0] != data.num_vertices:
+        mean_mesh = data.neutral.mean(0)
+    return write_report(results, arrays, out, faces=data.faces, mean_mesh=mean_mesh)

@@ -1,0 +1,200 @@
+"""The evaluation report: ``report.json`` (all numbers), ``report.md`` generated FROM that JSON
+(so the two always agree; Table 1 shaped like the paper's), and PNG figures (matplotlib, Agg):
+``per_frame_specificity.png`` (Fig. 4), ``heatmaps.png`` (Fig. 5: final-frame per-vertex error on
+the face), ``confusion_matrices.png``.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..utils import atomic_path, write_json_atomic, write_text_atomic
+
+__all__ = ["write_report", "render_markdown", "fmt_num"]
+
+
+def fmt_num(v, digits: int = 2) -> str:
+    """Number formatting shared by the Markdown table (and the tests that compare it to the JSON)."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "—"
+    return f"{float(v):.{digits}f}"
+
+
+def render_markdown(results: dict) -> str:
+    """Markdown report from the ``report.json`` dict (numbers formatted with :func:`fmt_num`)."""
+    ds = results["dataset"]
+    lines = ["# AnimateMe evaluation", ""]
+    lines.append(f"Test set: {ds['test_animations']} held-out animations ({len(ds['test_subjects'])} test subjects, "
+                 f"{len(ds['classes'])} expressions, {ds['frames']} frames, {ds['vertices']} vertices); "
+                 f"{ds['train_animations']} training animations. Samples per test item for stochastic methods: "
+                 f"{results['samples']} (deterministic methods: 1). Seed {results['seed']}.")
+    clf = results.get("classifier") or {}
+    if clf:
+        lines.append("")
+        lines.append(f"Expression classifier: PCA ({clf.get('pca_dim')} dims, fitted on the training animations' frames) "
+                     f"+ LSTM ({clf.get('hidden')} hidden) + 2 FC; trained {clf.get('steps')} steps, seed {clf.get('seed')}; "
+                     f"training accuracy {fmt_num(clf.get('train_accuracy'))} %. Saved as `{clf.get('path', '')}`.")
+    lines += ["", "## Table 1", "", "| Method | Accuracy (%) | Specificity (mm) |", "|---|---:|---:|"]
+    for r in results["rows"]:
+        if r["status"] != "ok":
+            continue
+        sp = r["specificity_mm"]
+        lines.append(f"| {r['name']} | {fmt_num(r['accuracy'])} | {fmt_num(sp['mean'])} ± {fmt_num(sp['std'])} |")
+    lines += ["", "## More metrics", "",
+              "| Method | Samples / item | Best-of-S spec. (mm) | Diversity (mm) | Accel. (mm/frame²) | Accel. / GT | "
+              "FD (classifier features) | ms / animation | Sampler | Intensity |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+    for r in results["rows"]:
+        if r["status"] != "ok":
+            continue
+        b = r["specificity_best_of_samples_mm"]
+        lines.append(f"| {r['name']} | {r['samples_per_item']} | {fmt_num(b['mean'])} | {fmt_num(r['diversity_mm'])} | "
+                     f"{fmt_num(r['acceleration_mm'], 4)} | {fmt_num(r['acceleration_ratio'])} | {fmt_num(r['fd'])} | "
+                     f"{fmt_num(None if r['seconds_per_animation'] is None else r['seconds_per_animation'] * 1000)} | {r['sampler']} | {r['intensity']} |")
+    if results.get("fd_train_vs_test") is not None:
+        lines += ["", f"FD reference: training vs held-out ground truth = {fmt_num(results['fd_train_vs_test'])} "
+                  "(sampling noise floor of the FD on this test set)."]
+    lines += ["", "## Notes", ""]
+    for r in results["rows"]:
+        if r["status"] == "ok" and r.get("notes"):
+            lines.append(f"- **{r['name']}**: {r['notes']}.")
+    for s in results.get("skipped", []):
+        lines.append(f"- **{s['name']}** skipped: {s['reason']}.")
+    lines.append("- Specificity: per generated animation, the mean over frames and vertices of the Euclidean distance "
+                 "to the held-out animation of the same subject and expression (mm); mean ± std over generated animations. "
+                 "Accuracy: the classifier's accuracy on all generated animations (target = requested expression).")
+    lines.append("- Diversity: mean pairwise distance between the samples of one subject + expression. Accel.: mean "
+                 "vertex acceleration |x[k+1] - 2x[k] + x[k-1]|; Accel. / GT compares it with the held-out animations'.")
+    paper = results.get("paper_coma") or {}
+    if paper:
+        lines += ["", "## Paper (CoMA, Table 1) for reference", "", "| Method | Accuracy (%) | Specificity (mm) |", "|---|---:|---:|"]
+        for name, v in paper.items():
+            lines.append(f"| {name} | {fmt_num(v['accuracy'])} | {fmt_num(v['specificity_mm'])} |")
+    figs = results.get("figures") or {}
+    if figs:
+        lines += ["", "## Figures", ""]
+        for title, fname in figs.items():
+            lines.append(f"![{title}]({fname})")
+            lines.append("")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _savefig(fig, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+
+
+def _plot_per_frame(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for r in results["rows"]:
+        if r["status"] != "ok" or r["key"] == "gt":
+            continue
+        ax.plot(np.arange(1, len(r["per_frame_mm"]) + 1), r["per_frame_mm"], label=r["name"], lw=1.8)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("mean vertex error (mm)")
+    ax.set_title("Per-frame specificity")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def _plot_confusions(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in results["rows"] if r["status"] == "ok"]
+    classes = results["dataset"]["classes"]
+    cols = min(3, len(rows))
+    nr = math.ceil(len(rows) / cols)
+    size = 1.6 + 0.32 * len(classes)
+    fig, axes = plt.subplots(nr, cols, figsize=(size * cols, size * nr), squeeze=False)
+    for ax in axes.ravel()[len(rows):]:
+        ax.axis("off")
+    for ax, r in zip(axes.ravel(), rows):
+        cm = np.asarray(r["confusion"], dtype=np.float64)
+        norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)
+        ax.imshow(norm, vmin=0, vmax=1, cmap="Blues")
+        ax.set_title(f"{r['name']} ({fmt_num(r['accuracy'])} %)", fontsize=9)
+        ax.set_xticks(range(len(classes)))
+        ax.set_yticks(range(len(classes)))
+        ax.set_xticklabels(classes, rotation=90, fontsize=6)
+        ax.set_yticklabels(classes, fontsize=6)
+        ax.set_xlabel("predicted", fontsize=7)
+        ax.set_ylabel("target", fontsize=7)
+    fig.tight_layout()
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def _plot_heatmaps(results: dict, arrays: dict, faces, mean_mesh, path: Path, size: int = 200) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from ..export.render import camera_for, colormap_values, render_meshes
+
+    keys = [r["key"] for r in results["rows"] if r["status"] == "ok" and r["key"] != "gt"]
+    names = {r["key"]: r["name"] for r in results["rows"]}
+    if not keys:
+        return
+    ex_meshes = np.asarray(arrays["example_meshes"])
+    ex_labels = arrays["example_labels"]
+    cols = ["mean over test"] + [f"{lab} (item {a})" for lab, a in zip(ex_labels, arrays["example_items"])]
+    allv = np.concatenate([np.asarray(arrays["final_vertex_mm"][k]).ravel() for k in keys]
+                          + [np.asarray(arrays["examples_mm"][k]).ravel() for k in keys])
+    vmax = float(np.percentile(allv, 99)) if allv.size else 1.0
+    vmax = vmax if vmax > 0 else 1.0
+    cam = camera_for(np.asarray(mean_mesh))
+    fig, axes = plt.subplots(len(keys), len(cols), figsize=(2.2 * len(cols) + 0.8, 2.3 * len(keys)), squeeze=False)
+    for i, key in enumerate(keys):
+        values = [arrays["final_vertex_mm"][key]] + list(arrays["examples_mm"][key])
+        meshes = np.concatenate([np.asarray(mean_mesh)[None], ex_meshes])
+        colors = np.stack([colormap_values(v, 0.0, vmax, cmap="inferno") for v in values])
+        imgs = render_meshes(meshes, faces, size=size, camera=cam, vertex_colors=colors)
+        for j in range(len(cols)):
+            ax = axes[i, j]
+            ax.imshow(imgs[j])
+            ax.set_xticks([]); ax.set_yticks([])
+            if i == 0:
+                ax.set_title(cols[j], fontsize=8)
+            if j == 0:
+                ax.set_ylabel(names[key], fontsize=9)
+    sm = plt.cm.ScalarMappable(cmap="inferno", norm=plt.Normalize(0, vmax))
+    fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.8, label="final-frame vertex error (mm)")
+    _savefig(fig, path)
+    plt.close(fig)
+
+
+def write_report(results: dict, arrays: dict | None, out_dir, faces=None, mean_mesh=None) -> dict:
+    """Write figures, ``report.json`` and ``report.md`` (from the JSON) into ``out_dir``.
+
+    faces int [F,3] and mean_mesh float [N,3] (metres) are needed for the heat maps (skipped if
+    missing). Returns the results dict as written (with ``figures``).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figs = {}
+    _plot_per_frame(results, out / "per_frame_specificity.png")
+    figs["Per-frame specificity (Fig. 4)"] = "per_frame_specificity.png"
+    _plot_confusions(results, out / "confusion_matrices.png")
+    figs["Confusion matrices"] = "confusion_matrices.png"
+    if arrays is not None and faces is not None and mean_mesh is not None:
+        _plot_heatmaps(results, arrays, faces, mean_mesh, out / "heatmaps.png")
+        if (out / "heatmaps.png").exists():
+            figs["Final-frame per-vertex error (Fig. 5)"] = "heatmaps.png"
+    results = dict(results)
+    results["figures"] = figs
+    write_json_atomic(out / "report.json", results)
+    # the Markdown is rendered from the JSON as written (round-tripped), so they agree
+    written = json.loads((out / "report.json").read_text())
+    write_text_atomic(out / "report.md", render_markdown(written))
+    return written

@@ -1,0 +1,146 @@
+"""animateme.evaluate.baselines: LSTM, MO3DGAN, mean interpolation — train, generate, save/load."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from animateme.errors import AnimateMeError
+from animateme.evaluate import metrics as M
+from animateme.evaluate.baselines import (fit_mean, load_baseline, make_config, train_baseline, train_lstm,
+                                          train_mo3dgan)
+from animateme.evaluate.baselines.mo3dgan import farthest_point_sampling, select_landmarks
+from animateme.evaluate.data import EvalData, toy_eval_data
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def data():
+    return toy_eval_data(seed=1)
+
+
+def _lstm_cfg(steps):
+    return make_config("lstm", steps=steps, channels=[8, 16], latent=8, hidden=32, lr=3e-3)
+
+
+def _gan_cfg(steps):
+    return make_config("mo3dgan", steps=steps, channels=(8, 16), num_landmarks=12, noise_dim=8, gen_width=32,
+                       critic_width=32, critic_steps=2, s2d_latent=16, gan_batch=16)
+
+
+def test_mean_is_exact_with_one_training_animation_per_class(data):
+    # training = the first animation of each class; test = exact copies of them for another subject
+    train = np.array([np.flatnonzero(data.label == c)[0] for c in range(3)])
+    test = np.arange(3) + data.label.size
+    d = EvalData(deformations=np.concatenate([data.deformations, data.deformations[train]]),
+                 label=np.concatenate([data.label, data.label[train]]),
+                 subject=np.concatenate([data.subject, np.full(3, 99)]),
+                 neutral=np.concatenate([data.neutral, data.neutral[train] + 0.01]),
+                 progression=np.concatenate([data.progression, data.progression[train]]),
+                 extremeness=np.concatenate([data.extremeness, data.extremeness[train]]),
+                 classes=data.classes, train_indices=train, test_indices=test)
+    m = fit_mean(d)
+    for a in test:
+        g = m.generate(d.neutral[a], d.label[a], d.progression[a], 1.0, 2, 0)
+        assert g.shape == (2, d.num_frames, d.num_vertices, 3)
+        assert np.all(M.per_frame_error(g, d.deformations[a]) == 0.0)
+    # with several training animations it is their per-class mean
+    full = fit_mean(data)
+    c0 = data.train_indices[data.label[data.train_indices] == 0]
+    assert np.allclose(full.means[0], data.deformations[c0].mean(0), atol=1e-7)
+    assert full.counts.tolist() == [8, 8, 8]
+
+
+def test_lstm_trains_generates_and_round_trips(data, tmp_path):
+    model = train_lstm(data, _lstm_cfg(120))
+    a = int(data.test_indices[0])
+    g = model.generate(data.neutral[a], data.label[a], data.progression[a], data.extremeness[a], 3, 0)
+    assert g.shape == (3, data.num_frames, data.num_vertices, 3) and g.dtype == np.float32
+    assert np.array_equal(g[0], g[2])  # deterministic
+    assert model.log["lstm_loss"][-1][1] < model.log["lstm_loss"][0][1]
+    # it learnt something: closer to the held-out animations than no motion at all
+    err = np.mean([M.per_frame_error(model.generate(data.neutral[i], data.label[i], data.progression[i],
+                                                    data.extremeness[i], 1, 0), data.deformations[i]).mean()
+                   for i in data.test_indices])
+    still = np.mean([M.per_frame_error(np.zeros_like(data.deformations[i]), data.deformations[i]).mean()
+                     for i in data.test_indices])
+    assert err < 0.6 * still
+    path = model.save(tmp_path / "lstm.pt")
+    blob = torch.load(path, weights_only=True)
+    assert blob["kind"] == "lstm" and all(isinstance(v, (torch.Tensor, str)) for v in blob.values())
+    again = load_baseline(path)
+    assert np.allclose(again.generate(data.neutral[a], data.label[a], data.progression[a], data.extremeness[a], 1, 0),
+                       g[:1], atol=1e-6)
+
+
+def test_mo3dgan_trains_and_is_stochastic(data, tmp_path):
+    model = train_mo3dgan(data, _gan_cfg(25))
+    assert model.landmarks.shape == (12,) and model.landmark_source == "fps"
+    a = int(data.test_indices[0])
+    g = model.generate(data.neutral[a], data.label[a], data.progression[a], 1.0, 4, seed=3)
+    assert g.shape == (4, data.num_frames, data.num_vertices, 3) and np.isfinite(g).all()
+    # different noise -> different sequences; same seed -> same sequences
+    assert M.diversity(g) > 1e-3
+    lm1 = model.sample_landmarks(data.label[a], 2, seed=0)
+    lm2 = model.sample_landmarks(data.label[a], 2, seed=1)
+    assert lm1.shape == (2, data.num_frames, 12, 3) and not np.allclose(lm1, lm2)
+    assert np.array_equal(model.generate(data.neutral[a], data.label[a], data.progression[a], 1.0, 4, seed=3), g)
+    path = model.save(tmp_path / "gan.pt")
+    torch.load(path, weights_only=True)
+    again = load_baseline(path)
+    assert np.allclose(again.generate(data.neutral[a], data.label[a], data.progression[a], 1.0, 4, seed=3), g, atol=1e-6)
+    assert np.array_equal(again.landmarks, model.landmarks)
+
+
+def test_landmark_selection(data):
+    lm, src = select_landmarks(data, 10, landmarks=[1, 5, 7])
+    assert src == "user" and lm.tolist() == [1, 5, 7]
+    with pytest.raises(AnimateMeError, match="landmarks"):
+        select_landmarks(data, 10, landmarks=[0, 100000])
+    lm, src = select_landmarks(data, 10)
+    assert src == "fps" and len(set(lm.tolist())) == 10
+    # picks moving vertices only (motion above the median)
+    motion = np.linalg.norm(data.deformations[data.train_indices].std(axis=(0, 1)), axis=-1)
+    assert np.all(motion[lm] >= np.median(motion))
+    pts = np.array([[0, 0, 0], [1, 0, 0], [0.1, 0, 0], [0.5, 0, 0]], float)
+    assert farthest_point_sampling(pts, 3, 0).tolist() == [0, 1, 3]
+
+
+def test_train_baseline_writes_safe_checkpoints(data, tmp_path):
+    for kind in ("mean", "lstm", "mo3dgan"):
+        path = train_baseline(kind, data, tmp_path / kind, steps=2,
+                              config=None if kind == "mean" else (_lstm_cfg(2) if kind == "lstm" else _gan_cfg(2)))
+        blob = torch.load(path, weights_only=True)
+        assert blob["format"] == "animateme.baseline/1" and blob["kind"] == kind
+        meta = json.loads((tmp_path / kind / "baseline.json").read_text())
+        assert meta["kind"] == kind and meta["classes"] == data.classes
+        b = load_baseline(tmp_path / kind)  # a folder works too
+        g = b.generate(data.neutral[0], 1, data.progression[0], 1.0, 2, 0)
+        assert g.shape == (2, data.num_frames, data.num_vertices, 3)
+    with pytest.raises(AnimateMeError, match="baseline"):
+        train_baseline("vae", data, tmp_path / "x")
+    with pytest.raises(AnimateMeError, match="expected a baseline checkpoint"):
+        load_baseline(tmp_path / "nothing.pt")
+
+
+def test_cli_baseline_train_lstm(data, tmp_path):
+    from typer.testing import CliRunner
+
+    from animateme.cli import app
+
+    prepared = tmp_path / "toy.npz"
+    data.to_prepared().save(prepared)
+    r = CliRunner().invoke(app, ["baseline", "train", "lstm", "--data", str(prepared), "--out", str(tmp_path / "l"),
+                                 "--steps", "3"])
+    assert r.exit_code == 0, r.output
+    b = load_baseline(tmp_path / "l" / "baseline.pt")
+    assert b.kind == "lstm" and b.config.ae_steps == 3 and b.config.lstm_steps == 3
