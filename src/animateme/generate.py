@@ -192,7 +192,7 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     if sampler not in SAMPLERS:
         raise AnimateMeError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
     dev = model.device
-    neu = torch.as_tensor(np.asarray(neutral, np.float32), device=dev)
+    neu = model.normalise_neutral(np.asarray(neutral, np.float32)).to(dev)
     sig = torch.as_tensor(np.asarray(signal, np.float32), device=dev)
     if neu.dim() == 2:
         neu = neu.expand(samples, *neu.shape)
@@ -208,14 +208,17 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     if steps is not None and not 1 <= steps <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
     with torch.inference_mode():
-        x = sample(model.eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
+        def eps_fn(x, t, c):
+            return model.eps(x, t, c["signal"], c["neutral"])
+
+        x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
                    branch_step=branch_step, steps=steps, eta=eta, sample_ids=sample_ids, device=dev,
                    max_batch=max_batch, stats=stats)
         d = model.denormalise(x)
     return d.float().cpu().numpy()
 
 
-def generate(neutral=None, expression: str | Mapping[str, float] = "high_smile", intensity: float = 1.0, *,
+def generate(neutral=None, expression: str | Mapping[str, float] | None = None, intensity: float = 1.0, *,
              frames: int = 40, progression="linear", samples: int = 1, seed: int = 0,
              sampler: str = "consistent", steps: int | None = None, branch_step: int = DEFAULT_BRANCH_STEP,
              eta: float = 0.0, checkpoint=None, subject: str | None = None, data=None, builtin_seed: int = 0,
@@ -226,7 +229,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] = "high_smile",
 
     Args:
         neutral: PLY/OBJ path or float [N, 3] array of the model's topology; None = built-in face.
-        expression: a class name or a weighted mix 'high_smile=0.8,eyebrow=0.4'.
+        expression: a class name or a weighted mix 'high_smile=0.8,eyebrow=0.4' (default: high_smile,
+            or the model's first class if it has none of that name).
         intensity: global scaling in [0, 1].
         frames: K, 2..1000.
         progression: 'linear', 'ease-in-out', a file of values or an array.
@@ -245,6 +249,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] = "high_smile",
     if bad:
         raise AnimateMeError(f"formats: unknown {', '.join(sorted(bad))}")
     model = load_checkpoint(checkpoint, device)
+    if expression is None:
+        expression = "high_smile" if "high_smile" in model.classes else model.classes[0]
     weights = parse_expression(expression, model.classes)
     prog = progression_curve(progression, frames)
     neu, neutral_source = load_neutral(neutral, model.template, subject=subject, data=data,

@@ -14,8 +14,9 @@ def register(app: typer.Typer) -> None:
     def generate_cmd(
         neutral: Optional[Path] = typer.Argument(None, help="Neutral mesh (PLY/OBJ) of the model's topology; "
                                                  "omit for a built-in synthetic subject."),
-        expression: str = typer.Option("high_smile", "--expression", "-e",
-                                       help="Expression name or a weighted mix, e.g. high_smile=0.8,eyebrow=0.4."),
+        expression: Optional[str] = typer.Option(None, "--expression", "-e",
+                                                 help="Expression name or a weighted mix, e.g. "
+                                                      "high_smile=0.8,eyebrow=0.4 (default high_smile)."),
         intensity: float = typer.Option(1.0, "--intensity", "-i", help="Global intensity in [0, 1]."),
         frames: int = typer.Option(40, "--frames", "-k", help="Number of frames K (2..1000)."),
         progression: str = typer.Option("linear", help="linear | ease-in-out | FILE of values in [0, 1]."),

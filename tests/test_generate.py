@@ -1,0 +1,135 @@
+"""animateme.generate / `animateme generate`: outputs, reproducibility, consistency, bad input."""
+from __future__ import annotations
+
+import json
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from animateme.cli import main
+from animateme.errors import AnimateMeError
+from animateme.export.gltf import read_glb_morph_targets
+from animateme.generate import generate, load_checkpoint, parse_expression, progression_curve
+from animateme.mesh.io import write_mesh
+from animateme.nn import DenoiserConfig
+from animateme.train import TrainConfig, train
+
+from _nn_fixtures import tiny_dataset
+
+SMALL = DenoiserConfig(channels=(8, 16, 16), identity_dim=8, identity_channels=(8, 8), time_dim=16,
+                       index_embedding_dim=4)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    ds = tiny_dataset(n=12, subjects=3, classes=3, frames=8)
+    run = tmp_path_factory.mktemp("run")
+    cfg = TrainConfig(steps=40, batch_size=8, log_every=10, checkpoint_every=0, warmup_steps=5, seed=0,
+                      threads=1, model=SMALL)
+    ckpt = train(ds, run, cfg)
+    return ds, ckpt, load_checkpoint(ckpt)
+
+
+def _neutral(ds):
+    return ds.neutral[int(ds.test_indices[0])]
+
+
+def test_generate_writes_every_output(trained, tmp_path):
+    ds, ckpt, model = trained
+    out = tmp_path / "out"
+    res = generate(_neutral(ds), "cheeks_in", 0.8, frames=6, samples=2, sampler="ddim", steps=10,
+                   checkpoint=model, out=out, render_size=64)
+    N = ds.template.vertices.shape[0]
+    assert res.animations.shape == (2, 6, N, 3) and res.animations.dtype == np.float32
+    assert np.allclose(res.animations - res.neutral[None, None], res.deformations, atol=1e-6)
+    # the expression signal: one-hot(class) * progression * intensity
+    c = ds.classes.index("cheeks_in")
+    assert np.allclose(res.signal[:, c], np.linspace(0, 1, 6) * 0.8, atol=1e-6)
+    assert np.count_nonzero(res.signal.sum(0)) == 1
+    with np.load(out / "animation.npz", allow_pickle=False) as z:
+        assert z["animations"].shape == (2, 6, N, 3)
+        meta = json.loads(str(z["metadata"]))
+    assert meta["sampler"] == "ddim" and meta["intensity"] == 0.8 and meta["expression"] == {"cheeks_in": 1.0}
+    assert len(list((out / "sample_000").glob("frame_*.ply"))) == 6
+    assert len(list((out / "sample_001").glob("frame_*.ply"))) == 6
+    base, targets, faces, times = read_glb_morph_targets(out / "animation.glb")
+    assert targets.shape == (6, N, 3) and np.allclose(targets, res.animations[0], atol=1e-6)
+    frames = iio.imread(out / "preview.gif", index=None)
+    assert frames.shape[0] == 6 and frames.shape[2] > frames.shape[1]  # two samples side by side
+    assert (out / "preview.mp4").stat().st_size > 0
+    assert not any(p.name.startswith(".staging") for p in out.iterdir())
+
+
+def test_seeds_reproduce_and_differ(trained):
+    ds, _, model = trained
+    kw = dict(frames=5, sampler="ddim", steps=8, checkpoint=model)
+    a = generate(_neutral(ds), "bareteeth", seed=1, **kw).animations
+    b = generate(_neutral(ds), "bareteeth", seed=1, **kw).animations
+    c = generate(_neutral(ds), "bareteeth", seed=2, **kw).animations
+    assert np.array_equal(a, b)
+    assert np.abs(a - c).max() > 1e-5
+
+
+def test_consistent_sampler_identical_conditions_identical_frames(trained):
+    ds, _, model = trained
+    # intensity 0: every frame gets the same (zero) expression signal
+    res = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, branch_step=100)
+    d = res.deformations[0]
+    scale = np.abs(d).max() + 1e-9
+    for k in range(1, 4):
+        assert np.abs(d[k] - d[0]).max() <= 1e-4 * scale
+    ind = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, sampler="independent")
+    assert np.abs(ind.deformations[0, 1] - ind.deformations[0, 0]).max() > 10 * np.abs(d[1] - d[0]).max()
+    assert res.metadata["network_calls"] == 1000 + 100
+    assert res.metadata["frame_evaluations"] == 1000 + 100 * 3
+
+
+def test_expression_mix_and_progression_parsing(tmp_path):
+    classes = ["bareteeth", "eyebrow", "high_smile"]
+    assert np.allclose(parse_expression("high_smile=0.8,eyebrow=0.4", classes), [0, 0.4, 0.8])
+    with pytest.raises(AnimateMeError, match="valid: bareteeth, eyebrow, high_smile"):
+        parse_expression("grin", classes)
+    p = progression_curve("ease-in-out", 5)
+    assert p[0] == 0 and p[-1] == 1 and np.all(np.diff(p) >= 0) and abs(p[2] - 0.5) < 1e-6
+    f = tmp_path / "p.txt"
+    f.write_text("0\n0.5\n1\n")
+    assert np.allclose(progression_curve(str(f), 5), [0, 0.25, 0.5, 0.75, 1])
+    f.write_text("0\n2\n")
+    with pytest.raises(AnimateMeError, match="in \\[0, 1\\]"):
+        progression_curve(str(f), 5)
+
+
+def _cli_error(args, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    err = capsys.readouterr().err.strip()
+    assert e.value.code != 0
+    return err
+
+
+def test_cli_bad_inputs(trained, tmp_path, capsys):
+    ds, ckpt, _ = trained
+    good = tmp_path / "neutral.ply"
+    write_mesh(good, _neutral(ds), ds.template.faces)
+    out = tmp_path / "never"
+    base = ["generate", str(good), "--ckpt", str(ckpt), "--out", str(out), "--sampler", "ddim", "--steps", "2"]
+    err = _cli_error(base + ["-e", "grin"], capsys)
+    assert "unknown 'grin'" in err and "cheeks_in" in err and len(err.splitlines()) == 1
+    assert "intensity" in _cli_error(base + ["-i", "1.5"], capsys)
+    assert "frames" in _cli_error(base + ["-k", "1"], capsys)
+    wrong = tmp_path / "wrong.ply"
+    write_mesh(wrong, _neutral(ds)[:-3], ds.template.faces[:10])
+    assert "wrong.ply" in _cli_error(["generate", str(wrong)] + base[2:], capsys)
+    nanp = tmp_path / "nan.ply"
+    write_mesh(nanp, _neutral(ds), ds.template.faces, binary=False)
+    lines = nanp.read_text().splitlines()
+    first_vertex = lines.index("end_header") + 1
+    lines[first_vertex + 3] = "0.1 nan 0.2"
+    nanp.write_text("\n".join(lines) + "\n")
+    err = _cli_error(["generate", str(nanp)] + base[2:], capsys)
+    assert "nan.ply" in err and ("NaN" in err or "finite" in err)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    assert "junk.pt" in _cli_error(["generate", str(good), "--ckpt", str(junk), "--out", str(out)], capsys)
+    assert not out.exists()
