@@ -1,9 +1,89 @@
-"""CLI commands: train. Parses arguments and calls the Python API; no logic here."""
+"""CLI command `animateme train` (and `animateme export-model`). Parses arguments and calls the API."""
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
 
 import typer
 
 
 def register(app: typer.Typer) -> None:
     """Attach this module's commands to the main app."""
-    return None
+
+    @app.command("train")
+    def train_cmd(
+        data: Path = typer.Option(..., "--data", help="Prepared dataset (.npz from `animateme data prepare`)."),
+        out: Path = typer.Option(..., "--out", help="Run folder (checkpoint.pt, metrics.csv, config.json)."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML file: TrainConfig keys, [model] table."),
+        steps: Optional[int] = typer.Option(None, "--steps", help="Optimisation steps."),
+        batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Frames per step (global)."),
+        lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate."),
+        lr_final: Optional[float] = typer.Option(None, "--lr-final", help="Final learning rate."),
+        resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt (with OUT/config.json "
+                                    "unless --config is given; flags override)."),
+        device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:1 (default: cuda if present)."),
+        scaling: Optional[str] = typer.Option(None, "--scaling", help="Expression-signal scaling: global|local."),
+        normalisation: Optional[str] = typer.Option(None, "--normalisation", help="global|per_vertex."),
+        seed: Optional[int] = typer.Option(None, "--seed"),
+        checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every"),
+        log_every: Optional[int] = typer.Option(None, "--log-every"),
+        eval_every: Optional[int] = typer.Option(None, "--eval-every", help="Held-out loss every N steps (0 = off)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (0 = all cores)."),
+        time_embedding: Optional[str] = typer.Option(None, "--time-embedding", help="luo|sinusoidal|learned."),
+        identity_encoder: Optional[bool] = typer.Option(None, "--identity-encoder/--no-identity-encoder"),
+        export: Optional[Path] = typer.Option(None, "--export", help="Also write a shipped model here at the end."),
+        quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    ) -> None:
+        """Train the denoiser (frame-wise DDPM). Under torchrun it runs data-parallel."""
+        from ..train import TrainConfig, train
+
+        over = dict(steps=steps, batch_size=batch_size, lr=lr, lr_final=lr_final, device=device,
+                    scaling=scaling, normalisation=normalisation, seed=seed,
+                    checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
+                    threads=threads)
+        model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder).items()
+                 if v is not None}
+        if model:
+            over["model"] = model
+        if config:
+            cfg = TrainConfig.from_toml(config, over)
+        elif resume and (out / "config.json").is_file():
+            # resume with the run's own config (defaults may have changed since); flags still win
+            import json
+
+            from ..errors import AnimateMeError
+
+            try:
+                stored = json.loads((out / "config.json").read_text("utf-8"))
+            except (OSError, ValueError) as exc:
+                raise AnimateMeError(f"{out / 'config.json'}: expected the run's JSON config, found {exc}") from exc
+            cfg = TrainConfig.from_dict(stored).replace(**over)
+        else:
+            cfg = TrainConfig().replace(**over)
+        import os
+
+        from ..train import TrainingInterrupted
+
+        try:
+            ckpt = train(data, out, cfg, resume=resume, progress=not quiet)
+        except TrainingInterrupted:
+            raise typer.Exit(130)
+        if int(os.environ.get("RANK", "0")) != 0:
+            return
+        if export is not None:
+            from ..checkpoint import export_model
+
+            export_model(ckpt, export)
+            typer.echo(f"exported {export}")
+        typer.echo(str(ckpt))
+
+    @app.command("export-model")
+    def export_cmd(
+        checkpoint: Path = typer.Argument(..., help="Training checkpoint (checkpoint.pt)."),
+        out: Path = typer.Argument(..., help="Shipped model file to write (.pt)."),
+    ) -> None:
+        """Write a shipped model (EMA weights, config, normalisation, template) from a checkpoint."""
+        from ..checkpoint import export_model
+
+        p = export_model(checkpoint, out)
+        typer.echo(f"{p} ({p.stat().st_size / 1e6:.1f} MB)")

@@ -1,0 +1,186 @@
+"""Training throughput of the default denoiser on a ~5,000-vertex face template.
+
+    python benchmarks/bench_train.py [--steps 10] [--batch 32] [--profile] [--vertices 5000]
+                                     [--config '{"channels": [8,16,32,64,128]}'] [--device cpu]
+
+Prints frames/s (fwd + bwd + Adam + EMA, the real training step) vs the 150 frames/s target,
+peak memory, and with --profile the top ops of one step (torch.profiler).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+
+import torch
+
+TARGET_FPS = 150.0
+
+
+def face_template(n_vertices: int):
+    from animateme.data.synthetic_face import make_face_template
+    from animateme.mesh.template import Template
+
+    ft = make_face_template(n_vertices)
+    cache = os.path.join(os.path.expanduser("~"), ".cache", "animateme")
+    return Template.cached(ft.vertices, ft.faces, cache_dir=cache)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--vertices", type=int, default=5000)
+    ap.add_argument("--config", type=str, default="{}", help="DenoiserConfig overrides (JSON)")
+    ap.add_argument("--device", type=str, default=None)
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--ablation", type=str, default=None,
+                    help="prepared dataset: train short runs of the variants and compare held-out metrics")
+    ap.add_argument("--ablation-steps", type=int, default=600)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--variants", type=str, default="base,luo,identity_encoder,no_identity,per_vertex")
+    args = ap.parse_args(argv)
+    if args.ablation:
+        return ablation(args)
+
+    from animateme.nn import Denoiser, DenoiserConfig, count_parameters
+    from animateme.train import EMA
+    from animateme.utils import resolve_device
+
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    dev = resolve_device(args.device)
+    t0 = time.perf_counter()
+    tpl = face_template(args.vertices)
+    print(f"template: levels {tpl.level_sizes} ({time.perf_counter() - t0:.1f} s to build/load)")
+    cfg = DenoiserConfig.from_dict(json.loads(args.config))
+    print(f"config: {cfg.to_json()}")
+    torch.manual_seed(0)
+    model = Denoiser(tpl, cfg).to(dev)
+    ema = EMA(model, 0.999)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    B, N = args.batch, tpl.level_sizes[0]
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(B, N, 3, generator=g).to(dev)
+    nu = torch.randn(B, N, 3, generator=g).to(dev)
+    noise = torch.randn(B, N, 3, generator=g).to(dev)
+    t = torch.randint(0, 1000, (B,), generator=g).to(dev)
+    s = torch.rand(B, cfg.signal_dim, generator=g).to(dev)
+    print(f"parameters: {count_parameters(model):,}  batch {B}  vertices {N}  device {dev}  "
+          f"threads {torch.get_num_threads()}")
+
+    def step(i):
+        eps = model(x, t, s, nu)
+        loss = torch.nn.functional.mse_loss(eps, noise)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        ema.update(model, i)
+        return loss
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+
+    for i in range(args.warmup):
+        step(i)
+    sync()
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    t0, c0 = time.perf_counter(), time.process_time()
+    for i in range(args.steps):
+        step(i)
+    sync()
+    dt = (time.perf_counter() - t0) / args.steps
+    dc = (time.process_time() - c0) / args.steps
+    fps = B / dt
+    print(f"train step: {dt * 1e3:.1f} ms wall  ->  {fps:.1f} frames/s  (target {TARGET_FPS:.0f}: "
+          f"ratio {fps / TARGET_FPS:.2f}x)")
+    print(f"  CPU time per step {dc * 1e3:.1f} ms over {torch.get_num_threads()} threads; load average "
+          f"{os.getloadavg()[0]:.2f} (other processes slow the wall-clock number down)")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS: {rss:.0f} MB" + (f"; peak CUDA: {torch.cuda.max_memory_allocated() / 2**20:.0f} MB"
+                                        if dev.type == "cuda" else ""))
+    with torch.no_grad():
+        model.eval()
+        for _ in range(2):
+            model(x, t, s, nu)
+        sync()
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            model(x, t, s, nu)
+        sync()
+        dti = (time.perf_counter() - t0) / args.steps
+        print(f"inference forward (batch {B}): {dti * 1e3:.1f} ms  ->  {B / dti:.1f} frames/s")
+        model.train()
+
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+        with profile(activities=acts) as prof:
+            for i in range(3):
+                step(i)
+            sync()
+        key = "self_cuda_time_total" if dev.type == "cuda" else "self_cpu_time_total"
+        print(prof.key_averages().table(sort_by=key, row_limit=15, max_name_column_width=40))
+    return 0
+
+
+VARIANTS = {
+    "base": ({}, {}),
+    "luo": ({"time_embedding": "luo"}, {}),
+    "learned_t": ({"time_embedding": "learned"}, {}),
+    "identity_encoder": ({"identity_encoder": True}, {}),
+    "no_identity": ({"identity_encoder": False, "neutral_input": False}, {}),
+    "per_vertex": ({}, {"normalisation": "per_vertex"}),
+    "no_index_emb": ({"index_embedding_dim": 0}, {}),
+    "uniform_frames": ({}, {"frame_sampling": "uniform"}),
+    "dec_level0": ({"decoder_convs": [1, 1, 1, 1, 1]}, {}),
+}
+
+
+def ablation(args) -> int:
+    """Short training runs of model/training variants on one prepared dataset; held-out metrics
+    (EMA weights, test subjects): eps-MSE (t uniform) and one-step x0 error in mm at t=50/250."""
+    import tempfile
+
+    from animateme.checkpoint import load_model
+    from animateme.data.prepare import PreparedDataset
+    from animateme.train import TrainConfig, heldout_metrics, train
+
+    ds = PreparedDataset.load(args.ablation)
+    print(f"dataset: {args.ablation}: {ds.deformations.shape} levels {ds.template.level_sizes}, "
+          f"{len(ds.train_indices)} train / {len(ds.test_indices)} test animations ({ds.test_subjects})")
+    rows = []
+    for name in args.variants.split(","):
+        mkw, tkw = VARIANTS[name]
+        cfg = TrainConfig(steps=args.ablation_steps, batch_size=args.batch, log_every=10 ** 9,
+                          checkpoint_every=0, warmup_steps=50, threads=args.threads, seed=args.seed)
+        cfg = cfg.replace(model=mkw, **tkw)
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            ck = train(ds, tmp, cfg, progress=False)
+            dt = time.perf_counter() - t0
+            lm = load_model(ck, device="cpu")
+            defs = torch.from_numpy(ds.deformations)
+            sig = torch.from_numpy(ds.expression_signal(cfg.scaling))
+            neu = lm.normalise_neutral(torch.from_numpy(ds.neutral))
+            te = heldout_metrics(lm.model, lm.schedule, lm.normalisation, defs, sig, neu, ds.test_indices,
+                                 n_frames=512)
+            tr = heldout_metrics(lm.model, lm.schedule, lm.normalisation, defs, sig, neu, ds.train_indices,
+                                 n_frames=512)
+        rows.append((name, te, tr, dt))
+        print(f"{name:14s} seed {args.seed} test eps {te['eps_mse']:.4f}  x0@50 {te['x0_mm_t50']:.3f} mm  x0@250 "
+              f"{te['x0_mm_t250']:.3f} mm | train eps {tr['eps_mse']:.4f} x0@50 {tr['x0_mm_t50']:.3f} mm "
+              f"| {dt:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,305 @@
+"""Checkpoints and shipped models: save, load, normalisation, and the sampler-facing eps_fn.
+
+A checkpoint is ``torch.save`` of a flat-ish dict of tensors, ints and JSON strings, loadable with
+``torch.load(path, weights_only=True)``:
+
+    format            "animateme-checkpoint" (training state) or "animateme-model" (export)
+    version           1
+    step              int, optimisation steps done
+    train_config      JSON string (TrainConfig, includes the model config)
+    model_config      JSON string (DenoiserConfig)
+    classes           JSON string (list of expression names, the signal's M entries in order)
+    norm/<name>       tensors, see :class:`Normalisation`
+    graph/...         the network's hierarchy (spirals, D/U as CSR arrays)  -> rebuild the model
+    template/...      Template.to_arrays() as tensors (vertices, faces, levels, hash, ...)
+    model / ema       state dicts (ema = exponential moving average of the weights)
+    optimizer         Adam state dict            (checkpoints only)
+    rng               dict of RNG states          (checkpoints only)
+
+Normalisation (what the sampler must know): the network works on
+``x = (d - norm.d_mean) / norm.d_std`` (d = deformation x_i - x_0 in metres, [B,N,3]) and on the
+neutral ``n' = (neutral - centroid(neutral) - norm.neutral_mean) / norm.neutral_std``. Use
+:meth:`LoadedModel.normalise` / :meth:`LoadedModel.denormalise` / :meth:`LoadedModel.normalise_neutral`,
+and call the network through :meth:`LoadedModel.eps` / :attr:`LoadedModel.eps_fn`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from .diffusion.schedule import DiffusionSchedule
+from .errors import AnimateMeError
+from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy
+from .utils import atomic_path, resolve_device
+
+CHECKPOINT_FORMAT = "animateme-checkpoint"
+MODEL_FORMAT = "animateme-model"
+FORMAT_VERSION = 1
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Normalisation:
+    """Normalisation of deformations and neutrals (metres -> network units).
+
+    kind: "global" (d_mean = 0, d_std = one scalar RMS of all training deformations, broadcast) or
+    "per_vertex" (per-vertex-coordinate mean and std over training frames, std floored at
+    10% of the global RMS). d_mean, d_std: float32 [N,3]. neutral_mean float32 [N,3] (mean centred
+    training neutral), neutral_std: float scalar.
+    """
+
+    kind: str
+    d_mean: torch.Tensor
+    d_std: torch.Tensor
+    neutral_mean: torch.Tensor
+    neutral_std: float
+
+    @classmethod
+    def fit(cls, deformations: np.ndarray, neutral: np.ndarray, kind: str = "global",
+            indices=None) -> "Normalisation":
+        """Fit on deformations float32 [A,K,N,3] and neutral [A,N,3] of the animations ``indices``
+        (default all; pass the *training* animations)."""
+        deformations = np.asarray(deformations)
+        idx = np.arange(deformations.shape[0]) if indices is None else np.asarray(indices, dtype=np.int64)
+        n_vert = deformations.shape[-2]
+        s1 = np.zeros((n_vert, 3))
+        s2 = np.zeros((n_vert, 3))
+        for a in idx:  # float64 accumulation, one animation at a time (no full copy)
+            c = deformations[a].astype(np.float64)
+            s1 += c.sum(0)
+            s2 += (c ** 2).sum(0)
+        cnt = max(len(idx) * deformations.shape[1], 1)
+        rms = max(float(np.sqrt(s2.sum() / (cnt * n_vert * 3))), 1e-8)
+        if kind == "global":
+            mean = np.zeros((n_vert, 3))
+            std = np.full((n_vert, 3), rms)
+        elif kind == "per_vertex":
+            mean = s1 / cnt
+            std = np.maximum(np.sqrt(np.maximum(s2 / cnt - mean ** 2, 0.0)), 0.1 * rms)
+        else:
+            raise AnimateMeError(f"normalisation: expected global|per_vertex, found {kind!r}")
+        nc = np.asarray(neutral, dtype=np.float64)[idx]
+        nc = nc - nc.mean(axis=1, keepdims=True)
+        nmean = nc.mean(0)
+        nstd = float(np.sqrt(np.mean((nc - nmean) ** 2)))
+        nstd = max(nstd, 1e-4)
+        f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+        return cls(kind, f(mean), f(std), f(nmean), nstd)
+
+    def to(self, device) -> "Normalisation":
+        return Normalisation(self.kind, self.d_mean.to(device), self.d_std.to(device),
+                             self.neutral_mean.to(device), self.neutral_std)
+
+    def normalise(self, d: torch.Tensor) -> torch.Tensor:
+        """d [..., N, 3] metres -> network units."""
+        return (d - self.d_mean.to(d)) / self.d_std.to(d)
+
+    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
+        """x [..., N, 3] network units -> metres."""
+        return x * self.d_std.to(x) + self.d_mean.to(x)
+
+    def normalise_neutral(self, neutral: torch.Tensor) -> torch.Tensor:
+        """neutral [..., N, 3] metres -> centred, mean-subtracted, scaled network input."""
+        c = neutral - neutral.mean(dim=-2, keepdim=True)
+        return (c - self.neutral_mean.to(neutral)) / self.neutral_std
+
+    def to_tensors(self, prefix: str = "norm/") -> dict[str, Any]:
+        return {f"{prefix}kind": self.kind, f"{prefix}d_mean": self.d_mean.cpu(),
+                f"{prefix}d_std": self.d_std.cpu(), f"{prefix}neutral_mean": self.neutral_mean.cpu(),
+                f"{prefix}neutral_std": torch.tensor(float(self.neutral_std), dtype=torch.float64)}
+
+    @classmethod
+    def from_tensors(cls, d: dict, prefix: str = "norm/") -> "Normalisation":
+        return cls(str(d[f"{prefix}kind"]), d[f"{prefix}d_mean"].float(), d[f"{prefix}d_std"].float(),
+                   d[f"{prefix}neutral_mean"].float(), float(d[f"{prefix}neutral_std"]))
+
+
+# --------------------------------------------------------------------------------------------
+def arrays_to_tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """numpy arrays -> tensors (for checkpoint embedding). Only numeric/bool dtypes."""
+    out = {}
+    for k, v in arrays.items():
+        a = np.asarray(v)
+        if a.dtype.kind not in "biuf":
+            raise ValueError(f"{k}: expected a numeric array for the checkpoint, found dtype {a.dtype}")
+        if a.dtype == np.uint16 or a.dtype == np.uint32 or a.dtype == np.uint64:
+            a = a.astype(np.int64)
+        out[k] = torch.from_numpy(np.array(a, copy=True, order="C"))
+    return out
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
+    """torch.save ``payload`` atomically (temp file + rename)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
+    """torch.load(weights_only=True) with one-line AnimateMeErrors for missing/unreadable/foreign files."""
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateMeError(f"{path}: expected an animateme checkpoint file, found no such file")
+    try:
+        d = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, AttributeError,
+            ImportError, TypeError, KeyError, IndexError) as exc:
+        msg = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise AnimateMeError(f"{path}: expected an animateme checkpoint (torch.save, weights_only), "
+                             f"found unreadable data ({msg})") from exc
+    except Exception as exc:  # pickle.UnpicklingError and friends
+        raise AnimateMeError(f"{path}: expected an animateme checkpoint (torch.save, weights_only), "
+                             f"found unreadable data ({type(exc).__name__})") from exc
+    if not isinstance(d, dict) or d.get("format") not in (CHECKPOINT_FORMAT, MODEL_FORMAT):
+        found = d.get("format") if isinstance(d, dict) else type(d).__name__
+        raise AnimateMeError(f"{path}: expected an animateme checkpoint (format {CHECKPOINT_FORMAT!r} "
+                             f"or {MODEL_FORMAT!r}), found {found!r}")
+    if int(d.get("version", -1)) > FORMAT_VERSION:
+        raise AnimateMeError(f"{path}: expected checkpoint version <= {FORMAT_VERSION}, found {d.get('version')}")
+    return d
+
+
+def _sub(d: dict, prefix: str) -> dict:
+    return {k: v for k, v in d.items() if isinstance(k, str) and k.startswith(prefix)}
+
+
+def build_model_from_checkpoint(d: dict) -> Denoiser:
+    cfg = DenoiserConfig.from_dict(json.loads(d["model_config"]))
+    hier = Hierarchy.from_arrays(_sub(d, "graph/"), prefix="graph/")
+    return Denoiser(hier, cfg)
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass
+class LoadedModel:
+    """A trained denoiser ready for sampling (eval mode, no grad).
+
+    model: :class:`Denoiser` (EMA weights unless loaded with ema=False); normalisation:
+    :class:`Normalisation`; config: :class:`DenoiserConfig`; template: the mesh Template (None if it
+    could not be rebuilt); classes: expression names (signal order); schedule: DiffusionSchedule.
+    """
+
+    model: Denoiser
+    normalisation: Normalisation
+    config: DenoiserConfig
+    template: Any
+    classes: list
+    schedule: DiffusionSchedule
+    device: torch.device
+    step: int = 0
+    train_config: dict = field(default_factory=dict)
+    path: str = ""
+
+    @torch.no_grad()
+    def eps(self, x_t: torch.Tensor, t: torch.Tensor, signal: torch.Tensor,
+            neutral: torch.Tensor | None) -> torch.Tensor:
+        """Predicted noise [B,N,3] for normalised x_t [B,N,3], t int64 [B] (0..T-1), signal [B,M] and
+        *normalised* neutral [B,N,3] (see :meth:`normalise_neutral`) or None."""
+        dev = self.device
+        x = x_t.to(dev, torch.float32)
+        b = x.shape[0]
+        t = torch.as_tensor(t, device=dev).long()
+        if t.dim() == 0:
+            t = t.expand(b)
+        s = torch.as_tensor(signal, device=dev, dtype=torch.float32)
+        if s.dim() == 1:
+            s = s.expand(b, -1)
+        n = None
+        if neutral is not None:
+            n = torch.as_tensor(neutral, device=dev, dtype=torch.float32)
+            if n.dim() == 2:
+                n = n.expand(b, -1, -1)
+        return self.model(x, t, s, n)
+
+    @property
+    def eps_fn(self) -> Callable:
+        """``eps_fn(x [B,N,3] normalised, t [B], signal [B,M], neutral [B,N,3] normalised | None)``."""
+        return self.eps
+
+    def normalise(self, d: torch.Tensor) -> torch.Tensor:
+        return self.normalisation.normalise(torch.as_tensor(d, dtype=torch.float32))
+
+    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
+        return self.normalisation.denormalise(torch.as_tensor(x, dtype=torch.float32))
+
+    def normalise_neutral(self, neutral) -> torch.Tensor:
+        """neutral [..., N, 3] metres -> network input."""
+        return self.normalisation.normalise_neutral(torch.as_tensor(neutral, dtype=torch.float32))
+
+    def signal(self, expression: str | int, progression, intensity: float = 1.0) -> torch.Tensor:
+        """Expression signal [K, M] = onehot(class) * progression [K] * intensity."""
+        if isinstance(expression, str):
+            if expression not in self.classes:
+                raise AnimateMeError(f"expression: expected one of {self.classes}, found {expression!r}")
+            expression = self.classes.index(expression)
+        p = torch.as_tensor(np.asarray(progression, dtype=np.float32)).reshape(-1)
+        s = torch.zeros(p.shape[0], len(self.classes))
+        s[:, int(expression)] = p * float(intensity)
+        return s
+
+    @property
+    def num_vertices(self) -> int:
+        return self.model.level_sizes[0]
+
+
+def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> LoadedModel:
+    """Load a training checkpoint or an exported model. ``ema=True`` uses the EMA weights."""
+    d = read_checkpoint(path)
+    try:
+        model = build_model_from_checkpoint(d)
+        key = "ema" if (ema and "ema" in d) else "model"
+        state = d[key]
+        missing, unexpected = model.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise AnimateMeError(f"{path}: expected weights matching the stored config, found "
+                                 f"missing {list(missing)[:3]} unexpected {list(unexpected)[:3]}")
+        norm = Normalisation.from_tensors(d)
+        classes = json.loads(d["classes"])
+        train_cfg = json.loads(d.get("train_config", "{}"))
+    except AnimateMeError:
+        raise
+    except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+        raise AnimateMeError(f"{path}: expected a complete animateme checkpoint, found a broken one "
+                             f"({type(exc).__name__}: {str(exc).splitlines()[0][:100] if str(exc) else ''})") from exc
+    template = None
+    tpl = _sub(d, "template/")
+    if tpl:
+        try:
+            from .mesh.template import Template
+
+            template = Template.from_arrays(tpl, prefix="template/")
+        except ImportError:
+            template = None
+    dev = resolve_device(device)
+    model.to(dev).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    cfg = model.config
+    schedule = DiffusionSchedule(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end)
+    return LoadedModel(model, norm.to(dev), cfg, template, classes, schedule, dev,
+                       int(d.get("step", 0)), train_cfg, str(path))
+
+
+def export_model(ckpt: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """Write a shipped model: EMA weights + configs + normalisation + graph/template arrays + classes
+    (no optimizer / RNG state). Returns the path."""
+    d = read_checkpoint(ckpt)
+    keep = {k: v for k, v in d.items()
+            if k in ("step", "train_config", "model_config", "classes", "data_info")
+            or k.startswith(("norm/", "graph/", "template/"))}
+    keep["format"] = MODEL_FORMAT
+    keep["version"] = FORMAT_VERSION
+    keep["ema"] = {k: v.detach().clone().float() for k, v in d["ema" if "ema" in d else "model"].items()}
+    return save_checkpoint(path, keep)
+
+
+__all__ = ["Normalisation", "LoadedModel", "load_model", "export_model", "save_checkpoint",
+           "read_checkpoint", "arrays_to_tensors", "CHECKPOINT_FORMAT", "MODEL_FORMAT"]

@@ -1,0 +1,392 @@
+"""The AnimateMe denoiser s_theta(x_t, t, e_i [, identity]) -> eps: a conditioned spiral U-Net.
+
+Public layout is batch-major ``[B, N, 3]``; internally features are vertex-major ``[N, B, C]``
+(see :mod:`animateme.nn.spiral`). Inputs and outputs are *normalised* (see
+:mod:`animateme.checkpoint`): ``x_t`` is a noised normalised deformation, ``neutral`` the
+normalised neutral face (centred, minus the training mean neutral, divided by a scalar std).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .spiral import ConditionedSpiralBlock, SpiralConv, _activation, scipy_to_torch_csr, sparse_pool
+
+
+# --------------------------------------------------------------------------------------------
+# The mesh hierarchy the network needs (a subset of animateme.mesh.Template)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Hierarchy:
+    """Spirals and sparse pooling matrices per level (level 0 = full mesh).
+
+    ``spirals[l]`` int64 [N_l, L_l]; ``down[l]`` scipy CSR [N_{l+1}, N_l];
+    ``up[l]`` scipy CSR [N_l, N_{l+1}].
+    """
+
+    spirals: list
+    down: list
+    up: list
+
+    @classmethod
+    def from_template(cls, template) -> "Hierarchy":
+        if isinstance(template, Hierarchy):
+            return template
+        return cls(list(template.spirals), list(template.down), list(template.up))
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.spirals)
+
+    @property
+    def level_sizes(self) -> list[int]:
+        return [int(np.asarray(s).shape[0]) for s in self.spirals]
+
+    def validate(self) -> None:
+        sizes = self.level_sizes
+        if len(self.down) != len(sizes) - 1 or len(self.up) != len(sizes) - 1:
+            raise ValueError(f"hierarchy: expected {len(sizes) - 1} down/up matrices, found "
+                             f"{len(self.down)}/{len(self.up)}")
+        for l in range(len(sizes) - 1):
+            if tuple(self.down[l].shape) != (sizes[l + 1], sizes[l]):
+                raise ValueError(f"hierarchy down[{l}]: expected shape {(sizes[l + 1], sizes[l])}, "
+                                 f"found {tuple(self.down[l].shape)}")
+            if tuple(self.up[l].shape) != (sizes[l], sizes[l + 1]):
+                raise ValueError(f"hierarchy up[{l}]: expected shape {(sizes[l], sizes[l + 1])}, "
+                                 f"found {tuple(self.up[l].shape)}")
+
+    def to_arrays(self, prefix: str = "graph/") -> dict[str, np.ndarray]:
+        import scipy.sparse as sp
+
+        out: dict[str, np.ndarray] = {f"{prefix}num_levels": np.array(self.num_levels, dtype=np.int64)}
+        for l, s in enumerate(self.spirals):
+            out[f"{prefix}spirals/{l}"] = np.asarray(s, dtype=np.int64)
+        for name, mats in (("down", self.down), ("up", self.up)):
+            for l, m in enumerate(mats):
+                m = sp.csr_matrix(m)
+                out[f"{prefix}{name}/{l}/indptr"] = m.indptr.astype(np.int64)
+                out[f"{prefix}{name}/{l}/indices"] = m.indices.astype(np.int64)
+                out[f"{prefix}{name}/{l}/data"] = m.data.astype(np.float32)
+                out[f"{prefix}{name}/{l}/shape"] = np.array(m.shape, dtype=np.int64)
+        return out
+
+    @classmethod
+    def from_arrays(cls, d: dict, prefix: str = "graph/") -> "Hierarchy":
+        import scipy.sparse as sp
+
+        def a(k):
+            v = d[f"{prefix}{k}"]
+            return v.numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
+
+        n = int(a("num_levels").reshape(-1)[0])
+        spirals = [a(f"spirals/{l}") for l in range(n)]
+        mats = {}
+        for name in ("down", "up"):
+            mats[name] = [sp.csr_matrix((a(f"{name}/{l}/data"), a(f"{name}/{l}/indices"),
+                                         a(f"{name}/{l}/indptr")), shape=tuple(a(f"{name}/{l}/shape")))
+                          for l in range(n - 1)]
+        return cls(spirals, mats["down"], mats["up"])
+
+
+# --------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------
+@dataclass
+class DenoiserConfig:
+    """Denoiser hyper-parameters (saved as JSON in every checkpoint).
+
+    channels: feature width per hierarchy level (level 0 = full mesh); narrow where vertices are
+        many, wide at the coarse levels. Extra entries are ignored; missing ones repeat the last.
+    encoder_convs / decoder_convs: conditioned spiral blocks per level on the way down / up
+        (encoder level 0 always has the conditioned input conv; encoder_convs[0] - 1 more blocks;
+        decoder_convs[0] = 0 lets the output spiral conv read [upsampled ; skip] at level 0
+        directly — the full-resolution level is the expensive one on CPU).
+    bottleneck_convs: extra conditioned blocks at the coarsest level.
+    time_embedding: "luo" ([beta_t, sin beta_t, cos beta_t], Luo & Hu 2021), "sinusoidal"
+        (transformer sinusoid of t + 2-layer MLP, width time_dim) or "learned" (nn.Embedding(T, time_dim)).
+    signal_dim: M, the expression-signal size (12 CoMA classes).
+    identity_encoder: spiral encoder of the (normalised) neutral mesh at the coarse levels
+        (from identity_level down), its code (identity_dim) concatenated into c.
+    neutral_input: also feed the normalised neutral per vertex as 3 extra input channels.
+    index_embedding_dim: learnable per-vertex embedding (level 0) added as input features (0 = off);
+        it is concatenated to the input channels, evaluated as its own batch-free spiral conv whose
+        [N, C0] result is added to the input conv's output (identical maths, B times cheaper).
+    """
+
+    channels: tuple = (8, 16, 32, 64, 128)
+    encoder_convs: tuple = (1, 1, 1, 1, 1)
+    decoder_convs: tuple = (0, 1, 1, 1, 1)
+    bottleneck_convs: int = 1
+    time_embedding: str = "sinusoidal"
+    time_dim: int = 64
+    signal_dim: int = 12
+    identity_encoder: bool = False
+    identity_dim: int = 32
+    identity_level: int = 2
+    identity_channels: tuple = (32, 64, 64)
+    neutral_input: bool = True
+    index_embedding_dim: int = 8
+    activation: str = "silu"
+    diffusion_steps: int = 1000
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DenoiserConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            from ..errors import AnimateMeError
+
+            raise AnimateMeError(f"model config: unknown field(s) {unknown}; expected some of {sorted(names)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+
+def _per_level(values: Sequence[int], n: int) -> list[int]:
+    v = list(values)
+    if not v:
+        raise ValueError("per-level setting: expected at least one value")
+    return (v + [v[-1]] * n)[:n]
+
+
+# --------------------------------------------------------------------------------------------
+# Time embeddings
+# --------------------------------------------------------------------------------------------
+class TimeEmbedding(nn.Module):
+    def __init__(self, kind: str, dim: int, num_steps: int, beta_start: float, beta_end: float):
+        super().__init__()
+        self.kind = kind
+        if kind == "luo":
+            betas = torch.linspace(beta_start, beta_end, num_steps, dtype=torch.float64).float()
+            self.register_buffer("betas", betas, persistent=False)
+            self.dim = 3
+        elif kind == "sinusoidal":
+            half = dim // 2
+            freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float32) / half)
+            self.register_buffer("freqs", freqs, persistent=False)
+            self.mlp = nn.Sequential(nn.Linear(2 * half, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
+            self.dim = dim
+        elif kind == "learned":
+            self.table = nn.Embedding(num_steps, dim)
+            nn.init.normal_(self.table.weight, std=0.5)
+            self.dim = dim
+        else:
+            raise ValueError(f"time_embedding: expected luo|sinusoidal|learned, found {kind!r}")
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        t = t.long()
+        if self.kind == "luo":
+            b = self.betas[t][:, None]
+            return torch.cat([b, torch.sin(b), torch.cos(b)], dim=1)
+        if self.kind == "sinusoidal":
+            a = t.float()[:, None] * self.freqs[None, :]
+            return self.mlp(torch.cat([torch.sin(a), torch.cos(a)], dim=1))
+        return self.table(t)
+
+
+# --------------------------------------------------------------------------------------------
+# Denoiser
+# --------------------------------------------------------------------------------------------
+class _Pooling(nn.Module):
+    """Holds the constant sparse D/U matrices (and transposes) as CSR tensors; moves with .to()."""
+
+    def __init__(self, hierarchy: Hierarchy):
+        super().__init__()
+        self.down = [scipy_to_torch_csr(m) for m in hierarchy.down]
+        self.down_t = [scipy_to_torch_csr(m.T) for m in hierarchy.down]
+        self.up = [scipy_to_torch_csr(m) for m in hierarchy.up]
+        self.up_t = [scipy_to_torch_csr(m.T) for m in hierarchy.up]
+
+    def _apply(self, fn, recurse=True):
+        for name in ("down", "down_t", "up", "up_t"):
+            setattr(self, name, [fn(m) for m in getattr(self, name)])
+        return super()._apply(fn, recurse) if _accepts_recurse() else super()._apply(fn)
+
+    def pool_down(self, l: int, x: torch.Tensor) -> torch.Tensor:
+        return sparse_pool(self.down[l], self.down_t[l], x)
+
+    def pool_up(self, l: int, x: torch.Tensor) -> torch.Tensor:
+        return sparse_pool(self.up[l], self.up_t[l], x)
+
+
+def _accepts_recurse() -> bool:
+    import inspect
+
+    return "recurse" in inspect.signature(nn.Module._apply).parameters
+
+
+class IdentityEncoder(nn.Module):
+    """Spiral encoder of the neutral mesh at the coarse levels -> identity code [B, identity_dim]."""
+
+    def __init__(self, hierarchy: Hierarchy, pooling: _Pooling, start_level: int, channels: Sequence[int],
+                 out_dim: int, act: str):
+        super().__init__()
+        n_levels = hierarchy.num_levels
+        self.start = max(0, min(start_level, n_levels - 1))
+        self.pooling = [pooling]  # shared, not a submodule twice
+        levels = list(range(self.start, n_levels))
+        chans = _per_level(channels, len(levels))
+        convs = []
+        cin = 3
+        for l, ch in zip(levels, chans):
+            convs.append(SpiralConv(cin, ch, hierarchy.spirals[l]))
+            cin = ch
+        self.convs = nn.ModuleList(convs)
+        self.levels = levels
+        self.act = _activation(act)
+        self.head = nn.Linear(hierarchy.level_sizes[-1] * cin, out_dim)
+
+    def forward(self, neutral_vm: torch.Tensor) -> torch.Tensor:
+        """neutral_vm: [N0, B, 3] vertex-major normalised neutral -> [B, out_dim]."""
+        pool = self.pooling[0]
+        h = neutral_vm
+        for l in range(self.start):
+            h = pool.pool_down(l, h)
+        for i, (l, conv) in enumerate(zip(self.levels, self.convs)):
+            h = self.act(conv(h))
+            if i < len(self.levels) - 1:
+                h = pool.pool_down(l, h)
+        n, b, c = h.shape
+        return self.head(h.permute(1, 0, 2).reshape(b, n * c))
+
+
+class Denoiser(nn.Module):
+    """Conditioned spiral U-Net: ``forward(x_t [B,N,3], t int64 [B], signal [B,M], neutral [B,N,3]|None)
+    -> eps [B,N,3]`` (all normalised).
+
+    Conditioning vector ``c = [time embedding ; signal ; identity code]``; every conditioned
+    block computes ``act(SpiralConv(x) * sigmoid(W_g c) + W_b c)``. ``neutral=None`` is allowed
+    and means a zero (= mean) normalised neutral.
+    """
+
+    def __init__(self, template, config: DenoiserConfig | None = None):
+        super().__init__()
+        cfg = config or DenoiserConfig()
+        self.config = cfg
+        hier = Hierarchy.from_template(template)
+        hier.validate()
+        self.hierarchy = hier
+        self.level_sizes = hier.level_sizes
+        nl = hier.num_levels
+        self.num_levels = nl
+        ch = _per_level(cfg.channels, nl)
+        enc_n = _per_level(cfg.encoder_convs, nl)
+        dec_n = _per_level(cfg.decoder_convs, nl)
+        act = cfg.activation
+        self.pooling = _Pooling(hier)
+
+        self.time_embed = TimeEmbedding(cfg.time_embedding, cfg.time_dim, cfg.diffusion_steps,
+                                        cfg.beta_start, cfg.beta_end)
+        self.identity = (IdentityEncoder(hier, self.pooling, cfg.identity_level, cfg.identity_channels,
+                                         cfg.identity_dim, act) if cfg.identity_encoder else None)
+        cond = self.time_embed.dim + cfg.signal_dim + (cfg.identity_dim if cfg.identity_encoder else 0)
+        self.cond_dim = cond
+
+        sp = hier.spirals
+        in0 = 3 + (3 if cfg.neutral_input else 0)
+        # level-0 input conv; the per-vertex index embedding goes through its own (batch-free) conv
+        self.input_conv = SpiralConv(in0, ch[0], sp[0])
+        if cfg.index_embedding_dim > 0:
+            self.index_embedding = nn.Parameter(torch.randn(self.level_sizes[0], cfg.index_embedding_dim) * 0.1)
+            self.index_conv = SpiralConv(cfg.index_embedding_dim, ch[0], sp[0], bias=False)
+        else:
+            self.index_embedding = None
+            self.index_conv = None
+        self.input_gate = nn.Linear(cond, ch[0])
+        self.input_hbias = nn.Linear(cond, ch[0], bias=False)
+        self.act0 = _activation(act)
+
+        self.enc = nn.ModuleList()
+        for l in range(nl):
+            blocks = nn.ModuleList()
+            cin = ch[l - 1] if l > 0 else ch[0]
+            for _ in range(enc_n[l] if l > 0 else enc_n[0] - 1):
+                blocks.append(ConditionedSpiralBlock(cin, ch[l], sp[l], cond, act))
+                cin = ch[l]
+            if l > 0 and enc_n[l] == 0:
+                raise ValueError("encoder_convs: expected >= 1 per level above 0")
+            self.enc.append(blocks)
+        self.mid = nn.ModuleList([ConditionedSpiralBlock(ch[-1], ch[-1], sp[-1], cond, act)
+                                  for _ in range(cfg.bottleneck_convs)])
+        self.dec = nn.ModuleList()
+        for l in range(nl - 1):
+            blocks = nn.ModuleList()
+            cin = ch[l + 1] + ch[l]
+            # decoder_convs[0] = 0: the output conv reads [upsampled ; skip] at level 0 directly
+            n_blocks = dec_n[l] if l == 0 else max(1, dec_n[l])
+            for _ in range(n_blocks):
+                blocks.append(ConditionedSpiralBlock(cin, ch[l], sp[l], cond, act))
+                cin = ch[l]
+            self.dec.append(blocks)
+        out_in = ch[0] if (nl == 1 or dec_n[0] > 0) else ch[1] + ch[0]
+        self.output_conv = SpiralConv(out_in, 3, sp[0])
+        with torch.no_grad():
+            self.output_conv.weight.mul_(0.1)
+            self.output_conv.bias.zero_()
+
+    # ----------------------------------------------------------------------------------------
+    def condition(self, t: torch.Tensor, signal: torch.Tensor, neutral_vm: torch.Tensor | None) -> torch.Tensor:
+        parts = [self.time_embed(t), signal.to(self.input_gate.weight.dtype)]
+        if self.identity is not None:
+            if neutral_vm is None:
+                b = t.shape[0]
+                neutral_vm = signal.new_zeros(self.level_sizes[0], b, 3)
+            parts.append(self.identity(neutral_vm))
+        return torch.cat(parts, dim=1)
+
+    def forward(self, x_t: torch.Tensor, t: torch.Tensor, signal: torch.Tensor,
+                neutral: torch.Tensor | None = None) -> torch.Tensor:
+        b, n, _ = x_t.shape
+        if n != self.level_sizes[0]:
+            raise ValueError(f"x_t: expected {self.level_sizes[0]} vertices, found {n}")
+        if t.dim() == 0:
+            t = t.expand(b)
+        x_vm = x_t.transpose(0, 1)
+        nvm = neutral.transpose(0, 1) if neutral is not None else None
+        c = self.condition(t, signal, nvm)
+
+        feats = [x_vm]
+        if self.config.neutral_input:
+            feats.append(nvm if nvm is not None else x_vm.new_zeros(n, b, 3))
+        h = self.input_conv(torch.cat(feats, dim=2) if len(feats) > 1 else x_vm.contiguous())
+        if self.index_embedding is not None:
+            h = h + self.index_conv(self.index_embedding[:, None, :])
+        h = self.act0(torch.addcmul(self.input_hbias(c), h, torch.sigmoid(self.input_gate(c))))
+
+        skips = []
+        for l in range(self.num_levels):
+            if l > 0:
+                h = self.pooling.pool_down(l - 1, h)
+            for blk in self.enc[l]:
+                h = blk(h, c)
+            skips.append(h)
+        for blk in self.mid:
+            h = blk(h, c)
+        for l in range(self.num_levels - 2, -1, -1):
+            h = self.pooling.pool_up(l, h)
+            h = torch.cat([h, skips[l]], dim=2)
+            for blk in self.dec[l]:
+                h = blk(h, c)
+        out = self.output_conv(h)  # [N, B, 3]
+        return out.transpose(0, 1)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+__all__ = ["Denoiser", "DenoiserConfig", "Hierarchy", "TimeEmbedding", "IdentityEncoder", "count_parameters"]

@@ -1,0 +1,771 @@
+"""Frame-wise DDPM training of the AnimateMe denoiser.
+
+Every batch element is one random frame (animation a, frame k) of a random *training* animation,
+with its own expression signal e_{a,k}; the loss is the epsilon-prediction MSE
+``mean ||eps - s_theta(sqrt(ab_t) d + sqrt(1-ab_t) eps, t, e, neutral)||^2`` on normalised
+deformations (the paper sums over vertices; the mean differs by the constant 3N, to which Adam is
+invariant, and keeps the logged numbers comparable across meshes).
+
+Frame sampling ("progression", the default): frame k of an animation is drawn with probability
+proportional to ``progression_floor + progression[a,k]``, so the many near-neutral frames at the
+start of every animation do not dominate (with floor 0.25 a neutral frame is drawn 5x less often
+than an apex frame); "uniform" draws all frames equally.
+
+Distributed: launched by ``torchrun`` (WORLD_SIZE > 1), each rank draws a disjoint shard of the
+global batch (batch_size / world_size frames) from its own rank-seeded generator; gradients are
+averaged by DDP; only rank 0 writes checkpoints, metrics and the progress bar.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import random
+import signal as _signal
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, arrays_to_tensors,
+                         read_checkpoint, save_checkpoint)
+from .diffusion.schedule import DiffusionSchedule
+from .errors import AnimateMeError
+from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, count_parameters
+from .utils import resolve_device
+
+METRICS_HEADER = ["step", "loss", "lr", "frames_per_s", "time", "heldout_loss"]
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Raised by :func:`train` after Ctrl-C / SIGTERM, once the checkpoint has been saved."""
+
+    def __init__(self, checkpoint: Path, step: int):
+        super().__init__(f"interrupted at step {step}; saved {checkpoint}")
+        self.checkpoint = checkpoint
+        self.step = step
+
+
+@dataclass
+class TrainConfig:
+    """Training hyper-parameters (saved as JSON in every checkpoint).
+
+    steps: optimisation steps; batch_size: frames per step (global, split across ranks);
+    lr -> lr_final: cosine (or exponential) decay over ``steps`` after ``warmup_steps`` linear warm-up;
+    ema_decay: EMA of weights, with warm-up decay_t = min(ema_decay, (1+t)/(10+t));
+    grad_clip: max global gradient norm (0 = off); scaling: expression-signal scaling
+    ("global" = onehot*progression*extremeness, "local" = without extremeness);
+    normalisation: "global" (one scalar RMS) | "per_vertex" deformation normalisation;
+    frame_sampling: "progression" | "uniform" (see module doc); eval_every: held-out denoising loss
+    every N steps (0 = off), on ``eval_frames`` fixed test frames; threads: torch CPU threads
+    (0 = auto: re-measures every 1000 steps whether 1 thread or all cores / local ranks is faster —
+    fix it for bit-exact resume, as float summation order depends on the thread count);
+    device: None = cuda if present.
+    """
+
+    steps: int = 20000
+    batch_size: int = 32
+    lr: float = 1e-3
+    lr_final: float = 1e-4
+    lr_schedule: str = "cosine"
+    warmup_steps: int = 100
+    ema_decay: float = 0.999
+    grad_clip: float = 1.0
+    weight_decay: float = 0.0
+    scaling: str = "global"
+    normalisation: str = "global"
+    frame_sampling: str = "progression"
+    progression_floor: float = 0.25
+    seed: int = 0
+    checkpoint_every: int = 1000
+    keep_checkpoints: bool = False
+    log_every: int = 50
+    eval_every: int = 0
+    eval_frames: int = 256
+    device: str | None = None
+    num_workers: int = 0
+    threads: int = 0
+    model: DenoiserConfig = field(default_factory=DenoiserConfig)
+
+    def validate(self) -> None:
+        def bad(name, exp, found):
+            raise AnimateMeError(f"train config {name}: expected {exp}, found {found!r}")
+
+        if self.steps < 1:
+            bad("steps", ">= 1", self.steps)
+        if self.batch_size < 1:
+            bad("batch_size", ">= 1", self.batch_size)
+        if not self.lr > 0 or not self.lr_final > 0:
+            bad("lr/lr_final", "> 0", (self.lr, self.lr_final))
+        if self.lr_schedule not in ("cosine", "exponential", "constant"):
+            bad("lr_schedule", "cosine|exponential|constant", self.lr_schedule)
+        if not 0 <= self.ema_decay < 1:
+            bad("ema_decay", "in [0, 1)", self.ema_decay)
+        if self.scaling not in ("global", "local"):
+            bad("scaling", "global|local", self.scaling)
+        if self.normalisation not in ("global", "per_vertex"):
+            bad("normalisation", "global|per_vertex", self.normalisation)
+        if self.frame_sampling not in ("progression", "uniform"):
+            bad("frame_sampling", "progression|uniform", self.frame_sampling)
+        if self.checkpoint_every < 0 or self.log_every < 1:
+            bad("checkpoint_every/log_every", ">= 0 / >= 1", (self.checkpoint_every, self.log_every))
+        if self.model.time_embedding not in ("luo", "sinusoidal", "learned"):
+            bad("model.time_embedding", "luo|sinusoidal|learned", self.model.time_embedding)
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "model"}
+        d["model"] = self.model.to_dict()
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise AnimateMeError(f"train config: unknown field(s) {unknown}; expected some of {sorted(names)}")
+        model = d.pop("model", None)
+        mc = model if isinstance(model, DenoiserConfig) else DenoiserConfig.from_dict(model or {})
+        return cls(model=mc, **d)
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike, overrides: dict | None = None) -> "TrainConfig":
+        """Read a TOML file (top-level TrainConfig keys, a [model] table for DenoiserConfig);
+        ``overrides`` (non-None values) win. Unknown keys are errors."""
+        import tomllib
+
+        p = Path(path)
+        if not p.is_file():
+            raise AnimateMeError(f"{p}: expected a TOML config file, found no such file")
+        try:
+            d = tomllib.loads(p.read_text("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise AnimateMeError(f"{p}: expected valid TOML, found {exc}") from exc
+        if "train" in d and isinstance(d["train"], dict):  # allow a [train] table too
+            d = {**d.pop("train"), **d}
+        try:
+            cfg = cls.from_dict(d)
+        except AnimateMeError as exc:
+            raise AnimateMeError(f"{p}: {exc}") from exc
+        except TypeError as exc:
+            raise AnimateMeError(f"{p}: expected TrainConfig fields, found {exc}") from exc
+        return cfg.replace(**(overrides or {}))
+
+    def replace(self, **kw) -> "TrainConfig":
+        d = self.to_dict()
+        for k, v in kw.items():
+            if v is None:
+                continue
+            if k == "model" and isinstance(v, dict):
+                d["model"] = {**d["model"], **v}
+            else:
+                d[k] = v
+        return TrainConfig.from_dict(d)
+
+
+# --------------------------------------------------------------------------------------------
+# Learning rate, EMA
+# --------------------------------------------------------------------------------------------
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """LR used for optimisation step ``step`` (0-based)."""
+    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    frac = min(1.0, max(0.0, (step - cfg.warmup_steps) / span))
+    if cfg.lr_schedule == "cosine":
+        return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
+    return cfg.lr * (cfg.lr_final / cfg.lr) ** frac
+
+
+class EMA:
+    """Exponential moving average of a model's parameters (warm-up: min(decay, (1+n)/(10+n)))."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.names = [n for n, _ in model.named_parameters()]
+        self.shadow = [p.detach().clone() for p in model.parameters()]
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1.0 + step) / (10.0 + step))
+        params = [p.detach() for p in model.parameters()]
+        torch._foreach_lerp_(self.shadow, params, 1.0 - d)
+
+    def state_dict(self, model: torch.nn.Module) -> dict:
+        """Full model state dict with parameters replaced by their averages."""
+        sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        for n, s in zip(self.names, self.shadow):
+            sd[n] = s.detach().clone()
+        return sd
+
+    def load_state_dict(self, sd: dict) -> None:
+        for i, n in enumerate(self.names):
+            self.shadow[i].copy_(sd[n])
+
+
+# --------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------
+def _load_data(data):
+    if isinstance(data, (str, os.PathLike)):
+        from .data.prepare import PreparedDataset
+
+        return PreparedDataset.load(data)
+    return data
+
+
+class FrameSampler:
+    """Draws (animation, frame) pairs of the training animations, reproducibly from a generator."""
+
+    def __init__(self, train_idx: np.ndarray, progression: np.ndarray, mode: str, floor: float):
+        self.train_idx = torch.as_tensor(np.asarray(train_idx, dtype=np.int64))
+        k = progression.shape[1]
+        self.k = k
+        p = np.asarray(progression[train_idx], dtype=np.float64)  # [A_tr, K]
+        w = np.ones_like(p) if mode == "uniform" else floor + np.clip(p, 0, None)
+        w = w / w.sum(axis=1, keepdims=True) / len(train_idx)  # each animation equally likely
+        self.weights = torch.as_tensor(w.reshape(-1))
+
+    def draw(self, n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        flat = torch.multinomial(self.weights, n, replacement=True, generator=gen)
+        return self.train_idx[flat // self.k], flat % self.k
+
+
+# --------------------------------------------------------------------------------------------
+# Distributed helpers
+# --------------------------------------------------------------------------------------------
+@dataclass
+class _Dist:
+    world: int = 1
+    rank: int = 0
+    local_rank: int = 0
+    local_world: int = 1
+    initialised_here: bool = False
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed(device_str: str | None) -> _Dist:
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+    here = False
+    if not dist.is_initialized():
+        dev = resolve_device(device_str)
+        backend = "nccl" if dev.type == "cuda" else "gloo"
+        if dev.type == "cuda":
+            torch.cuda.set_device(local_rank)
+        dist.init_process_group(backend=backend, init_method="env://")
+        here = True
+    return _Dist(dist.get_world_size(), dist.get_rank(), local_rank, local_world, here)
+
+
+class _ThreadTuner:
+    """``threads = 0``: time one step with 1 and one with all intra-op threads every ``period``
+    steps (after a 1-thread warm-up step) and keep the faster. On an oversubscribed CPU two
+    OpenMP threads can be 25x slower than one (measured on this 2-core box at load ~6.7: 3.1 vs
+    77 frames/s for the default 5k-vertex model); on an idle machine all threads win."""
+
+    def __init__(self, max_threads: int, period: int = 1000):
+        self.cands = [1, max_threads] if max_threads > 1 else [1]
+        self.best = 1
+        self.period = period
+        self.times: dict[int, float] = {}
+
+    def _slot(self, i: int):
+        if len(self.cands) == 1 or i == 0:
+            return None, False
+        ph = (i - 1) % self.period
+        return (self.cands[ph], ph == len(self.cands) - 1) if ph < len(self.cands) else (None, False)
+
+    def threads_for(self, i: int) -> int:
+        c, _ = self._slot(i)
+        return self.best if c is None else c
+
+    def record(self, i: int, dt: float) -> None:
+        c, last = self._slot(i)
+        if c is None:
+            return
+        self.times[c] = dt
+        if last:
+            self.best = min(self.times, key=self.times.get)
+            self.times = {}
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics / progress
+# --------------------------------------------------------------------------------------------
+def _truncate_metrics(path: Path, step: int) -> float:
+    """Drop rows after ``step`` (a run killed after its last checkpoint); return last elapsed time."""
+    if not path.is_file():
+        return 0.0
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or rows[0] != METRICS_HEADER:
+        return 0.0
+    kept = [r for r in rows[1:] if r and int(r[0]) <= step]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(METRICS_HEADER)
+        w.writerows(kept)
+    return float(kept[-1][4]) if kept else 0.0
+
+
+class _Progress:
+    def __init__(self, enabled: bool, total: int, start: int):
+        self.enabled = enabled
+        self.bar = None
+        self.total = total
+        if not enabled:
+            return
+        from rich.console import Console
+
+        self.console = Console(stderr=True)
+        if self.console.is_terminal:
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
+                                       TimeElapsedColumn, TimeRemainingColumn)
+
+            self.bar = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(),
+                                TextColumn("loss {task.fields[loss]:.4f}"),
+                                TextColumn("{task.fields[fps]:.0f} frames/s"),
+                                TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                                console=self.console, transient=False)
+            self.bar.start()
+            self.task = self.bar.add_task("train", total=total, completed=start, loss=float("nan"), fps=0.0)
+
+    def update(self, step: int, loss: float, fps: float, lr: float, eta_s: float, heldout=None,
+               threads: int | None = None) -> None:
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.update(self.task, completed=step, loss=loss, fps=fps)
+        else:
+            h = f" heldout {heldout:.4f}" if heldout is not None else ""
+            self.console.print(f"step {step}/{self.total} loss {loss:.4f}{h} lr {lr:.2e} "
+                               f"{fps:.0f} frames/s ETA {eta_s / 60:.1f} min"
+                               + (f" threads {threads}" if threads else ""), highlight=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+# --------------------------------------------------------------------------------------------
+# Held-out loss
+# --------------------------------------------------------------------------------------------
+@torch.no_grad()
+def heldout_metrics(model: torch.nn.Module, schedule: DiffusionSchedule, norm: Normalisation,
+                    deformations: torch.Tensor, signal: torch.Tensor, neutral_n: torch.Tensor,
+                    anim: np.ndarray, n_frames: int = 256, seed: int = 1234, batch: int = 64,
+                    x0_steps: tuple = (50, 250), device=None) -> dict:
+    """Denoising metrics on fixed draws (animation in ``anim``, frame, t, noise; same for the same seed).
+
+    eps_mse: mean squared eps error (t uniform in 0..T-1; normalised units, the training loss).
+    x0_mm_t<s>: mean per-vertex error (mm) of the one-step x0 estimate
+    ``(x_t - sqrt(1-ab) eps_hat) / sqrt(ab)`` after denormalising, at fixed t = s — comparable
+    across normalisations. deformations [A,K,N,3] metres; signal [A,K,M]; neutral_n [A,N,3] normalised.
+    """
+    g = torch.Generator().manual_seed(seed)
+    anim_t = torch.as_tensor(np.asarray(anim, dtype=np.int64))
+    k = deformations.shape[1]
+    a = anim_t[torch.randint(0, len(anim_t), (n_frames,), generator=g)]
+    f = torch.randint(1, k, (n_frames,), generator=g) if k > 1 else torch.zeros(n_frames, dtype=torch.long)
+    t = torch.randint(0, schedule.num_steps, (n_frames,), generator=g)
+    n_vert = deformations.shape[2]
+    noise = torch.randn(n_frames, n_vert, 3, generator=g)
+    dev = device or next(model.parameters()).device
+    was = model.training
+    model.eval()
+    ab_all = schedule.alpha_bar.to(dev, torch.float32)
+    tot = 0.0
+    x0err = {s: 0.0 for s in x0_steps}
+    for i in range(0, n_frames, batch):
+        sl = slice(i, i + batch)
+        aa, ff = a[sl].to(deformations.device), f[sl].to(deformations.device)
+        d0 = deformations[aa, ff].to(dev)
+        x0 = norm.normalise(d0)
+        nz = noise[sl].to(dev)
+        sig, neu = signal[aa, ff].to(dev), neutral_n[aa].to(dev)
+        tt = t[sl].to(dev)
+        eps = model(schedule.q_sample(x0, tt, nz), tt, sig, neu)
+        tot += float(F.mse_loss(eps, nz, reduction="sum"))
+        for s_ in x0_steps:
+            ts = torch.full_like(tt, int(s_))
+            ab = ab_all[ts].view(-1, 1, 1)
+            xt = ab.sqrt() * x0 + (1 - ab).sqrt() * nz
+            e = model(xt, ts, sig, neu)
+            x0h = norm.denormalise((xt - (1 - ab).sqrt() * e) / ab.sqrt())
+            x0err[s_] += float((x0h - d0).norm(dim=-1).mean(dim=-1).sum()) * 1e3
+    model.train(was)
+    out = {"eps_mse": tot / (n_frames * n_vert * 3)}
+    out.update({f"x0_mm_t{s_}": v / n_frames for s_, v in x0err.items()})
+    return out
+
+
+def denoising_loss(model, schedule, norm, deformations, signal, neutral_n, anim, n_frames: int = 256,
+                   seed: int = 1234, batch: int = 64, device=None) -> float:
+    """Held-out eps-MSE (see :func:`heldout_metrics`)."""
+    return heldout_metrics(model, schedule, norm, deformations, signal, neutral_n, anim, n_frames,
+                           seed, batch, x0_steps=(), device=device)["eps_mse"]
+
+
+# --------------------------------------------------------------------------------------------
+# RNG state helpers (all as tensors / JSON strings: weights_only-loadable)
+# --------------------------------------------------------------------------------------------
+def _rng_state(gen: torch.Generator) -> dict:
+    np_state = np.random.get_state()
+    st = {
+        "sampler": gen.get_state(),
+        "torch": torch.get_rng_state(),
+        "numpy_key": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+        "numpy_meta": json.dumps([np_state[0], int(np_state[2]), int(np_state[3]), float(np_state[4])]),
+        "python": json.dumps(_py_state_to_json(random.getstate())),
+    }
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state()
+    return st
+
+
+def _py_state_to_json(s):
+    return [s[0], list(s[1]), s[2]]
+
+
+def _set_rng_state(st: dict, gen: torch.Generator) -> None:
+    gen.set_state(st["sampler"])
+    torch.set_rng_state(st["torch"])
+    meta = json.loads(st["numpy_meta"])
+    np.random.set_state((meta[0], st["numpy_key"].numpy().astype(np.uint32), meta[1], meta[2], meta[3]))
+    py = json.loads(st["python"])
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state(st["cuda"])
+
+
+# --------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------
+def _template_payload(template) -> dict:
+    out: dict[str, Any] = {}
+    hier = Hierarchy.from_template(template)
+    out.update(arrays_to_tensors(hier.to_arrays(prefix="graph/")))
+    if hasattr(template, "to_arrays"):
+        out.update(arrays_to_tensors(template.to_arrays(prefix="template/")))
+    if hasattr(template, "topology_hash"):
+        out["template_hash"] = str(template.topology_hash)
+    return out
+
+
+def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, resume: bool = False,
+          callback: Callable[[dict], None] | None = None, progress: bool = True) -> Path:
+    """Train the denoiser on a PreparedDataset (or the path of one); returns the final checkpoint path.
+
+    Writes into ``out_dir``: ``checkpoint.pt`` (every ``checkpoint_every`` steps, on Ctrl-C/SIGTERM
+    and at the end; atomic), optional ``checkpoint_<step>.pt``, ``metrics.csv``
+    (step, loss, lr, frames_per_s, time, heldout_loss) and ``config.json``.
+    Ctrl-C / SIGTERM: the current step finishes, the checkpoint is saved, then
+    :class:`TrainingInterrupted` (a KeyboardInterrupt) is raised. ``resume=True`` continues from ``out_dir/checkpoint.pt`` on the same trajectory as an
+    uninterrupted run (model, EMA, optimiser, sampler and global RNG states restored; the LR is a
+    function of the step). ``callback(info)`` runs on every rank after every step with
+    info = {step, loss, rank, model, ema, optimizer} (tests, notebooks).
+    """
+    cfg = config or TrainConfig()
+    cfg.validate()
+    out = Path(out_dir)
+    ckpt_path = out / "checkpoint.pt"
+    dist_info = _init_distributed(cfg.device)
+    import torch.distributed as dist
+
+    try:
+        return _train(data, out, ckpt_path, cfg, resume, callback, progress, dist_info)
+    finally:
+        if dist_info.initialised_here and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, callback, progress,
+           di: _Dist) -> Path:
+    import torch.distributed as dist
+
+    data = _load_data(data)
+    device = resolve_device(cfg.device)
+    if device.type == "cuda" and di.world > 1:
+        device = torch.device("cuda", di.local_rank)
+    threads = cfg.threads or max(1, (os.cpu_count() or 1) // max(1, di.local_world))
+    torch.set_num_threads(threads)
+    tuner = _ThreadTuner(threads) if (cfg.threads == 0 and device.type == "cpu") else None
+
+    if cfg.batch_size % di.world:
+        raise AnimateMeError(f"batch_size: expected a multiple of the world size {di.world}, "
+                             f"found {cfg.batch_size}")
+    local_batch = cfg.batch_size // di.world
+    train_idx = np.asarray(data.train_indices, dtype=np.int64)
+    if len(train_idx) == 0:
+        raise AnimateMeError("data: expected at least one training animation, found none")
+    test_idx = np.asarray(data.test_indices, dtype=np.int64)
+    m = int(cfg.model.signal_dim)
+    if len(data.classes) != m:
+        cfg = cfg.replace(model={"signal_dim": len(data.classes)})
+
+    ck = None
+    if resume and ckpt_path.is_file():
+        ck = read_checkpoint(ckpt_path, map_location="cpu")
+        if ck.get("format") != CHECKPOINT_FORMAT:
+            raise AnimateMeError(f"{ckpt_path}: expected a training checkpoint to resume, found an exported model")
+        th = getattr(data.template, "topology_hash", None)
+        if th is not None and ck.get("template_hash") not in (None, th):
+            raise AnimateMeError(f"{ckpt_path}: expected a run on a template with topology {th}, "
+                                 f"found {ck.get('template_hash')}")
+    defs_np = np.asarray(data.deformations, dtype=np.float32)
+    if ck is not None:  # keep the run's normalisation
+        norm = Normalisation.from_tensors(ck)
+    else:
+        norm = Normalisation.fit(defs_np, np.asarray(data.neutral), cfg.normalisation, indices=train_idx)
+    deformations = torch.from_numpy(defs_np).to(device)
+    signal = torch.from_numpy(np.asarray(data.expression_signal(cfg.scaling), dtype=np.float32)).to(device)
+    norm_dev = norm.to(device)
+    neutral_n = norm_dev.normalise_neutral(torch.from_numpy(np.asarray(data.neutral, dtype=np.float32)).to(device))
+    sampler = FrameSampler(train_idx, np.asarray(data.progression), cfg.frame_sampling, cfg.progression_floor)
+    schedule = DiffusionSchedule(cfg.model.diffusion_steps, cfg.model.beta_start, cfg.model.beta_end)
+    alpha_bar = schedule.alpha_bar.to(device=device, dtype=torch.float32)
+
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % (2 ** 32))
+    random.seed(cfg.seed)
+    model = Denoiser(data.template, cfg.model).to(device)
+    ema = EMA(model, cfg.ema_decay)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17)
+    step = 0
+    elapsed0 = 0.0
+
+    if ck is not None:
+        old = json.loads(ck["train_config"])
+        if old.get("model") != cfg.model.to_dict():
+            raise AnimateMeError(f"{ckpt_path}: expected the same model config to resume, found "
+                                 f"{json.dumps(old.get('model'), sort_keys=True)}")
+        model.load_state_dict(ck["model"])
+        ema.load_state_dict(ck["ema"])
+        opt.load_state_dict(ck["optimizer"])
+        step = int(ck["step"])
+        rng = ck["rng"]
+        ranks = rng.get("ranks", [rng])
+        if len(ranks) == di.world:
+            _set_rng_state(ranks[di.rank], gen)
+        else:  # world size changed: fresh, still rank-disjoint streams
+            gen.manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17 + 104_729 * step)
+        if di.main:
+            elapsed0 = _truncate_metrics(out / "metrics.csv", step)
+        ck = None
+    elif resume and di.main:
+        print(f"resume: no {ckpt_path}, starting from scratch")
+
+    if di.world > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        import inspect
+        import warnings
+
+        # all buffers are constants (spiral indices, betas): never sync them
+        kw = ({"forward_sync_buffers": False, "init_sync_buffers": False}
+              if "init_sync_buffers" in inspect.signature(DDP.__init__).parameters
+              else {"broadcast_buffers": False})
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None, **kw)
+    else:
+        net = model
+
+    static = _template_payload(data.template)
+    static.update(norm.to_tensors())
+    static["classes"] = json.dumps(list(data.classes))
+    static["data_info"] = json.dumps({
+        "num_animations": int(data.deformations.shape[0]), "num_frames": int(data.deformations.shape[1]),
+        "num_vertices": int(data.deformations.shape[2]), "train_animations": int(len(train_idx)),
+        "test_animations": int(len(test_idx)),
+        "test_subjects": list(getattr(data, "test_subjects", []) or []),
+    })
+
+    def payload() -> dict:
+        rng = _rng_state(gen)
+        if di.world > 1:
+            gathered = [None] * di.world
+            dist.all_gather_object(gathered, rng)
+            rng_all = {"ranks": gathered}
+        else:
+            rng_all = {"ranks": [rng]}
+        return {"format": CHECKPOINT_FORMAT, "version": FORMAT_VERSION, "step": step,
+                "train_config": cfg.to_json(), "model_config": cfg.model.to_json(),
+                "world_size": di.world, "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+                "ema": {k: v.cpu() for k, v in ema.state_dict(model).items()},
+                "optimizer": _to_cpu(opt.state_dict()), "rng": rng_all, **static}
+
+    def save(final: bool = False) -> None:
+        p = payload()  # every rank takes part (all_gather of RNG states)
+        if di.main:
+            save_checkpoint(ckpt_path, p)
+            if cfg.keep_checkpoints:
+                save_checkpoint(out / f"checkpoint_{step}.pt", p)
+
+    stop = {"flag": False}
+    old_handlers = {}
+
+    def _handler(signum, frame):  # noqa: ARG001
+        if stop["flag"] and signum == _signal.SIGINT:
+            raise KeyboardInterrupt
+        stop["flag"] = True
+
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        for s in (_signal.SIGINT, _signal.SIGTERM):
+            old_handlers[s] = _signal.signal(s, _handler)
+
+    metrics_path = out / "metrics.csv"
+    if di.main:
+        out.mkdir(parents=True, exist_ok=True)
+        from .utils import write_json_atomic
+
+        write_json_atomic(out / "config.json", cfg.to_dict())
+        if not metrics_path.is_file() or step == 0:
+            with open(metrics_path, "w", newline="") as fh:
+                csv.writer(fh).writerow(METRICS_HEADER)
+            elapsed0 = 0.0 if step == 0 else elapsed0
+        print(f"animateme train: {count_parameters(model):,} parameters, {len(train_idx)} train / "
+              f"{len(test_idx)} test animations, device {device}, world {di.world}, "
+              f"threads {threads}{' (auto)' if tuner else ''}, steps {step}->{cfg.steps}", flush=True)
+
+    bar = _Progress(progress and di.main, cfg.steps, step)
+    n_vert = deformations.shape[2]
+    t_start = time.perf_counter()
+    t_win = t_start
+    win_loss = torch.zeros((), dtype=torch.float64)
+    win_n = 0
+    step0 = step
+    interrupted = False
+    model.train()
+    try:
+        i_local = 0
+        while step < cfg.steps:
+            t_step = time.perf_counter()
+            if tuner is not None:
+                nt = tuner.threads_for(i_local)
+                if nt != torch.get_num_threads():
+                    torch.set_num_threads(nt)
+            lr = learning_rate(cfg, step)
+            for gparam in opt.param_groups:
+                gparam["lr"] = lr
+            a, k = sampler.draw(local_batch, gen)
+            t = torch.randint(0, schedule.num_steps, (local_batch,), generator=gen)
+            noise = torch.randn(local_batch, n_vert, 3, generator=gen)
+            a_d, k_d, t_d = a.to(device), k.to(device), t.to(device)
+            noise = noise.to(device)
+            x0 = norm_dev.normalise(deformations[a_d, k_d])
+            ab = alpha_bar[t_d].view(-1, 1, 1)
+            x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+            eps = net(x_t, t_d, signal[a_d, k_d], neutral_n[a_d])
+            loss = F.mse_loss(eps, noise)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            ema.update(model, step)
+            step += 1
+            if tuner is not None:
+                tuner.record(i_local, time.perf_counter() - t_step)
+            i_local += 1
+            lval = loss.detach().double().cpu()
+            win_loss += lval
+            win_n += 1
+            if callback is not None:
+                callback({"step": step, "loss": float(lval), "rank": di.rank, "model": model,
+                          "ema": ema, "optimizer": opt})
+            if di.world > 1:
+                flag = torch.tensor([1.0 if stop["flag"] else 0.0])
+                dist.all_reduce(flag)
+                stop["flag"] = bool(flag.item() > 0)
+            do_log = step % cfg.log_every == 0 or step == cfg.steps or stop["flag"]
+            heldout = None
+            if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps) and len(test_idx) and di.main:
+                heldout = eval_ema(model, ema, schedule, norm_dev, deformations, signal, neutral_n,
+                                   test_idx, cfg.eval_frames)
+                do_log = True
+            if do_log:
+                wl = win_loss.clone()
+                if di.world > 1:
+                    dist.all_reduce(wl)
+                    wl /= di.world
+                now = time.perf_counter()
+                fps = win_n * cfg.batch_size / max(now - t_win, 1e-9)
+                mean_loss = float(wl) / max(win_n, 1)
+                el = elapsed0 + (now - t_start)
+                rate = (step - step0) / max(now - t_start, 1e-9)
+                if di.main:
+                    with open(metrics_path, "a", newline="") as fh:
+                        csv.writer(fh).writerow([step, f"{mean_loss:.6g}", f"{lr:.6g}", f"{fps:.2f}",
+                                                 f"{el:.2f}", "" if heldout is None else f"{heldout:.6g}"])
+                    bar.update(step, mean_loss, fps, lr, (cfg.steps - step) / max(rate, 1e-9), heldout,
+                               torch.get_num_threads())
+                t_win = now
+                win_loss.zero_()
+                win_n = 0
+            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                save()
+            if stop["flag"]:
+                interrupted = True
+                break
+        save(final=True)
+    finally:
+        bar.close()
+        for s, h in old_handlers.items():
+            _signal.signal(s, h)
+    if interrupted:
+        if di.main:
+            print(f"interrupted: saved {ckpt_path} at step {step}; continue with --resume", flush=True)
+        raise TrainingInterrupted(ckpt_path, step)
+    return ckpt_path
+
+
+def eval_ema(model, ema: EMA, schedule, norm, deformations, signal, neutral_n, anim, n_frames) -> float:
+    """Held-out denoising loss of the EMA weights (the live weights are restored afterwards)."""
+    live = [p.detach().clone() for p in model.parameters()]
+    with torch.no_grad():
+        for p, s in zip(model.parameters(), ema.shadow):
+            p.copy_(s)
+    try:
+        return denoising_loss(model, schedule, norm, deformations, signal, neutral_n, anim, n_frames)
+    finally:
+        with torch.no_grad():
+            for p, s in zip(model.parameters(), live):
+                p.copy_(s)
+
+
+def _to_cpu(obj):
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().clone()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_to_cpu(v) for v in obj]
+    return obj
+
+
+__all__ = ["TrainConfig", "TrainingInterrupted", "train", "learning_rate", "EMA", "FrameSampler", "denoising_loss", "heldout_metrics",
+           "METRICS_HEADER"]

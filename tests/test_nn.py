@@ -1,0 +1,171 @@
+"""animateme.nn: spiral conv, sparse pooling, conditioned block, denoiser."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from animateme.nn import (ConditionedSpiralBlock, Denoiser, DenoiserConfig, Hierarchy, SpiralConv,
+                          TimeEmbedding, scipy_to_torch_csr, sparse_pool)
+
+from _nn_fixtures import tiny_template
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """The 2-core CI box is shared: 2 OpenMP threads under oversubscription are 10x slower."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module")
+def template():
+    return tiny_template(12, (4, 4))
+
+
+def _naive_spiral(x_bm, idx, weight, bias):
+    """Reference SpiralNet++: batch-major gather -> [B,N,L*C] -> Linear."""
+    b, n, c = x_bm.shape
+    g = x_bm[:, idx.reshape(-1)].reshape(b, n, -1)
+    return g @ weight + bias
+
+
+@pytest.mark.parametrize("cin,cout", [(3, 7), (8, 4), (5, 5)])
+@pytest.mark.parametrize("mode", ["gather", "transform"])
+def test_spiral_conv_matches_reference_and_grads(template, cin, cout, mode):
+    idx = torch.as_tensor(template.spirals[0])
+    conv = SpiralConv(cin, cout, idx, mode=mode).double()
+    x = torch.randn(4, idx.shape[0], cin, dtype=torch.float64, requires_grad=True)
+    y = conv(x.transpose(0, 1)).transpose(0, 1)
+    assert y.shape == (4, idx.shape[0], cout)
+    ref = _naive_spiral(x, idx, conv.weight, conv.bias)
+    torch.testing.assert_close(y, ref)
+    gy = torch.randn_like(y)
+    gx, gw = torch.autograd.grad(y, (x, conv.weight), gy)
+    rgx, rgw = torch.autograd.grad(ref, (x, conv.weight), gy)
+    torch.testing.assert_close(gx, rgx)
+    torch.testing.assert_close(gw, rgw)
+
+
+def test_sparse_pool_is_one_matmul_with_correct_grad(template):
+    d = template.down[0]
+    a, at = scipy_to_torch_csr(d).double(), scipy_to_torch_csr(d.T).double()
+    x = torch.randn(d.shape[1], 3, 5, dtype=torch.float64, requires_grad=True)
+    y = sparse_pool(a, at, x)
+    dense = torch.as_tensor(d.toarray(), dtype=torch.float64)
+    ref = torch.einsum("ij,jbc->ibc", dense, x)
+    torch.testing.assert_close(y, ref)
+    gy = torch.randn_like(y)
+    (gx,) = torch.autograd.grad(y, x, gy)
+    torch.testing.assert_close(gx, torch.einsum("ij,ibc->jbc", dense, gy))
+
+
+def test_conditioned_block_formula_and_dependence_on_c(template):
+    idx = torch.as_tensor(template.spirals[1])
+    torch.manual_seed(0)
+    blk = ConditionedSpiralBlock(4, 6, idx, cond_dim=5, act="silu")
+    x = torch.randn(idx.shape[0], 3, 4)
+    c1, c2 = torch.randn(3, 5), torch.randn(3, 5)
+    y1, y2 = blk(x, c1), blk(x, c2)
+    assert y1.shape == (idx.shape[0], 3, 6)
+    assert (y1 - y2).abs().max() > 1e-3  # gate/bias really depend on c
+    # full formula
+    h = blk.conv(x)
+    expect = torch.nn.functional.silu(h * torch.sigmoid(blk.gate(c1)) + blk.hyper_bias(c1))
+    torch.testing.assert_close(y1, expect)
+    with torch.no_grad():
+        blk.gate.weight.zero_()
+        blk.gate.bias.zero_()
+        blk.hyper_bias.weight.zero_()
+    # W_g = 0, b_g = 0 -> gate 0.5; W_b = 0 -> no bias: output independent of c
+    torch.testing.assert_close(blk(x, c1), torch.nn.functional.silu(0.5 * h))
+    torch.testing.assert_close(blk(x, c1), blk(x, c2))
+
+
+@pytest.mark.parametrize("kind,dim", [("luo", 3), ("sinusoidal", 16), ("learned", 16)])
+def test_time_embeddings(kind, dim):
+    te = TimeEmbedding(kind, 16, 1000, 1e-4, 0.02)
+    t = torch.tensor([0, 1, 999])
+    e = te(t)
+    assert e.shape == (3, dim)
+    assert (e[0] - e[2]).abs().max() > 1e-3
+    if kind == "luo":
+        torch.testing.assert_close(e[2], torch.tensor([0.02, np.sin(0.02), np.cos(0.02)], dtype=torch.float32))
+
+
+@pytest.mark.parametrize("cfg", [
+    DenoiserConfig(channels=(8, 16, 16), identity_encoder=True),
+    DenoiserConfig(channels=(4, 8, 8), time_embedding="luo", identity_encoder=False, neutral_input=False,
+                   index_embedding_dim=0, encoder_convs=(2, 2, 1), decoder_convs=(1, 2, 1), bottleneck_convs=0),
+])
+def test_denoiser_shapes_and_conditioning(template, cfg):
+    torch.manual_seed(0)
+    cfg.signal_dim = 4
+    m = Denoiser(template, cfg)
+    n = template.vertices.shape[0]
+    x = torch.randn(3, n, 3)
+    t = torch.tensor([5, 500, 900])
+    s = torch.rand(3, 4)
+    nu = torch.randn(3, n, 3)
+    with torch.no_grad():
+        m.output_conv.weight.normal_()  # the zero-ish init would hide differences
+        y = m(x, t, s, nu)
+        assert y.shape == (3, n, 3) and torch.isfinite(y).all()
+        assert (m(x, t.flip(0), s, nu) - y).abs().max() > 1e-4
+        assert (m(x, t, s.flip(0), nu) - y).abs().max() > 1e-4
+        if cfg.identity_encoder or cfg.neutral_input:
+            assert (m(x, t, s, nu.flip(0)) - y).abs().max() > 1e-4
+        y0 = m(x, t, s, None)
+        assert y0.shape == (3, n, 3)
+        # per-sample independence: sample 0 alone gives the same result as in the batch
+        torch.testing.assert_close(m(x[:1], t[:1], s[:1], nu[:1]), y[:1], rtol=1e-4, atol=1e-5)
+
+
+def test_denoiser_overfits_fixed_batch(template):
+    """A tiny model drives the eps-loss of a fixed (x0, t, noise) batch down >= 10x."""
+    torch.manual_seed(0)
+    n = template.vertices.shape[0]
+    m = Denoiser(template, DenoiserConfig(channels=(16, 32, 32), signal_dim=3))
+    from animateme.diffusion.schedule import DiffusionSchedule
+
+    sch = DiffusionSchedule()
+    g = torch.Generator().manual_seed(1)
+    x0 = torch.randn(8, n, 3, generator=g)
+    noise = torch.randn(8, n, 3, generator=g)
+    t = torch.randint(100, 1000, (8,), generator=g)
+    s = torch.rand(8, 3, generator=g)
+    xt = sch.q_sample(x0, t, noise).float()
+    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(300):
+        loss = torch.nn.functional.mse_loss(m(xt, t, s, None), noise)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[0] / min(losses[-10:]) >= 10, (losses[0], losses[-10:])
+
+
+def test_hierarchy_roundtrip_and_validation(template):
+    h = Hierarchy.from_template(template)
+    h2 = Hierarchy.from_arrays(h.to_arrays())
+    assert h2.level_sizes == h.level_sizes
+    for a, b in zip(h.spirals, h2.spirals):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(h.down + h.up, h2.down + h2.up):
+        assert (a != b).nnz == 0
+    bad = Hierarchy(h.spirals, h.down[:1], h.up)
+    with pytest.raises(ValueError, match="down/up"):
+        bad.validate()
+
+
+def test_denoiser_moves_and_rejects_wrong_vertex_count(template):
+    m = Denoiser(template, DenoiserConfig(channels=(4, 8, 8), signal_dim=2)).double()
+    n = template.vertices.shape[0]
+    y = m(torch.randn(1, n, 3, dtype=torch.float64), torch.tensor([3]), torch.rand(1, 2, dtype=torch.float64), None)
+    assert y.dtype == torch.float64
+    with pytest.raises(ValueError, match="vertices"):
+        m(torch.randn(1, n - 1, 3, dtype=torch.float64), torch.tensor([3]), torch.rand(1, 2), None)

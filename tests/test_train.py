@@ -1,0 +1,245 @@
+"""animateme.train / animateme.checkpoint / `animateme train`: training, checkpoints, resume, DDP."""
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import socket
+
+import numpy as np
+import pytest
+import torch
+
+from animateme.checkpoint import export_model, load_model, read_checkpoint
+from animateme.errors import AnimateMeError
+from animateme.nn import DenoiserConfig
+from animateme.train import TrainConfig, TrainingInterrupted, learning_rate, train
+
+from _nn_fixtures import tiny_dataset
+
+SMALL = DenoiserConfig(channels=(8, 16, 16), identity_encoder=True, identity_dim=8, identity_channels=(8, 8), time_dim=16,
+                       index_embedding_dim=4)
+
+
+def _cfg(**kw):
+    base = dict(steps=30, batch_size=8, log_every=1, checkpoint_every=10, warmup_steps=5, seed=3,
+                threads=1, model=SMALL)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _losses(run_dir):
+    with open(run_dir / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return [int(r["step"]) for r in rows], np.array([float(r["loss"]) for r in rows])
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return tiny_dataset(n=12, subjects=3, classes=3, frames=8)
+
+
+@pytest.fixture(scope="module")
+def dataset_path(dataset, tmp_path_factory):
+    p = tmp_path_factory.mktemp("data") / "prepared.npz"
+    return dataset.save(p)
+
+
+def test_training_reduces_loss_and_writes_run_folder(dataset, tmp_path):
+    cfg = _cfg(steps=250, batch_size=16, log_every=25, checkpoint_every=100, eval_every=125,
+               model=DenoiserConfig(channels=(16, 32, 32), identity_dim=8, time_dim=32))
+    ck = train(dataset, tmp_path, cfg, progress=False)
+    assert ck == tmp_path / "checkpoint.pt" and ck.is_file()
+    assert (tmp_path / "config.json").is_file()
+    steps, losses = _losses(tmp_path)
+    assert steps == list(range(25, 251, 25))
+    assert losses[0] / losses[-1] >= 2.5, losses
+    with open(tmp_path / "metrics.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["step", "loss", "lr", "frames_per_s", "time", "heldout_loss"]
+    held = [float(r["heldout_loss"]) for r in rows if r["heldout_loss"]]
+    assert len(held) == 2 and held[1] < held[0] < 1.0
+    assert float(rows[-1]["lr"]) == pytest.approx(1e-4, rel=1e-3)
+    assert float(rows[0]["frames_per_s"]) > 0
+
+
+def test_checkpoint_contents_weights_only_and_roundtrip(dataset, tmp_path):
+    ck = train(dataset, tmp_path, _cfg(steps=12), progress=False)
+    d = torch.load(ck, weights_only=True)
+    for key in ("model", "ema", "optimizer", "rng", "train_config", "model_config", "classes",
+                "norm/d_std", "norm/neutral_mean", "graph/spirals/0", "template/vertices", "template_hash"):
+        assert key in d, key
+    assert d["step"] == 12 and d["format"] == "animateme-checkpoint"
+    lm = load_model(ck)
+    assert lm.template is not None and lm.template.topology_hash == dataset.template.topology_hash
+    assert lm.classes == dataset.classes and lm.step == 12
+    n = dataset.num_vertices
+    g = torch.Generator().manual_seed(0)
+    x, nu = torch.randn(4, n, 3, generator=g), torch.randn(4, n, 3, generator=g)
+    t, s = torch.tensor([0, 10, 500, 999]), torch.rand(4, 3, generator=g)
+    e_ema = lm.eps_fn(x, t, s, lm.normalise_neutral(nu))
+    # the EMA weights are what load_model(ema=True) uses
+    from animateme.nn import Denoiser
+
+    ref = Denoiser(dataset.template, lm.config)
+    ref.load_state_dict(d["ema"])
+    with torch.no_grad():
+        torch.testing.assert_close(e_ema, ref(x, t, s, lm.normalise_neutral(nu)), rtol=0, atol=0)
+    e_live = load_model(ck, ema=False).eps_fn(x, t, s, lm.normalise_neutral(nu))
+    assert (e_live - e_ema).abs().max() > 0
+    # normalisation round trip; global -> scalar std
+    dd = torch.as_tensor(dataset.deformations[0, 3])
+    torch.testing.assert_close(lm.denormalise(lm.normalise(dd)), dd)
+    assert torch.unique(lm.normalisation.d_std).numel() == 1
+    # export: only EMA + config + normalisation + template; identical outputs; small
+    p = export_model(ck, tmp_path / "model.pt")
+    assert p.stat().st_size < 20e6
+    e2 = torch.load(p, weights_only=True)
+    assert "optimizer" not in e2 and "rng" not in e2 and e2["format"] == "animateme-model"
+    lm2 = load_model(p)
+    torch.testing.assert_close(lm2.eps_fn(x, t, s, lm2.normalise_neutral(nu)), e_ema, rtol=0, atol=0)
+    sig = lm.signal("cheeks_in", [0.0, 0.5, 1.0], 0.8)
+    assert sig.shape == (3, 3) and float(sig[2, 1]) == pytest.approx(0.8) and float(sig[:, [0, 2]].abs().sum()) == 0
+
+
+def test_sigterm_then_resume_reproduces_uninterrupted_run(dataset_path, tmp_path):
+    cfg = _cfg(steps=24, normalisation="per_vertex")
+    a, b = tmp_path / "a", tmp_path / "b"
+    train(dataset_path, a, cfg, progress=False)
+
+    def kill_at_9(info):
+        if info["step"] == 9:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(TrainingInterrupted) as stopped:
+        train(dataset_path, b, cfg, progress=False, callback=kill_at_9)
+    assert stopped.value.step == 9 and stopped.value.checkpoint == b / "checkpoint.pt"
+    assert read_checkpoint(b / "checkpoint.pt")["step"] == 9
+    assert _losses(b)[0] == list(range(1, 10))
+    # a hard kill after the checkpoint leaves extra metric rows: they are dropped on resume
+    with open(b / "metrics.csv", "a") as fh:
+        fh.write("10,9.9,0.001,1,1,\n")
+    train(dataset_path, b, cfg, resume=True, progress=False)
+    sa, la = _losses(a)
+    sb, lb = _losses(b)
+    assert sb == sa == list(range(1, 25))
+    np.testing.assert_allclose(lb, la, rtol=1e-5, atol=0)
+    pa = torch.load(a / "checkpoint.pt", weights_only=True)
+    pb = torch.load(b / "checkpoint.pt", weights_only=True)
+    assert pb["step"] == 24
+    for k in pa["ema"]:
+        torch.testing.assert_close(pb["ema"][k], pa["ema"][k], rtol=1e-5, atol=1e-6)
+
+
+def test_resume_refuses_a_different_model(dataset, tmp_path):
+    train(dataset, tmp_path, _cfg(steps=3), progress=False)
+    other = _cfg(steps=6, model=DenoiserConfig(channels=(4, 8, 8)))
+    with pytest.raises(AnimateMeError, match="same model config"):
+        train(dataset, tmp_path, other, resume=True, progress=False)
+
+
+def test_foreign_and_unreadable_files(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(AnimateMeError, match="junk.pt: expected an animateme checkpoint"):
+        load_model(junk)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, foreign)
+    with pytest.raises(AnimateMeError, match="foreign.pt: expected an animateme checkpoint.*found None"):
+        load_model(foreign)
+    with pytest.raises(AnimateMeError, match="missing.pt: .*no such file"):
+        load_model(tmp_path / "missing.pt")
+
+
+def test_lr_schedule_and_config_io(tmp_path):
+    cfg = TrainConfig(steps=1000, warmup_steps=0)
+    assert learning_rate(cfg, 0) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 1000) == pytest.approx(1e-4)
+    assert 1e-4 < learning_rate(cfg, 500) < 1e-3
+    ex = TrainConfig(steps=1000, warmup_steps=0, lr_schedule="exponential")
+    assert learning_rate(ex, 500) == pytest.approx(np.sqrt(1e-3 * 1e-4))
+    toml = tmp_path / "c.toml"
+    toml.write_text('steps = 77\nbatch_size = 4\n[model]\nchannels = [4, 8, 8]\ntime_embedding = "luo"\n')
+    c = TrainConfig.from_toml(toml, {"steps": 5, "seed": None})
+    assert c.steps == 5 and c.batch_size == 4 and c.model.channels == (4, 8, 8) and c.model.time_embedding == "luo"
+    assert TrainConfig.from_dict(c.to_dict()) == c
+    toml.write_text("stepz = 3\n")
+    with pytest.raises(AnimateMeError, match="stepz"):
+        TrainConfig.from_toml(toml)
+    with pytest.raises(AnimateMeError, match="scaling"):
+        TrainConfig(scaling="weird").validate()
+
+
+def test_cli_train_with_toml_and_overrides(dataset_path, tmp_path, capsys):
+    from animateme.cli import main
+
+    toml = tmp_path / "c.toml"
+    toml.write_text("steps = 50\nbatch_size = 4\nlog_every = 2\nthreads = 1\n"
+                    "[model]\nchannels = [4, 8, 8]\nidentity_dim = 4\ntime_dim = 8\n")
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as ok:
+        main(["train", "--data", str(dataset_path), "--out", str(out), "--config", str(toml), "--steps", "4",
+              "--quiet", "--time-embedding", "luo", "--export", str(tmp_path / "m.pt")])
+    assert ok.value.code in (0, None)
+    d = read_checkpoint(out / "checkpoint.pt")
+    assert d["step"] == 4
+    lm = load_model(tmp_path / "m.pt")
+    assert lm.config.time_embedding == "luo" and lm.config.channels == (4, 8, 8)
+    # --resume without --config reuses the run's own config.json (model [4, 8, 8]); --steps extends
+    with pytest.raises(SystemExit) as ok:
+        main(["train", "--data", str(dataset_path), "--out", str(out), "--resume", "--steps", "6", "--quiet"])
+    assert ok.value.code in (0, None)
+    d = read_checkpoint(out / "checkpoint.pt")
+    assert d["step"] == 6 and '"channels": [4, 8, 8]' in d["model_config"]
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--data", str(tmp_path / "nope.npz"), "--out", str(out)])
+    assert e.value.code == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, data_path, out_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world))
+    cfg = _cfg(steps=6, batch_size=8, checkpoint_every=3)
+
+    def dump(info):
+        if info["step"] == cfg.steps:
+            torch.save({k: v.detach().clone() for k, v in info["model"].state_dict().items()},
+                       os.path.join(out_dir, f"rank{rank}.pt"))
+
+    train(data_path, out_dir, cfg, progress=False, callback=dump)
+
+
+def test_ddp_two_processes_gloo_identical_parameters(dataset_path, tmp_path):
+    import torch.multiprocessing as mp
+
+    mp.spawn(_ddp_worker, args=(2, _free_port(), str(dataset_path), str(tmp_path)), nprocs=2, join=True)
+    p0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    p1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    for k in p0:
+        torch.testing.assert_close(p0[k], p1[k], rtol=0, atol=0)
+    ck = read_checkpoint(tmp_path / "checkpoint.pt")
+    assert ck["step"] == 6 and ck["world_size"] == 2 and len(ck["rng"]["ranks"]) == 2
+    # the two ranks drew different frames (disjoint shards of the batch stream)
+    s0, s1 = (ck["rng"]["ranks"][r]["sampler"] for r in (0, 1))
+    assert not torch.equal(s0, s1)
+    for k in p0:
+        torch.testing.assert_close(ck["model"][k], p0[k], rtol=0, atol=0)
+
+
+def test_thread_tuner_picks_the_faster_count():
+    from animateme.train import _ThreadTuner
+
+    for fast, times in ((1, {1: 1.0, 2: 5.0}), (2, {1: 1.0, 2: 0.5})):
+        tuner, seq = _ThreadTuner(2, period=10), []
+        for i in range(12):
+            n = tuner.threads_for(i)
+            seq.append(n)
+            tuner.record(i, times[n])
+        assert seq[:3] == [1, 1, 2] and tuner.best == fast and seq[3:11] == [fast] * 8
