@@ -169,3 +169,23 @@ def test_denoiser_moves_and_rejects_wrong_vertex_count(template):
     assert y.dtype == torch.float64
     with pytest.raises(ValueError, match="vertices"):
         m(torch.randn(1, n - 1, 3, dtype=torch.float64), torch.tensor([3]), torch.rand(1, 2), None)
+
+
+def test_prior_skip_is_the_gaussian_posterior_mean_of_eps(template):
+    """With the network's output conv zeroed, eps = sqrt(1 - alpha_bar_t) * x_t exactly."""
+    cfg = DenoiserConfig(channels=(8, 16, 16), identity_encoder=False, time_dim=16, index_embedding_dim=4)
+    assert cfg.prior_skip
+    m = Denoiser(template, cfg)
+    with torch.no_grad():
+        m.output_conv.weight.zero_()
+        m.output_conv.bias.zero_()
+    n = template.vertices.shape[0]
+    x = torch.randn(3, n, 3)
+    t = torch.tensor([0, 500, 999])
+    ab = torch.cumprod(1 - torch.linspace(1e-4, 0.02, 1000, dtype=torch.float64), 0)
+    want = (1 - ab[t]).sqrt().float().view(-1, 1, 1) * x
+    assert torch.allclose(m(x, t, torch.zeros(3, cfg.signal_dim), torch.zeros(3, n, 3)), want, atol=1e-6)
+    # configs saved before the option existed rebuild without it
+    old = cfg.to_dict()
+    old.pop("prior_skip")
+    assert DenoiserConfig.from_dict(old).prior_skip is False

@@ -114,6 +114,12 @@ class DenoiserConfig:
     identity_encoder: spiral encoder of the (normalised) neutral mesh at the coarse levels
         (from identity_level down), its code (identity_dim) concatenated into c.
     neutral_input: also feed the normalised neutral per vertex as 3 extra input channels.
+    prior_skip: predict eps = sqrt(1 - alpha_bar_t) * x_t + network(...). The first term is the exact
+        E[eps | x_t] under a unit-Gaussian prior on the (normalised) deformation, so the network only
+        learns the residual. Without it the network must reproduce x_t through its narrow level-0
+        path at high t, where any error is amplified by 1/sqrt(alpha_bar_t) (~150x at t = T-1) into
+        the clean estimate; on the synthetic face that left a few low-degree boundary vertices
+        diverging by centimetres during sampling.
     index_embedding_dim: learnable per-vertex embedding (level 0) added as input features (0 = off);
         it is concatenated to the input channels, evaluated as its own batch-free spiral conv whose
         [N, C0] result is added to the input conv's output (identical maths, B times cheaper).
@@ -133,6 +139,7 @@ class DenoiserConfig:
     neutral_input: bool = True
     index_embedding_dim: int = 8
     activation: str = "silu"
+    prior_skip: bool = True
     diffusion_steps: int = 1000
     beta_start: float = 1e-4
     beta_end: float = 0.02
@@ -153,6 +160,8 @@ class DenoiserConfig:
 
             raise AnimateMeError(f"model config: unknown field(s) {unknown}; expected some of {sorted(names)}")
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        # configs are always saved complete; one without prior_skip predates it (trained without)
+        kw.setdefault("prior_skip", False)
         return cls(**kw)
 
 
@@ -337,6 +346,9 @@ class Denoiser(nn.Module):
         with torch.no_grad():
             self.output_conv.weight.mul_(0.1)
             self.output_conv.bias.zero_()
+        betas = torch.linspace(cfg.beta_start, cfg.beta_end, cfg.diffusion_steps, dtype=torch.float64)
+        prior = (1.0 - torch.cumprod(1.0 - betas, 0)).sqrt().float() if cfg.prior_skip else torch.zeros(0)
+        self.register_buffer("prior_coef", prior, persistent=False)
 
     # ----------------------------------------------------------------------------------------
     def condition(self, t: torch.Tensor, signal: torch.Tensor, neutral_vm: torch.Tensor | None) -> torch.Tensor:
@@ -381,8 +393,10 @@ class Denoiser(nn.Module):
             h = torch.cat([h, skips[l]], dim=2)
             for blk in self.dec[l]:
                 h = blk(h, c)
-        out = self.output_conv(h)  # [N, B, 3]
-        return out.transpose(0, 1)
+        out = self.output_conv(h).transpose(0, 1)  # [B, N, 3]
+        if self.config.prior_skip:
+            out = out + self.prior_coef[t.long()].view(-1, 1, 1).to(out.dtype) * x_t
+        return out
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -1,0 +1,111 @@
+"""Benchmark: samplers on the shipped model, measured in one run.
+
+For K = 40 frames of the ~5,000-vertex synthetic face it prints, per sampler, the sequential
+network calls, the frame-evaluations (batch x steps), the wall time of one animation, and the
+specificity (mm) against held-out ground truth (the held-out animation's own neutral,
+progression and extremeness; the same items and seeds for every sampler, so the comparison is
+paired). Then the ratios the issue asks for:
+
+- consistent vs batched independent wall time (target >= 2.2x faster),
+- ddim-50 vs consistent wall time (target >= 10x faster) with specificity within 10%,
+- the fastest sampler that keeps the specificity within 10%: one animation in < 2 s.
+
+    python benchmarks/bench_sampling.py --data data/prepared.npz [--ckpt CKPT] [--items 4]
+        [--samplers independent,consistent,ddim-100,ddim-50,ddim-25] [--threads 2]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from animateme.data.prepare import PreparedDataset
+from animateme.diffusion import SamplerStats
+from animateme.generate import load_checkpoint, sample_deformations
+
+
+def parse_sampler(spec: str) -> tuple[str, int | None]:
+    if spec.startswith("ddim"):
+        _, _, n = spec.partition("-")
+        return "ddim", int(n or 50)
+    return spec, None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--ckpt", default=None, help="default: the shipped model")
+    ap.add_argument("--items", type=int, default=4, help="held-out animations for specificity")
+    ap.add_argument("--samplers", default="independent,consistent,ddim-100,ddim-50,ddim-25")
+    ap.add_argument("--spec-samplers", default=None,
+                    help="samplers whose specificity is measured on all items (default: all); others on 1 item")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    ds = PreparedDataset.load(args.data)
+    model = load_checkpoint(args.ckpt)
+    test = np.asarray(ds.test_indices)
+    # spread the items over classes: one per class, round-robin over test subjects
+    order = sorted(test, key=lambda a: (ds.label[a], ds.subject[a]))
+    items = []
+    for c in range(len(ds.classes)):
+        cand = [a for a in order if ds.label[a] == c]
+        if cand:
+            items.append(cand[len(items) % len(cand)])
+    items = items[: args.items]
+    signals = ds.expression_signal("global")
+    samplers = [s.strip() for s in args.samplers.split(",") if s.strip()]
+    spec_set = set(samplers if args.spec_samplers is None else args.spec_samplers.split(","))
+    K = ds.deformations.shape[1]
+    print(f"model: {model.path or 'shipped'}; K={K}, N={ds.deformations.shape[2]}, threads {torch.get_num_threads()}, "
+          f"{len(items)} held-out items")
+    rows = {}
+    for spec in samplers:
+        name, steps = parse_sampler(spec)
+        errs, times = [], []
+        use = items if spec in spec_set else items[:1]
+        for j, a in enumerate(use):
+            st = SamplerStats()
+            t0 = time.perf_counter()
+            d = sample_deformations(model, ds.neutral[a], signals[a], samples=1, seed=1000 + j, sampler=name,
+                                    steps=steps, stats=st)
+            times.append(time.perf_counter() - t0)
+            err = np.linalg.norm(d[0] - ds.deformations[a], axis=-1).mean() * 1000.0
+            errs.append(float(err))
+        rows[spec] = {"network_calls": st.network_calls, "frame_evaluations": st.frame_evaluations,
+                      "seconds": float(np.median(times)), "specificity_mm": float(np.mean(errs)),
+                      "items": len(use)}
+        r = rows[spec]
+        print(f"{spec:<12} calls {r['network_calls']:>6}  frame-evals {r['frame_evaluations']:>6}  "
+              f"time {r['seconds']:8.2f} s  specificity {r['specificity_mm']:.3f} mm ({r['items']} items)")
+
+    def ratio(a, b):
+        return rows[a]["seconds"] / rows[b]["seconds"] if a in rows and b in rows else float("nan")
+
+    if "independent" in rows and "consistent" in rows:
+        print(f"consistent speed-up over batched independent: {ratio('independent', 'consistent'):.2f}x (target >= 2.2x)")
+    if "consistent" in rows:
+        base = rows["consistent"]["specificity_mm"]
+        for spec in rows:
+            if spec.startswith("ddim"):
+                rel = rows[spec]["specificity_mm"] / base
+                print(f"{spec}: {ratio('consistent', spec):.1f}x faster than consistent, specificity "
+                      f"{rel:.3f}x of consistent's (target >= 10x at ddim-50, within 1.10x)")
+        keep = [s for s in rows if rows[s]["specificity_mm"] <= 1.10 * base]
+        fastest = min(keep, key=lambda s: rows[s]["seconds"])
+        print(f"fastest sampler within 10% of consistent's specificity: {fastest}, "
+              f"{rows[fastest]['seconds']:.2f} s per 40-frame animation (target < 2 s)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
