@@ -55,9 +55,11 @@ def test_generate_writes_every_output(trained, tmp_path):
     assert len(list((out / "sample_001").glob("frame_*.ply"))) == 6
     base, targets, faces, times = read_glb_morph_targets(out / "animation.glb")
     assert targets.shape == (6, N, 3) and np.allclose(targets, res.animations[0], atol=1e-6)
-    frames = iio.imread(out / "preview.gif", index=None)
-    assert frames.shape[0] == 6 and frames.shape[2] > frames.shape[1]  # two samples side by side
-    assert (out / "preview.mp4").stat().st_size > 0
+    video = iio.imread(out / "preview.mp4")
+    assert video.shape[0] == 6 and video.shape[2] > video.shape[1]  # two samples side by side
+    gif = iio.imread(out / "preview.gif", index=None)  # (pillow merges identical consecutive frames)
+    assert 1 <= gif.shape[0] <= 6 and abs(gif.shape[2] - video.shape[2]) <= 1
+    assert (out / "preview.gif").stat().st_size > 0
     assert not any(p.name.startswith(".staging") for p in out.iterdir())
 
 

@@ -19,8 +19,9 @@ from . import data as _data  # noqa: E402
 from . import train as _train  # noqa: E402
 from . import generate as _generate  # noqa: E402
 from . import evaluate as _evaluate  # noqa: E402
+from . import texture as _texture  # noqa: E402
 
-for _mod in (_data, _train, _generate, _evaluate):
+for _mod in (_data, _train, _generate, _evaluate, _texture):
     _mod.register(app)
 
 

@@ -24,7 +24,8 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
         sampler: str = typer.Option("consistent", help="consistent | independent | shared | ddim."),
         steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler; default 50)."),
-        branch_step: int = typer.Option(400, help="Branch step t_s of consistent noise sampling."),
+        branch_step: int = typer.Option(900, help="Branch step t_s of consistent noise sampling "
+                                        "(the paper's 400 under-expresses with our normalisation; see README)."),
         eta: float = typer.Option(0.0, help="DDIM stochasticity (0 = deterministic)."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         subject: Optional[str] = typer.Option(None, help="Use this subject's neutral from --data."),

@@ -21,7 +21,8 @@ import numpy as np
 from ..errors import AnimateMeError
 from ..utils import atomic_path
 
-__all__ = ["write_animated_glb", "read_glb_morph_targets", "decode_accessor"]
+__all__ = ["write_animated_glb", "read_glb_morph_targets", "decode_accessor", "write_textured_glb",
+           "read_textured_glb"]
 
 _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32,
               5126: np.float32}
@@ -234,3 +235,162 @@ def read_glb_morph_targets(path):
         if len(times):
             break
     return base, targets, faces, times
+
+
+# ----------------------------------------------------------------------------- textured flipbook
+def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, normals: bool = True,
+                       name: str = "animateme") -> Path:
+    """Write a textured animation as a .glb "flipbook": per frame its own mesh and texture.
+
+    frames float [K,N,3] metres; faces int [F,3]; uv float [N,2] in [0,1] (v up, OBJ convention;
+    written as glTF TEXCOORD_0 = (u, 1 - v)); textures uint8 [K,H,W,3] (one per frame) or
+    [H,W,3] (shared). Layout: one buffer; shared ``indices`` and ``TEXCOORD_0`` accessors; K
+    meshes (POSITION and optional smooth NORMAL of frame k, material k whose
+    ``baseColorTexture`` is the embedded PNG of frame k), K nodes under a root node, and one
+    animation whose STEP ``scale`` channels show node k (scale 1) during [k/fps, (k+1)/fps) and
+    hide the others (scale 0) -- every glTF viewer plays it; texture changes (wrinkles, mouth
+    interior) are animated along with the geometry. Written atomically; returns the path.
+    """
+    import pygltflib as g
+
+    from .meshes import _png_bytes
+
+    path = Path(path)
+    fr, f = _check_inputs(frames, faces)
+    k, n, _ = fr.shape
+    fps = float(fps)
+    if not (math.isfinite(fps) and fps > 0):
+        raise AnimateMeError(f"fps: expected a positive number, found {fps}")
+    t = np.asarray(uv, dtype=np.float64)
+    if t.shape != (n, 2) or not np.all(np.isfinite(t)):
+        raise AnimateMeError(f"uv: expected finite float [{n},2], found shape {list(t.shape)}")
+    tex = np.asarray(textures)
+    shared = tex.ndim == 3
+    if shared:
+        tex = tex[None]
+    if tex.ndim != 4 or tex.shape[-1] != 3 or tex.shape[0] not in (1, k):
+        raise AnimateMeError(f"textures: expected [K,H,W,3] with K={k} or one [H,W,3], found shape "
+                             f"{list(np.shape(textures))}")
+
+    blob = bytearray()
+    buffer_views: list = []
+    accessors: list = []
+
+    def view(raw: bytes, target=None) -> int:
+        while len(blob) % 4:
+            blob.append(0)
+        bv = g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(raw))
+        if target is not None:
+            bv.target = target
+        blob.extend(raw)
+        buffer_views.append(bv)
+        return len(buffer_views) - 1
+
+    def add(arr: np.ndarray, atype: str, ctype: int, target, minmax: bool) -> int:
+        arr = np.ascontiguousarray(arr)
+        bvi = view(arr.tobytes(), target)
+        count = arr.shape[0]
+        acc = g.Accessor(bufferView=bvi, byteOffset=0, componentType=ctype, count=int(count), type=atype)
+        if minmax:
+            flat = arr.reshape(count, -1)
+            acc.min = [float(x) for x in flat.min(axis=0)]
+            acc.max = [float(x) for x in flat.max(axis=0)]
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    idx = add(f.reshape(-1).astype(np.uint32), "SCALAR", g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER, True)
+    tc = np.stack([t[:, 0], 1.0 - t[:, 1]], 1).astype(np.float32)
+    tc_acc = add(tc, "VEC2", g.FLOAT, g.ARRAY_BUFFER, False)
+    images, textures_g, materials, meshes, nodes = [], [], [], [], []
+    for i in range(tex.shape[0]):
+        images.append(g.Image(bufferView=view(_png_bytes(tex[i])), mimeType="image/png", name=f"texture_{i:03d}"))
+        textures_g.append(g.Texture(sampler=0, source=i))
+        materials.append(g.Material(
+            name=f"skin_{i:03d}",
+            pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorTexture=g.TextureInfo(index=i),
+                                                        metallicFactor=0.0, roughnessFactor=0.6),
+            doubleSided=False))
+    for i in range(k):
+        attrs = g.Attributes(POSITION=add(fr[i], "VEC3", g.FLOAT, g.ARRAY_BUFFER, True), TEXCOORD_0=tc_acc)
+        if normals:
+            attrs.NORMAL = add(_vertex_normals(fr[i], f), "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
+        prim = g.Primitive(attributes=attrs, indices=idx, material=0 if shared else i, mode=g.TRIANGLES)
+        meshes.append(g.Mesh(name=f"frame_{i:03d}", primitives=[prim]))
+        nodes.append(g.Node(mesh=i, name=f"frame_{i:03d}", scale=[1.0, 1.0, 1.0] if i == 0 else [0.0, 0.0, 0.0]))
+    root = g.Node(name=name, children=list(range(1, k + 1)))
+    times = (np.arange(k, dtype=np.float64) / fps).astype(np.float32)
+    t_acc = add(times, "SCALAR", g.FLOAT, None, True)
+    samplers, channels = [], []
+    for i in range(k):
+        sc = np.zeros((k, 3), np.float32)
+        sc[i] = 1.0
+        samplers.append(g.AnimationSampler(input=t_acc, output=add(sc, "VEC3", g.FLOAT, None, False),
+                                           interpolation="STEP"))
+        channels.append(g.AnimationChannel(sampler=i, target=g.AnimationChannelTarget(node=i + 1, path="scale")))
+    while len(blob) % 4:
+        blob.append(0)
+    gltf = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="animateme"),
+        scene=0,
+        scenes=[g.Scene(nodes=[0])],
+        nodes=[root] + nodes,
+        meshes=meshes,
+        materials=materials,
+        textures=textures_g,
+        images=images,
+        samplers=[g.Sampler(magFilter=9729, minFilter=9729, wrapS=33071, wrapT=33071)],
+        accessors=accessors,
+        bufferViews=buffer_views,
+        buffers=[g.Buffer(byteLength=len(blob))],
+        animations=[g.Animation(name="expression", samplers=samplers, channels=channels)],
+        extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f)), "kind": "textured-flipbook"},
+    )
+    gltf.set_binary_blob(bytes(blob))
+    with atomic_path(path) as tmp:
+        gltf.save_binary(str(tmp))
+    return path
+
+
+def read_textured_glb(path) -> dict:
+    """Decode a .glb written by :func:`write_textured_glb`.
+
+    Returns dict(frames float32 [K,N,3], faces int64 [F,3], uv float32 [N,2] (v up),
+    textures uint8 [K,H,W,3] (the texture each frame's material shows), times float32 [K]).
+    """
+    import io
+
+    import pygltflib as g
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateMeError(f"{path}: expected a .glb file, found nothing")
+    try:
+        gltf = g.GLTF2().load_binary(str(path))
+    except Exception as e:  # noqa: BLE001
+        raise AnimateMeError(f"{path}: expected a glTF binary, found unreadable data ({type(e).__name__})") from None
+    blob = gltf.binary_blob()
+    if not gltf.meshes or blob is None:
+        raise AnimateMeError(f"{path}: expected meshes with a binary buffer, found none")
+    imgs = []
+    for im in gltf.images or []:
+        bv = gltf.bufferViews[im.bufferView]
+        raw = blob[(bv.byteOffset or 0):(bv.byteOffset or 0) + bv.byteLength]
+        with Image.open(io.BytesIO(raw)) as pim:
+            imgs.append(np.asarray(pim.convert("RGB"), np.uint8).copy())
+    frames, texs = [], []
+    faces = uv = None
+    for m in gltf.meshes:
+        prim = m.primitives[0]
+        frames.append(decode_accessor(gltf, blob, prim.attributes.POSITION).astype(np.float32))
+        if faces is None:
+            faces = decode_accessor(gltf, blob, prim.indices).astype(np.int64).reshape(-1, 3)
+            tc = decode_accessor(gltf, blob, prim.attributes.TEXCOORD_0).astype(np.float32)
+            uv = np.stack([tc[:, 0], 1.0 - tc[:, 1]], 1)
+        mat = gltf.materials[prim.material]
+        src = gltf.textures[mat.pbrMetallicRoughness.baseColorTexture.index].source
+        texs.append(imgs[src])
+    times = np.zeros(0, np.float32)
+    if gltf.animations:
+        times = decode_accessor(gltf, blob, gltf.animations[0].samplers[0].input).astype(np.float32)
+    return {"frames": np.stack(frames), "faces": faces, "uv": uv, "textures": np.stack(texs), "times": times}

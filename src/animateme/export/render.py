@@ -29,6 +29,7 @@ __all__ = [
     "tile",
     "write_video",
     "DEFAULT_COLOR",
+    "sample_texture",
 ]
 
 DEFAULT_COLOR = (0.8, 0.68, 0.6)
@@ -254,7 +255,7 @@ def _check_faces(faces, n: int) -> np.ndarray:
 
 def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color=DEFAULT_COLOR,
                   background=(1.0, 1.0, 1.0), vertex_colors=None, cull_backfaces: bool = True,
-                  supersample: int = 1) -> np.ndarray:
+                  supersample: int = 1, uv=None, texture=None) -> np.ndarray:
     """Render meshes from the fixed front camera.
 
     vertices: float [B,N,3] (or [N,3]) in metres; faces: int [F,3] (CCW seen from outside);
@@ -262,7 +263,11 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
     ``camera_for(vertices[0])``, shared by all B meshes); color: RGB of the surface;
     background: RGB; vertex_colors: float [N,3] or [B,N,3] in [0,1] replacing ``color``
     (e.g. :func:`colormap_values`); supersample: render at ``supersample`` x resolution and
-    box-filter down (anti-aliasing; costs ~supersample² time).
+    box-filter down (anti-aliasing; costs ~supersample² time);
+    uv: float [N,2] texture coordinates in [0,1] (u right, v UP, the OBJ convention; image row 0
+    is v = 1) and texture: an image [Ht,Wt,3] or one per mesh [B,Ht,Wt,3] (uint8, or float in
+    [0,1]): the albedo is looked up per pixel (bilinear, edge-clamped) at the interpolated uv,
+    replacing ``color`` / ``vertex_colors``.
     Returns uint8 [B,H,W,3].
     """
     v = np.asarray(vertices)
@@ -296,6 +301,8 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
         if vc.max(initial=0) > 1.0 + 1e-6:
             vc = vc / 255.0
         vc = np.clip(vc, 0, 1)
+
+    tex_uv, tex = _check_texture(uv, texture, n, b)
 
     H, W = h * ss, w * ss
     scale = min(H, W) / camera.extent
@@ -341,7 +348,10 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
             ndh = np.clip(nrm @ half, 0, None)
             diffuse = _AMBIENT + _KEY * ndl + _FILL * ndf
             spec = _SPECULAR * ndh ** _SHININESS
-            if vc is None:
+            if tex is not None:
+                puv = l0[:, None] * tex_uv[a] + l1[:, None] * tex_uv[bb] + l2[:, None] * tex_uv[c]
+                albedo = sample_texture(tex[i if tex.shape[0] > 1 else 0], puv)
+            elif vc is None:
                 albedo = base_col[None, :]
             else:
                 vci = vc[i if vc.shape[0] > 1 else 0]
@@ -355,6 +365,52 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
         if len(cov) == 0:
             out[i] = bg8
     return out
+
+
+def _check_texture(uv, texture, n: int, b: int):
+    """Validate the ``uv`` [N,2] / ``texture`` [Ht,Wt,3] | [B,Ht,Wt,3] pair of render_meshes;
+    returns (uv float64 [N,2], texture float64 [1|B,Ht,Wt,3] in [0,1]) or (None, None)."""
+    if uv is None and texture is None:
+        return None, None
+    if uv is None or texture is None:
+        raise AnimateMeError("uv/texture: expected both (per-vertex uv [N,2] and an image), found only "
+                             + ("uv" if texture is None else "texture"))
+    u = np.asarray(uv, dtype=np.float64)
+    if u.shape != (n, 2) or not np.all(np.isfinite(u)):
+        raise AnimateMeError(f"uv: expected finite float [{n},2], found shape {list(np.shape(uv))}")
+    t = np.asarray(texture)
+    if t.ndim == 3:
+        t = t[None]
+    if t.ndim != 4 or t.shape[-1] != 3 or t.shape[0] not in (1, b) or t.shape[1] < 1 or t.shape[2] < 1:
+        raise AnimateMeError(f"texture: expected an image [H,W,3] or [B,H,W,3] with B={b}, found shape "
+                             f"{list(np.shape(texture))}")
+    if t.dtype == np.uint8:
+        t = t.astype(np.float64) / 255.0
+    else:
+        t = np.asarray(t, dtype=np.float64)
+        if not np.all(np.isfinite(t)):
+            raise AnimateMeError("texture: expected finite values, found NaN/inf")
+        if t.max(initial=0) > 1.0 + 1e-6:
+            t = t / 255.0
+        t = np.clip(t, 0.0, 1.0)
+    return u, t
+
+
+def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of ``texture`` float [Ht,Wt,C] at ``uv`` [P,2] (u right, v up; texel
+    centres at ((j+0.5)/Wt, 1-(i+0.5)/Ht), clamped at the edges) -> float [P,C]."""
+    th, tw = texture.shape[:2]
+    x = np.clip(uv[:, 0] * tw - 0.5, 0.0, tw - 1.0)
+    y = np.clip((1.0 - uv[:, 1]) * th - 0.5, 0.0, th - 1.0)
+    x0 = np.floor(x).astype(np.int64)
+    y0 = np.floor(y).astype(np.int64)
+    x1 = np.minimum(x0 + 1, tw - 1)
+    y1 = np.minimum(y0 + 1, th - 1)
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    top = texture[y0, x0] * (1 - fx) + texture[y0, x1] * fx
+    bot = texture[y1, x0] * (1 - fx) + texture[y1, x1] * fx
+    return top * (1 - fy) + bot * fy
 
 
 # ------------------------------------------------------------------------------------------ tiling

@@ -1,0 +1,137 @@
+"""CLI commands of the textured extension: `animateme synth-texture`, `animateme train-texture`,
+`animateme generate-texture`. Parsing only; the logic is in :mod:`animateme.texture`."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Attach the texture commands to the main app."""
+
+    @app.command("synth-texture")
+    def synth_texture_cmd(
+        data: Path = typer.Argument(..., help="CoMA-layout dataset root (e.g. from `animateme data synth`)."),
+        size: int = typer.Option(128, "--size", help="Texture size in pixels (128; 256 an option)."),
+        seed: int = typer.Option(0, "--seed", help="Appearance seed (skin tones etc. per subject)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Rewrite existing textures."),
+    ) -> None:
+        """Add procedural textures (a PNG beside every frame's PLY) to a synthetic dataset."""
+        from ..texture.synth import synthesize_texture_dataset
+
+        meta = synthesize_texture_dataset(data, size=size, seed=seed, overwrite=overwrite)
+        typer.echo(f"{meta['files_written']} textures ({size}x{size}, {len(meta['subjects'])} subjects, "
+                   f"uv {meta['uv_method']}) in {meta['time_s']:.1f} s -> {data}")
+
+    @app.command("train-texture")
+    def train_texture_cmd(
+        data: Path = typer.Option(..., "--data", help="CoMA-layout dataset root with a texture per frame."),
+        out: Path = typer.Option(..., "--out", help="Run folder (autoencoder.pt, texture.pt, train_log.json)."),
+        steps: Optional[int] = typer.Option(None, "--steps", help="LDM steps (and autoencoder steps unless --ae-steps)."),
+        ae_steps: Optional[int] = typer.Option(None, "--ae-steps", help="Autoencoder steps."),
+        stage: str = typer.Option("all", "--stage", help="all | ae | ldm (ldm reuses OUT/autoencoder.pt)."),
+        size: int = typer.Option(128, "--size", help="Texture size (128; 256 an option)."),
+        frames: int = typer.Option(40, "--frames", help="Frames per prepared animation K."),
+        batch_size: Optional[int] = typer.Option(None, "--batch-size", help="LDM frames per step."),
+        lr: Optional[float] = typer.Option(None, "--lr", help="LDM learning rate."),
+        textures: Optional[Path] = typer.Option(None, "--textures",
+                                                help="Texture root <subject>/<expression>/ (default: beside the PLYs)."),
+        test_subjects: Optional[str] = typer.Option(None, "--test-subjects", help="Comma-separated held-out subjects."),
+        residual: bool = typer.Option(True, "--residual/--no-residual",
+                                      help="Diffuse latent residuals z_k - z_0 (default) or latents z_k."),
+        device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda when present)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch."),
+        seed: int = typer.Option(0, "--seed"),
+        quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
+    ) -> None:
+        """Train the texture model: the autoencoder on all textures, then the LDM one frame at a time."""
+        from ..texture.train import TextureTrainConfig, train_texture
+
+        if threads:
+            import torch
+
+            torch.set_num_threads(int(threads))
+        kw = dict(size=size, frames=frames, residual=residual, device=device, seed=seed,
+                  test_subjects=test_subjects)
+        if steps is not None:
+            kw["ldm_steps"] = steps
+            kw["ae_steps"] = steps
+        if ae_steps is not None:
+            kw["ae_steps"] = ae_steps
+        if batch_size is not None:
+            kw["ldm_batch"] = batch_size
+        if lr is not None:
+            kw["ldm_lr"] = lr
+        cfg = TextureTrainConfig(**kw)
+
+        def progress(name, i, n, row):
+            if not quiet:
+                loss = row.get("loss", row.get("l1"))
+                typer.echo(f"[{name}] {i}/{n} loss {loss:.4f} ({row['time_s']:.0f} s)")
+
+        s = train_texture(data, out, cfg, stage=stage, texture_root=textures, progress=progress)
+        typer.echo(f"trained on {s['data']['train']} animations ({s['data']['test']} held out) in "
+                   f"{s['total_s']:.0f} s -> {s.get('checkpoint') or s.get('autoencoder')}")
+
+    @app.command("generate-texture")
+    def generate_texture_cmd(
+        ckpt: Path = typer.Option(..., "--ckpt", help="Texture checkpoint (OUT/texture.pt of train-texture)."),
+        animation: Optional[Path] = typer.Option(None, "--animation",
+                                                 help="animation.npz of `animateme generate` (default: generate one)."),
+        neutral_texture: Optional[Path] = typer.Option(None, "--neutral-texture",
+                                                       help="Neutral texture image (default: procedural)."),
+        skin: int = typer.Option(0, "--skin", help="Skin seed of the procedural neutral texture."),
+        expression: str = typer.Option("high_smile", "--expression", "-e", help="When generating the geometry."),
+        intensity: float = typer.Option(1.0, "--intensity", "-i"),
+        frames: int = typer.Option(40, "--frames", "-k"),
+        geometry_ckpt: Optional[Path] = typer.Option(None, "--geometry-ckpt", help="Geometry model (default: shipped)."),
+        sampler: str = typer.Option("consistent", help="consistent | ddim | independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler)."),
+        branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
+        geometry_branch_step: int = typer.Option(400, help="Geometry branch step (when generating it)."),
+        seed: int = typer.Option(0, help="Noise seed."),
+        out: Path = typer.Option(Path("out_textured"), "--out", "-o"),
+        size: int = typer.Option(256, "--render-size", help="Preview video size."),
+        no_video: bool = typer.Option(False, "--no-video"),
+        device: Optional[str] = typer.Option(None, help="cpu | cuda."),
+    ) -> None:
+        """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
+        import numpy as np
+
+        from ..errors import AnimateMeError
+        from ..texture.generate import generate_textured
+
+        formats = ["obj", "glb", "png"] + ([] if no_video else ["mp4"])
+        if animation is not None:
+            if not animation.is_file():
+                raise AnimateMeError(f"{animation}: expected an animation.npz, found no such file")
+            with np.load(animation, allow_pickle=False) as z:
+                if "animations" not in z or "faces" not in z:
+                    raise AnimateMeError(f"{animation}: expected arrays 'animations' and 'faces', found "
+                                         f"{', '.join(z.files)}")
+                anims, faces = z["animations"], z["faces"]
+                sig = z["signal"] if "signal" in z else None
+                import json
+
+                meta = json.loads(str(z["metadata"])) if "metadata" in z else {}
+            from types import SimpleNamespace
+
+            geo = SimpleNamespace(animations=anims, faces=faces, signal=sig, metadata=meta)
+        else:
+            from ..generate import generate
+
+            geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps,
+                           branch_step=geometry_branch_step, seed=seed,
+                           checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device)
+        nt = str(neutral_texture) if neutral_texture else skin
+        res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt), sampler=sampler, steps=steps,
+                                branch_step=branch_step, seed=seed, device=device, out=out, formats=formats,
+                                render_size=size)
+        m = res.metadata
+        typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
+                   f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
+        for kind, paths in res.files.items():
+            shown = paths[0] + (f" (+{len(paths) - 1} more)" if len(paths) > 1 else "")
+            typer.echo(f"  {kind:<8} {shown}")

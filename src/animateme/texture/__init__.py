@@ -1,0 +1,39 @@
+"""animateme.texture: the paper's §4.2 textured extension.
+
+- :mod:`.uv` — UV layout of the face topology (+ the mouth-interior fill and atlas), rasterising
+  per-vertex values into UV;
+- :mod:`.synth` — procedural per-subject albedo textures whose appearance follows each frame's
+  geometry (wrinkles from strain, mouth interior and teeth from the opening); PNG writer/reader;
+- :mod:`.autoencoder` — a small KL autoencoder (diffusers ``AutoencoderKL``, from scratch);
+- :mod:`.ldm` — the latent diffusion denoiser (diffusers ``UNet2DConditionModel``; neutral latent
+  concatenated, label/intensity by cross-attention) and checkpoints;
+- :mod:`.train` — ``train_texture`` (autoencoder, then LDM one frame at a time);
+- :mod:`.generate` — ``sample_textures`` (the geometry's consistent noise sampler) and
+  ``generate_textured`` (textured OBJ+MTL+PNG, flipbook GLB, MP4);
+- :mod:`.metrics` — ``texture_metrics`` (PSNR per frame, temporal flicker).
+
+``diffusers`` is needed only for the models; it is imported lazily.
+"""
+from __future__ import annotations
+
+__all__ = ["generate_textured", "sample_textures", "train_texture", "texture_metrics",
+           "synthesize_textures", "synthesize_texture_dataset", "read_texture_sequence",
+           "load_texture_model", "layout_for_mesh"]
+
+
+def __getattr__(name):
+    if name in ("generate_textured", "sample_textures"):
+        from . import generate as m
+    elif name == "train_texture":
+        from . import train as m
+    elif name == "texture_metrics":
+        from . import metrics as m
+    elif name in ("synthesize_textures", "synthesize_texture_dataset", "read_texture_sequence"):
+        from . import synth as m
+    elif name == "load_texture_model":
+        from . import ldm as m
+    elif name == "layout_for_mesh":
+        from . import uv as m
+    else:
+        raise AttributeError(f"module 'animateme.texture' has no attribute {name!r}")
+    return getattr(m, name)

@@ -1,0 +1,227 @@
+"""The texture autoencoder: a small KL-regularised ``diffusers.AutoencoderKL`` trained from scratch.
+
+Images are uint8 [B,H,W,3] outside and float [-1,1] [B,3,H,W] inside; latents are the encoder's
+posterior mean (or a sample) times ``latent_scale`` (1 / std of the training latents, like
+Stable Diffusion's 0.18215), so the diffusion model sees latents of about unit variance.
+With ``block_out_channels`` of length L the latent is ``latent_channels x H/2^(L-1) x W/2^(L-1)``
+(default (32, 64, 64): 4 x 32 x 32 for 128 x 128 textures).
+
+``diffusers`` is imported lazily (only when a model is built), so the geometry package works
+without it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import AnimateMeError
+
+__all__ = ["AEConfig", "TextureAutoencoder", "train_autoencoder", "images_to_tensor", "tensor_to_images",
+           "require_diffusers"]
+
+
+def require_diffusers():
+    """Import diffusers or raise a one-line AnimateMeError saying how to install it."""
+    try:
+        import diffusers  # noqa: F401
+    except ImportError:
+        raise AnimateMeError("diffusers: expected the 'diffusers' package for the texture models "
+                             "(pip install diffusers), found it missing") from None
+    import diffusers
+
+    return diffusers
+
+
+@dataclass
+class AEConfig:
+    """Architecture and training of the texture autoencoder (saved as JSON in checkpoints)."""
+
+    size: int = 128
+    block_out_channels: tuple = (32, 64, 64)
+    latent_channels: int = 4
+    layers_per_block: int = 1
+    norm_num_groups: int = 16
+    kl_weight: float = 1e-6
+    l2_weight: float = 1.0
+    lr: float = 1e-3
+    batch_size: int = 8
+    steps: int = 2000
+    warmup: int = 50
+
+    def __post_init__(self):
+        self.block_out_channels = tuple(int(c) for c in self.block_out_channels)
+        self.validate()
+
+    def validate(self):
+        def bad(name, expected):
+            raise AnimateMeError(f"AEConfig.{name}: expected {expected}, found {getattr(self, name)!r}")
+
+        if int(self.size) < 8 or int(self.size) & (int(self.size) - 1):
+            bad("size", "a power of two >= 8")
+        if not self.block_out_channels or any(c < 1 for c in self.block_out_channels):
+            bad("block_out_channels", "positive channel counts")
+        if any(c % int(self.norm_num_groups) for c in self.block_out_channels):
+            bad("norm_num_groups", "a divisor of every block's channels")
+        if int(self.size) >> (len(self.block_out_channels) - 1) < 2:
+            bad("block_out_channels", "fewer blocks for this texture size")
+        if int(self.latent_channels) < 1:
+            bad("latent_channels", "an integer >= 1")
+        if int(self.steps) < 0 or int(self.batch_size) < 1:
+            bad("steps", "steps >= 0 and batch_size >= 1")
+
+    @property
+    def downsample(self) -> int:
+        return 2 ** (len(self.block_out_channels) - 1)
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        s = int(self.size) // self.downsample
+        return (int(self.latent_channels), s, s)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["block_out_channels"] = list(self.block_out_channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AEConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+def images_to_tensor(images, device=None) -> torch.Tensor:
+    """uint8 [B,H,W,3] -> float32 [B,3,H,W] in [-1,1]."""
+    a = torch.as_tensor(np.ascontiguousarray(images))
+    if a.dim() == 3:
+        a = a[None]
+    x = a.to(device=device, dtype=torch.float32).permute(0, 3, 1, 2) / 127.5 - 1.0
+    return x.contiguous()
+
+
+def tensor_to_images(x: torch.Tensor) -> np.ndarray:
+    """float [B,3,H,W] in [-1,1] -> uint8 [B,H,W,3]."""
+    y = ((x.detach().float().clamp(-1, 1) + 1.0) * 127.5).round().to(torch.uint8)
+    return y.permute(0, 2, 3, 1).cpu().numpy()
+
+
+class TextureAutoencoder(nn.Module):
+    """AutoencoderKL + the latent scale. ``encode(x [-1,1] [B,3,H,W]) -> z [B,C,h,w]`` (scaled),
+    ``decode(z) -> x``."""
+
+    def __init__(self, config: AEConfig):
+        super().__init__()
+        diffusers = require_diffusers()
+        self.config = config
+        n = len(config.block_out_channels)
+        self.vae = diffusers.AutoencoderKL(
+            in_channels=3, out_channels=3,
+            down_block_types=("DownEncoderBlock2D",) * n, up_block_types=("UpDecoderBlock2D",) * n,
+            block_out_channels=tuple(config.block_out_channels), layers_per_block=int(config.layers_per_block),
+            latent_channels=int(config.latent_channels), norm_num_groups=int(config.norm_num_groups),
+            sample_size=int(config.size))
+        self.register_buffer("latent_scale", torch.tensor(1.0))
+
+    def posterior(self, x: torch.Tensor):
+        return self.vae.encode(x).latent_dist
+
+    def encode(self, x: torch.Tensor, sample: bool = False, generator=None) -> torch.Tensor:
+        post = self.posterior(x)
+        z = post.sample(generator=generator) if sample else post.mean
+        return z * self.latent_scale
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.vae.decode(z / self.latent_scale).sample
+
+    @torch.no_grad()
+    def encode_images(self, images, batch: int = 32, device=None) -> torch.Tensor:
+        """uint8 [B,H,W,3] -> scaled latents float32 [B,C,h,w] (posterior means), on CPU."""
+        device = device or next(self.parameters()).device
+        out = []
+        for a in range(0, len(images), batch):
+            out.append(self.encode(images_to_tensor(images[a:a + batch], device)).float().cpu())
+        return torch.cat(out, 0) if out else torch.zeros((0,) + self.config.latent_shape)
+
+    @torch.no_grad()
+    def decode_latents(self, z: torch.Tensor, batch: int = 32) -> np.ndarray:
+        """Scaled latents [B,C,h,w] -> uint8 [B,H,W,3]."""
+        device = next(self.parameters()).device
+        out = []
+        for a in range(0, len(z), batch):
+            out.append(tensor_to_images(self.decode(z[a:a + batch].to(device).float())))
+        return np.concatenate(out, 0) if out else np.zeros((0, self.config.size, self.config.size, 3), np.uint8)
+
+
+def _lr_at(step: int, total: int, warmup: int, lr: float) -> float:
+    if step < warmup:
+        return lr * (step + 1) / max(1, warmup)
+    p = (step - warmup) / max(1, total - warmup)
+    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def train_autoencoder(images: np.ndarray, config: AEConfig, *, device=None, seed: int = 0,
+                      progress: Callable[[int, int, dict], None] | None = None,
+                      log_every: int = 50) -> tuple[TextureAutoencoder, list[dict]]:
+    """Train a :class:`TextureAutoencoder` from scratch on uint8 ``images`` [M,H,W,3]
+    (H = W = config.size), L1 + ``l2_weight`` L2 + ``kl_weight`` KL, Adam with warm-up and a
+    cosine decay. Sets ``latent_scale`` = 1 / std of the latents of (up to 512 of) the images.
+    Returns (model in eval mode, log rows)."""
+    imgs = np.asarray(images)
+    s = int(config.size)
+    if imgs.ndim != 4 or imgs.shape[1:] != (s, s, 3) or imgs.dtype != np.uint8:
+        raise AnimateMeError(f"textures: expected uint8 [M,{s},{s},3], found {imgs.dtype} {list(imgs.shape)}")
+    if len(imgs) == 0:
+        raise AnimateMeError("textures: expected at least one training image, found none")
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    torch.manual_seed(int(seed))
+    rng = np.random.default_rng(int(seed))
+    model = TextureAutoencoder(config).to(device)
+    opt = torch.optim.Adam(model.vae.parameters(), lr=config.lr)
+    log: list[dict] = []
+    t0 = time.perf_counter()
+    model.train()
+    run = {"l1": 0.0, "kl": 0.0, "n": 0}
+    for step in range(int(config.steps)):
+        for g in opt.param_groups:
+            g["lr"] = _lr_at(step, int(config.steps), int(config.warmup), float(config.lr))
+        idx = rng.integers(0, len(imgs), int(config.batch_size))
+        batch = imgs[idx]
+        x = images_to_tensor(batch, device)
+        post = model.posterior(x)
+        z = post.sample()
+        y = model.vae.decode(z).sample
+        l1 = (y - x).abs().mean()
+        l2 = (y - x).pow(2).mean()
+        kl = post.kl().mean() / float(np.prod(config.latent_shape))
+        loss = l1 + config.l2_weight * l2 + config.kl_weight * kl * float(np.prod(config.latent_shape))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.vae.parameters(), 1.0)
+        opt.step()
+        run["l1"] += float(l1.detach())
+        run["kl"] += float(kl.detach())
+        run["n"] += 1
+        if (step + 1) % log_every == 0 or step + 1 == int(config.steps):
+            row = {"stage": "ae", "step": step + 1, "l1": run["l1"] / run["n"], "kl": run["kl"] / run["n"],
+                   "lr": opt.param_groups[0]["lr"], "time_s": round(time.perf_counter() - t0, 2)}
+            log.append(row)
+            run = {"l1": 0.0, "kl": 0.0, "n": 0}
+            if progress:
+                progress(step + 1, int(config.steps), row)
+    model.eval()
+    with torch.no_grad():
+        sel = rng.choice(len(imgs), min(512, len(imgs)), replace=False)
+        z = model.encode_images(imgs[sel], device=device)
+        std = float(z.std()) if z.numel() > 1 else 1.0
+        model.latent_scale.fill_(1.0 / max(std, 1e-6))
+    return model, log
+
+
+def ae_config_json(config: AEConfig) -> str:
+    return json.dumps(config.to_dict(), sort_keys=True)

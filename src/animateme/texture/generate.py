@@ -1,0 +1,365 @@
+"""Texture sequences for a geometry animation, with the same consistent noise sampler as geometry.
+
+:func:`sample_textures` runs :func:`animateme.diffusion.samplers.sample` (the one sampler shared
+with the geometry model: ``consistent`` by default, ``ddim`` for speed) on the texture LDM's
+latents and decodes them with the autoencoder. :func:`generate_textured` pairs the textures with
+a geometry animation (e.g. from :func:`animateme.generate.generate`) and writes per frame a
+textured OBJ + MTL + PNG, a textured animated GLB and a textured MP4 preview.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ..diffusion.samplers import SAMPLERS, SamplerStats, sample
+from ..errors import AnimateMeError
+
+__all__ = ["TexturedResult", "sample_textures", "generate_textured", "write_textured_outputs",
+           "label_from_signal", "load_neutral_texture"]
+
+FORMATS = ("obj", "glb", "mp4", "gif", "png")
+# Branch step t_s of consistent noise sampling for textures (of T = 1000). The geometry uses 400;
+# the texture LDM (latent residuals) commits to a frame's content earlier in the reverse process,
+# so frames branching at 400 stay close to frame 0 (their expression-dependent changes come out
+# ~8x too weak); at 800 the frames' temporal change matches the ground truth's
+# (benchmarks/bench_texture.py).
+TEXTURE_BRANCH_STEP = 800
+
+
+@dataclass
+class TexturedResult:
+    """What :func:`generate_textured` returns.
+
+    textures uint8 [S,K,H,W,3]; animations float32 [S,K,N,3] metres; faces int64 [F,3];
+    uv float32 [N,2] (v up); signal float32 [K,M] (or [S,K,M]); metadata; files by kind.
+    """
+
+    textures: np.ndarray
+    animations: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    signal: np.ndarray
+    metadata: dict
+    files: dict = field(default_factory=dict)
+
+
+def label_from_signal(signal: np.ndarray) -> np.ndarray:
+    """Class weights [.., M] from an expression signal [.., K, M]: the per-class maximum over
+    frames, scaled so the strongest class is 1 (all zeros for an all-zero signal)."""
+    s = np.asarray(signal, np.float32)
+    mx = np.abs(s).max(axis=-2)
+    top = mx.max(axis=-1, keepdims=True)
+    return np.where(top > 0, mx / np.maximum(top, 1e-12), 0.0).astype(np.float32)
+
+
+def _load_model(checkpoint, device=None):
+    from .ldm import TextureModel, load_texture_model
+
+    if isinstance(checkpoint, TextureModel):
+        return checkpoint
+    if checkpoint is None:
+        raise AnimateMeError("texture checkpoint: expected a path (animateme train-texture --out DIR "
+                             "writes DIR/texture.pt), found none")
+    from ..utils import resolve_device
+
+    return load_texture_model(checkpoint, device=resolve_device(device))
+
+
+def sample_textures(model, neutral_texture, signal, label=None, *, samples: int | None = None, seed: int = 0,
+                    sampler: str = "consistent", steps: int | None = None,
+                    branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0, sample_ids=None, max_batch: int = 64,
+                    stats: SamplerStats | None = None, return_latents: bool = False):
+    """Sample texture sequences.
+
+    Args:
+        model: a :class:`animateme.texture.ldm.TextureModel` (or a checkpoint path).
+        neutral_texture: uint8 [H,W,3] (shared) or [S,H,W,3] (one per sample), H = W = model size.
+        signal: float [K,M] (shared) or [S,K,M] expression signal (one-hot x progression x
+            intensity, M = len(model.classes)).
+        label: class weights [M] or [S,M] (default :func:`label_from_signal`).
+        samples: S (default: from the leading dims, else 1); sampler / steps / branch_step /
+            eta / sample_ids: as :func:`animateme.diffusion.samplers.sample`.
+    Returns:
+        uint8 [S,K,H,W,3] (and the latents [S,K,C,h,w] with ``return_latents``).
+    """
+    model = _load_model(model)
+    if sampler not in SAMPLERS:
+        raise AnimateMeError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
+    T = model.schedule.num_steps
+    if not 0 <= int(branch_step) <= T:
+        raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
+    if steps is not None and sampler != "ddim" and steps != T:
+        raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
+    if steps is not None and not 1 <= int(steps) <= T:
+        raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
+    size = model.size
+    nt = np.asarray(neutral_texture)
+    if nt.ndim == 3:
+        nt = nt[None]
+    if nt.ndim != 4 or nt.shape[1:] != (size, size, 3):
+        raise AnimateMeError(f"neutral texture: expected uint8 [{size},{size},3] (the model's size), found "
+                             f"shape {list(np.shape(neutral_texture))}")
+    if nt.dtype != np.uint8:
+        nt = np.clip(np.rint(nt * 255.0 if nt.max(initial=0) <= 1.0 else nt), 0, 255).astype(np.uint8)
+    sig = np.asarray(signal, np.float32)
+    m = len(model.classes)
+    if sig.ndim == 2:
+        sig = sig[None]
+    if sig.ndim != 3 or sig.shape[-1] != m or sig.shape[1] < 1:
+        raise AnimateMeError(f"signal: expected float [K,{m}] or [S,K,{m}], found shape {list(np.shape(signal))}")
+    if not np.all(np.isfinite(sig)):
+        raise AnimateMeError("signal: expected finite values, found NaN/inf")
+    lab = label_from_signal(sig) if label is None else np.asarray(label, np.float32)
+    if lab.ndim == 1:
+        lab = lab[None]
+    if lab.ndim != 2 or lab.shape[-1] != m:
+        raise AnimateMeError(f"label: expected float [{m}] or [S,{m}], found shape {list(np.shape(label))}")
+    S = samples or max(len(nt), len(sig), len(lab))
+    for name, arr in (("neutral texture", nt), ("signal", sig), ("label", lab)):
+        if len(arr) not in (1, S):
+            raise AnimateMeError(f"{name}: expected 1 or {S} samples, found {len(arr)}")
+    dev = model.device
+    with torch.inference_mode():
+        z0_all = model.autoencoder.encode_images(nt, device=dev).to(dev)              # [S|1,C,h,w]
+        z0 = z0_all.expand(S, *z0_all.shape[1:]) if len(z0_all) == 1 else z0_all
+        sig_t = torch.as_tensor(sig, device=dev)
+        sig_t = sig_t.expand(S, *sig_t.shape[1:]) if len(sig_t) == 1 else sig_t
+        lab_t = torch.as_tensor(lab, device=dev)
+        lab_t = lab_t.expand(S, m) if len(lab_t) == 1 else lab_t
+        cond = {"signal": sig_t.contiguous(), "label": lab_t[:, None].contiguous(),
+                "neutral": z0[:, None].contiguous()}
+        den = model.denoiser
+
+        def eps_fn(x, t, c):
+            return den(x, t, c["signal"], c["label"], c["neutral"])
+
+        frame_shape = tuple(z0.shape[1:])
+        y = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
+                   branch_step=int(branch_step), steps=steps, eta=eta, sample_ids=sample_ids, device=dev,
+                   max_batch=max_batch, stats=stats)                                # [S,K,C,h,w]
+        K = y.shape[1]
+        z = den.from_target(y.reshape(S * K, *frame_shape), z0.repeat_interleave(K, 0))
+        imgs = model.autoencoder.decode_latents(z).reshape(S, K, size, size, 3)
+    if return_latents:
+        return imgs, z.reshape(S, K, *frame_shape).float().cpu()
+    return imgs
+
+
+def load_neutral_texture(spec, size: int, neutral_vertices=None, faces=None, layout=None) -> tuple[np.ndarray, str]:
+    """The neutral texture uint8 [size,size,3] from an image path / array, or None (a procedural
+    texture of the neutral mesh) or an int (procedural, that skin seed). Returns (image, source)."""
+    from .synth import neutral_texture, read_texture_image
+
+    if spec is None or isinstance(spec, (int, np.integer)):
+        if neutral_vertices is None:
+            raise AnimateMeError("neutral texture: expected an image (or a neutral mesh to synthesise one), found none")
+        seed = 0 if spec is None else int(spec)
+        img = neutral_texture(neutral_vertices, faces, skin=seed, size=size, layout=layout)
+        return img, f"procedural:{seed}"
+    if isinstance(spec, (str, os.PathLike)):
+        return read_texture_image(spec, size), str(spec)
+    a = np.asarray(spec)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise AnimateMeError(f"neutral texture: expected an image [H,W,3], found shape {list(a.shape)}")
+    if a.shape[:2] != (size, size):
+        from PIL import Image
+
+        a8 = a if a.dtype == np.uint8 else np.clip(np.rint(a * 255 if a.max(initial=0) <= 1 else a), 0, 255).astype(np.uint8)
+        a = np.asarray(Image.fromarray(a8).resize((size, size), Image.BICUBIC))
+    if a.dtype != np.uint8:
+        a = np.clip(np.rint(a * 255.0 if a.max(initial=0) <= 1.0 else a), 0, 255).astype(np.uint8)
+    return a, "array"
+
+
+def _signal_for(model, expression, intensity, progression, frames):
+    from ..generate import expression_signal, parse_expression, progression_curve
+
+    weights = parse_expression(expression, model.classes)
+    prog = progression_curve(progression, frames)
+    return expression_signal(weights, prog, intensity), weights
+
+
+def _reorder_signal(signal: np.ndarray, src_classes, dst_classes) -> np.ndarray:
+    src, dst = list(src_classes), list(dst_classes)
+    if src == dst:
+        return signal
+    missing = [c for c in src if c not in dst]
+    if missing:
+        raise AnimateMeError(f"expression classes: the texture model lacks {', '.join(missing)} "
+                             f"(it knows {', '.join(dst)})")
+    out = np.zeros(signal.shape[:-1] + (len(dst),), np.float32)
+    for i, c in enumerate(src):
+        out[..., dst.index(c)] = signal[..., i]
+    return out
+
+
+def generate_textured(animation=None, faces=None, neutral_texture=None, *, checkpoint=None,
+                      expression: str | Mapping[str, float] = "high_smile", intensity: float = 1.0,
+                      progression="linear", signal=None, seed: int = 0, sampler: str = "consistent",
+                      steps: int | None = None, branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0,
+                      device: str | None = None, out: str | os.PathLike | None = None,
+                      formats: Sequence[str] = ("obj", "glb", "mp4"), render_size: int = 256,
+                      fps: int = 25, mouth_fill: bool = True) -> TexturedResult:
+    """Textures for a geometry animation, and textured outputs.
+
+    Args:
+        animation: a :class:`animateme.generate.GenerationResult` (its animations, faces and
+            expression signal are used), or vertex positions float [K,N,3] / [S,K,N,3] (metres)
+            with ``faces`` and the condition from ``expression`` / ``intensity`` /
+            ``progression`` (or an explicit ``signal`` [K,M] in the texture model's classes).
+        neutral_texture: image path, uint8 [H,W,3] array, or None / an int: a procedural texture
+            of the animation's first frame (that skin seed).
+        checkpoint: texture checkpoint path (``train-texture`` writes ``<out>/texture.pt``) or a
+            loaded TextureModel.
+        sampler: consistent (default) | ddim | independent | shared (the geometry sampler);
+            ``branch_step`` t_s defaults to :data:`TEXTURE_BRANCH_STEP` (800), not the geometry's 400.
+        out: write outputs there: ``obj`` (per frame textured OBJ+MTL+PNG), ``glb`` (textured
+            animated flipbook), ``mp4`` / ``gif`` (textured preview), ``png`` (the textures).
+        mouth_fill: close the mouth slit with the textured mouth-interior fill in the outputs.
+    """
+    t_start = time.perf_counter()
+    bad = set(formats) - set(FORMATS)
+    if bad:
+        raise AnimateMeError(f"formats: expected some of {', '.join(FORMATS)}, found {', '.join(sorted(bad))}")
+    model = _load_model(checkpoint, device)
+    layout = model.layout
+    meta_geo: dict = {}
+    if animation is None:
+        raise AnimateMeError("animation: expected a GenerationResult or vertex positions [K,N,3], found none")
+    if hasattr(animation, "animations") and hasattr(animation, "faces"):
+        anims = np.asarray(animation.animations, np.float32)
+        faces = np.asarray(animation.faces, np.int64)
+        meta_geo = dict(getattr(animation, "metadata", {}) or {})
+        if signal is None and getattr(animation, "signal", None) is not None:
+            signal = _reorder_signal(np.asarray(animation.signal, np.float32),
+                                     meta_geo.get("classes", model.classes), model.classes)
+    else:
+        anims = np.asarray(animation, np.float32)
+        if faces is None:
+            raise AnimateMeError("faces: expected int [F,3] with a vertex-array animation, found none")
+        faces = np.asarray(faces, np.int64)
+    if anims.ndim == 3:
+        anims = anims[None]
+    if anims.ndim != 4 or anims.shape[-1] != 3:
+        raise AnimateMeError(f"animation: expected float [K,N,3] or [S,K,N,3], found shape {list(anims.shape)}")
+    if not np.all(np.isfinite(anims)):
+        raise AnimateMeError("animation: expected finite coordinates, found NaN/inf")
+    layout.check_vertices(anims, "animation")
+    layout.check_faces(faces, "faces")
+    S, K = anims.shape[:2]
+    if signal is None:
+        if not (0.0 <= float(intensity) <= 1.0):
+            raise AnimateMeError(f"intensity: expected a value in [0, 1], found {intensity}")
+        signal, _ = _signal_for(model, expression, intensity, progression, K)
+    signal = np.asarray(signal, np.float32)
+    if signal.shape[-2] != K:
+        raise AnimateMeError(f"signal: expected {K} frames (the animation's), found {signal.shape[-2]}")
+    nt, nt_source = load_neutral_texture(neutral_texture, model.size, anims[0, 0], faces, layout)
+    stats = SamplerStats()
+    t0 = time.perf_counter()
+    textures = sample_textures(model, nt, signal, samples=S, seed=seed, sampler=sampler, steps=steps,
+                               branch_step=branch_step, eta=eta, stats=stats)
+    elapsed = time.perf_counter() - t0
+    metadata = {
+        "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
+        "sampler": sampler, "steps": steps if sampler == "ddim" else model.schedule.num_steps,
+        "branch_step": int(branch_step), "eta": float(eta), "neutral_texture": nt_source,
+        "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else "object",
+        "classes": list(model.classes), "uv_method": layout.method, "mouth_fill": bool(mouth_fill),
+        "sampling_seconds": round(elapsed, 3), **stats.to_dict(),
+        "geometry": {k: meta_geo[k] for k in ("expression", "intensity", "sampler", "seed") if k in meta_geo},
+    }
+    res = TexturedResult(textures, anims, faces, layout.uv.copy(), signal, metadata)
+    if out is not None:
+        res.files = write_textured_outputs(res, out, layout=layout, formats=formats, render_size=render_size,
+                                           fps=fps, mouth_fill=mouth_fill)
+    res.metadata["total_seconds"] = round(time.perf_counter() - t_start, 3)
+    return res
+
+
+def render_textured(animations: np.ndarray, textures: np.ndarray, layout, *, size: int = 256,
+                    mouth_fill: bool = True, camera=None) -> np.ndarray:
+    """Textured renders uint8 [S,K,size,size,3] of ``animations`` [S,K,N,3] with ``textures``
+    [S,K,H,W,3] from the fixed front camera (framed on sample 0's first frame)."""
+    from ..export.render import camera_for, render_meshes
+
+    anims = np.asarray(animations)
+    cam = camera or camera_for(anims[0, 0])
+    out = np.empty(anims.shape[:2] + (size, size, 3), np.uint8)
+    for s in range(anims.shape[0]):
+        if mouth_fill:
+            v, f, uv = layout.augment(anims[s])
+        else:
+            v, f, uv = anims[s], layout.faces, layout.uv
+        for k in range(anims.shape[1]):
+            out[s, k] = render_meshes(v[k], f, size=size, camera=cam, uv=uv, texture=textures[s, k])[0]
+    return out
+
+
+def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", "glb", "mp4"),
+                           render_size: int = 256, fps: int = 25, mouth_fill: bool = True) -> dict:
+    """Write a :class:`TexturedResult` under ``out`` (staged, then moved in): per sample
+    ``textured[_<s>]/frame_XXX.obj|.mtl|.png``, ``animation_textured[_<s>].glb``,
+    ``preview_textured.mp4|.gif`` (samples side by side), ``textures[_<s>]/texture_XXX.png``.
+    Returns paths by kind (relative to ``out``)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".staging-tex-", dir=out))
+    files: dict[str, list[str]] = {}
+    try:
+        S, K = res.animations.shape[:2]
+        sfx = (lambda s: "") if S == 1 else (lambda s: f"_{s:03d}")
+        for s in range(S):
+            if mouth_fill:
+                verts, faces, uv = layout.augment(res.animations[s])
+            else:
+                verts, faces, uv = res.animations[s], res.faces, res.uv
+            if "obj" in formats:
+                from ..export.meshes import write_textured_sequence
+
+                paths = write_textured_sequence(stage / f"textured{sfx(s)}", verts, faces, uv, res.textures[s])
+                files.setdefault("obj", []).extend(str(Path(p).relative_to(stage)) for p in paths)
+            if "glb" in formats:
+                from ..export.gltf import write_textured_glb
+
+                p = stage / f"animation_textured{sfx(s)}.glb"
+                write_textured_glb(p, verts, faces, uv, res.textures[s], fps=fps)
+                files.setdefault("glb", []).append(p.name)
+            if "png" in formats:
+                from PIL import Image
+
+                d = stage / f"textures{sfx(s)}"
+                d.mkdir(parents=True, exist_ok=True)
+                for k in range(K):
+                    Image.fromarray(res.textures[s, k]).save(d / f"texture_{k:03d}.png")
+                    files.setdefault("png", []).append(f"textures{sfx(s)}/texture_{k:03d}.png")
+        if "mp4" in formats or "gif" in formats:
+            from ..export.render import tile, write_video
+
+            frames = render_textured(res.animations, res.textures, layout, size=render_size, mouth_fill=mouth_fill)
+            video = tile(frames) if S > 1 else frames[0]
+            for ext in ("mp4", "gif"):
+                if ext in formats:
+                    write_video(stage / f"preview_textured.{ext}", video, fps=fps if ext == "mp4" else min(fps, 20))
+                    files[ext] = [f"preview_textured.{ext}"]
+        (stage / "texture_metadata.json").write_text(json.dumps(res.metadata, indent=2, default=str) + "\n")
+        files["metadata"] = ["texture_metadata.json"]
+        for item in stage.iterdir():
+            dest = out / item.name
+            if dest.is_dir():
+                shutil.rmtree(dest)
+            elif dest.exists():
+                dest.unlink()
+            os.replace(item, dest)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return files

@@ -1,0 +1,286 @@
+"""The texture latent diffusion model (paper §4.2) and its checkpoints.
+
+Denoiser: a small ``diffusers.UNet2DConditionModel`` trained from scratch. Its input is the noisy
+frame latent concatenated channel-wise with the **neutral latent** (the neutral texture encoded
+by the autoencoder); the **expression label and intensity** enter through cross-attention:
+``n_tokens`` tokens of ``cross_attention_dim`` made by an MLP from
+``[label weights (M), signal (M), intensity*progression (1)]`` (signal = one-hot x progression x
+intensity, the geometry model's expression signal) plus learned token embeddings. The timestep
+enters through the UNet's own sinusoidal embedding. Trained one frame at a time, DDPM T = 1000
+with linear betas (the geometry schedule), epsilon-prediction.
+
+``residual=True`` (default) diffuses the normalised **latent residual** (z_k - z_0) / res_std
+rather than z_k itself, the texture analogue of the geometry model's deformations
+d_i = x_i - x_0: frame 0 is exactly the neutral, and a briefly trained model cannot drift from
+the subject's identity. ``residual=False`` diffuses z_k (the paper's literal formulation).
+
+``eps_skip=True`` (default) adds sqrt(1 - alpha_bar_t) * x_t to the UNet's output: the
+Bayes-optimal noise estimate for unit-variance Gaussian data, so the model is exact in the
+pure-noise regime from the start and the network learns only the correction (still
+epsilon-prediction; it keeps briefly trained models from drifting on deterministic DDIM
+trajectories).
+
+Checkpoints are ``torch.save`` of a dict of state dicts, tensors and JSON strings, loadable with
+``torch.load(..., weights_only=True)``.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..diffusion.schedule import DiffusionSchedule
+from ..errors import AnimateMeError
+from .autoencoder import AEConfig, TextureAutoencoder, require_diffusers
+from .uv import UVLayout
+
+__all__ = ["LDMConfig", "ConditionTokens", "TextureDenoiser", "TextureModel", "save_texture_checkpoint",
+           "load_texture_model", "save_autoencoder", "load_autoencoder", "FORMAT", "AE_FORMAT"]
+
+FORMAT = "animateme.texture"
+AE_FORMAT = "animateme.texture_ae"
+VERSION = 1
+
+
+@dataclass
+class LDMConfig:
+    """Architecture of the texture denoiser (saved as JSON in checkpoints)."""
+
+    latent_channels: int = 4
+    latent_size: int = 32
+    num_classes: int = 12
+    block_out_channels: tuple = (64, 128, 128)
+    attention: tuple = (False, True, True)
+    layers_per_block: int = 1
+    attention_head_dim: int = 8
+    cross_attention_dim: int = 64
+    n_tokens: int = 4
+    token_hidden: int = 128
+    norm_num_groups: int = 16
+    residual: bool = True
+    eps_skip: bool = True
+    num_train_steps: int = 1000
+    beta_start: float = 1e-4
+    beta_end: float = 0.02
+
+    def __post_init__(self):
+        self.block_out_channels = tuple(int(c) for c in self.block_out_channels)
+        self.attention = tuple(bool(a) for a in self.attention)
+        self.validate()
+
+    def validate(self):
+        def bad(name, expected):
+            raise AnimateMeError(f"LDMConfig.{name}: expected {expected}, found {getattr(self, name)!r}")
+
+        if len(self.attention) != len(self.block_out_channels):
+            bad("attention", f"{len(self.block_out_channels)} flags (one per block)")
+        if any(c % int(self.norm_num_groups) for c in self.block_out_channels):
+            bad("norm_num_groups", "a divisor of every block's channels")
+        if int(self.latent_size) >> (len(self.block_out_channels) - 1) < 1:
+            bad("block_out_channels", "fewer blocks for this latent size")
+        if int(self.num_classes) < 1:
+            bad("num_classes", "an integer >= 1")
+        if int(self.n_tokens) < 1 or int(self.cross_attention_dim) < 1:
+            bad("n_tokens", "n_tokens >= 1 and cross_attention_dim >= 1")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["block_out_channels"] = list(self.block_out_channels)
+        d["attention"] = list(self.attention)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LDMConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+class ConditionTokens(nn.Module):
+    """[label weights (M), signal (M), |signal|_1 (1)] -> tokens [B, n_tokens, D]."""
+
+    def __init__(self, num_classes: int, n_tokens: int, dim: int, hidden: int = 128):
+        super().__init__()
+        self.n_tokens, self.dim = int(n_tokens), int(dim)
+        self.mlp = nn.Sequential(nn.Linear(2 * num_classes + 1, hidden), nn.SiLU(),
+                                 nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, n_tokens * dim))
+        self.pos = nn.Parameter(torch.randn(n_tokens, dim) * 0.02)
+
+    def forward(self, signal: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        s = signal.abs().sum(-1, keepdim=True)
+        h = self.mlp(torch.cat([label, signal, s], -1))
+        return h.view(-1, self.n_tokens, self.dim) + self.pos
+
+
+class TextureDenoiser(nn.Module):
+    """eps = f(x_t [B,C,h,w], t int64 [B], signal [B,M], label [B,M], neutral latent [B,C,h,w])."""
+
+    def __init__(self, config: LDMConfig):
+        super().__init__()
+        diffusers = require_diffusers()
+        self.config = config
+        c = int(config.latent_channels)
+        down = tuple("CrossAttnDownBlock2D" if a else "DownBlock2D" for a in config.attention)
+        up = tuple("CrossAttnUpBlock2D" if a else "UpBlock2D" for a in config.attention[::-1])
+        self.unet = diffusers.UNet2DConditionModel(
+            sample_size=int(config.latent_size), in_channels=2 * c, out_channels=c,
+            down_block_types=down, up_block_types=up, mid_block_type="UNetMidBlock2DCrossAttn",
+            block_out_channels=tuple(config.block_out_channels), layers_per_block=int(config.layers_per_block),
+            cross_attention_dim=int(config.cross_attention_dim), attention_head_dim=int(config.attention_head_dim),
+            norm_num_groups=int(config.norm_num_groups))
+        self.tokens = ConditionTokens(int(config.num_classes), int(config.n_tokens),
+                                      int(config.cross_attention_dim), int(config.token_hidden))
+        # normalisation of the diffused target (residual std), set by training
+        self.register_buffer("target_scale", torch.tensor(1.0))
+        # sqrt(1 - alpha_bar_t) of the DDPM schedule (T = 1000 linear betas), for the eps skip
+        sched = DiffusionSchedule(int(config.num_train_steps), float(config.beta_start), float(config.beta_end))
+        self.register_buffer("sqrt_one_minus_ab", (1.0 - sched.alpha_bar).sqrt().float(), persistent=False)
+
+    def forward(self, x_t, t, signal, label, neutral):
+        h = torch.cat([x_t, neutral], 1)
+        ctx = self.tokens(signal, label)
+        out = self.unet(h, t, encoder_hidden_states=ctx).sample
+        if self.config.eps_skip:
+            # the Bayes-optimal eps for unit-variance Gaussian data, E[eps | x_t] = sqrt(1-ab_t) x_t,
+            # plus the network's correction: exact in the pure-noise regime from the first step
+            s = self.sqrt_one_minus_ab.to(x_t.device)[t.long().clamp(0, len(self.sqrt_one_minus_ab) - 1)]
+            out = out + s.view(-1, 1, 1, 1).to(out.dtype) * x_t
+        return out
+
+    # target <-> latent
+    def to_target(self, z: torch.Tensor, z0: torch.Tensor) -> torch.Tensor:
+        return ((z - z0) if self.config.residual else z) * self.target_scale
+
+    def from_target(self, y: torch.Tensor, z0: torch.Tensor) -> torch.Tensor:
+        y = y / self.target_scale
+        return (z0 + y) if self.config.residual else y
+
+
+@dataclass
+class TextureModel:
+    """A loaded texture model: autoencoder, denoiser, layout, classes, schedule, configs."""
+
+    autoencoder: TextureAutoencoder
+    denoiser: TextureDenoiser
+    layout: UVLayout
+    classes: list
+    schedule: DiffusionSchedule
+    ae_config: AEConfig
+    ldm_config: LDMConfig
+    train_config: dict
+    metadata: dict
+
+    @property
+    def size(self) -> int:
+        return int(self.ae_config.size)
+
+    @property
+    def device(self):
+        return next(self.denoiser.parameters()).device
+
+
+def _state(m: nn.Module) -> dict:
+    return {k: v.detach().cpu().contiguous() for k, v in m.state_dict().items()}
+
+
+def save_autoencoder(path, ae: TextureAutoencoder, layout: UVLayout | None = None, metadata: dict | None = None) -> Path:
+    """Stage-1 checkpoint: the autoencoder (+ layout)."""
+    from ..utils import atomic_path
+
+    obj = {"format": AE_FORMAT, "version": VERSION, "ae_config": json.dumps(ae.config.to_dict()),
+           "ae": _state(ae), "metadata": json.dumps(metadata or {}, default=_json_default)}
+    if layout is not None:
+        obj.update(layout.to_torch())
+        obj["uv_method"] = layout.method
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return path
+
+
+def _load(path) -> dict:
+    p = Path(path)
+    if not p.is_file():
+        raise AnimateMeError(f"{p}: expected a texture checkpoint, found no such file")
+    try:
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds
+        raise AnimateMeError(f"{p}: expected a torch checkpoint loadable with weights_only=True, found "
+                             f"{type(exc).__name__}") from None
+
+
+def load_autoencoder(path, device=None) -> tuple[TextureAutoencoder, UVLayout | None]:
+    d = _load(path)
+    if d.get("format") not in (AE_FORMAT, FORMAT):
+        raise AnimateMeError(f"{path}: expected format {AE_FORMAT} or {FORMAT}, found {d.get('format')!r}")
+    ae = TextureAutoencoder(AEConfig.from_dict(json.loads(d["ae_config"])))
+    ae.load_state_dict(d["ae"])
+    ae.eval()
+    if device is not None:
+        ae.to(device)
+    layout = UVLayout.from_torch(d, d.get("uv_method", "planar")) if "uv/uv" in d else None
+    return ae, layout
+
+
+def save_texture_checkpoint(path, ae: TextureAutoencoder, denoiser: TextureDenoiser, layout: UVLayout,
+                            classes, schedule: DiffusionSchedule, train_config: dict | None = None,
+                            metadata: dict | None = None) -> Path:
+    """Write the full texture model (autoencoder + denoiser + layout) as one checkpoint."""
+    from ..utils import atomic_path
+
+    obj = {"format": FORMAT, "version": VERSION,
+           "ae_config": json.dumps(ae.config.to_dict()), "ldm_config": json.dumps(denoiser.config.to_dict()),
+           "train_config": json.dumps(train_config or {}, default=_json_default),
+           "schedule": json.dumps(schedule.to_dict()), "classes": json.dumps(list(classes)),
+           "ae": _state(ae), "ldm": _state(denoiser), "uv_method": layout.method,
+           "metadata": json.dumps(metadata or {}, default=_json_default)}
+    obj.update(layout.to_torch())
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return path
+
+
+def load_texture_model(path, device=None) -> TextureModel:
+    """Load a checkpoint written by :func:`save_texture_checkpoint` (``weights_only=True``)."""
+    d = _load(path)
+    if d.get("format") != FORMAT:
+        raise AnimateMeError(f"{path}: expected a texture model (format {FORMAT}), found {d.get('format')!r}")
+    if int(d.get("version", 0)) > VERSION:
+        raise AnimateMeError(f"{path}: expected checkpoint version <= {VERSION}, found {d.get('version')}")
+    try:
+        ae_cfg = AEConfig.from_dict(json.loads(d["ae_config"]))
+        ldm_cfg = LDMConfig.from_dict(json.loads(d["ldm_config"]))
+        ae = TextureAutoencoder(ae_cfg)
+        ae.load_state_dict(d["ae"])
+        den = TextureDenoiser(ldm_cfg)
+        den.load_state_dict(d["ldm"])
+        layout = UVLayout.from_torch(d, d.get("uv_method", "planar"))
+        schedule = DiffusionSchedule.from_dict(json.loads(d["schedule"]))
+        classes = list(json.loads(d["classes"]))
+    except KeyError as exc:
+        raise AnimateMeError(f"{path}: expected field {exc.args[0]!r} in the texture checkpoint, found none") from None
+    ae.eval()
+    den.eval()
+    if device is not None:
+        ae.to(device)
+        den.to(device)
+    return TextureModel(ae, den, layout, classes, schedule, ae_cfg, ldm_cfg,
+                        json.loads(d.get("train_config", "{}")), json.loads(d.get("metadata", "{}")))
+
+
+def _json_default(o):
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,0 +1,399 @@
+"""Training of the textured extension (paper §4.2): the autoencoder on all textures, then the
+latent diffusion model one frame at a time.
+
+Data: a CoMA-layout dataset whose frames have textures (``<expr>.<frame>.png`` beside each PLY,
+or a parallel texture root). Each sequence goes through the geometry preparation
+(:func:`animateme.data.prepare.prepare_sequence`: rigid alignment, neutral -> apex selection,
+resampling to K frames, progression) and its textures are resampled at the same times; the
+per-class extremeness and the subject-wise train/test split are the geometry pipeline's, so the
+condition of a texture frame is exactly the geometry model's expression signal
+(one-hot x progression x extremeness) and the held-out subjects are the same.
+
+Outputs in ``out_dir``: ``autoencoder.pt`` (stage 1), ``texture.pt`` (the full model),
+``train_log.json`` (config, data summary, loss curves, timings).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+import warnings
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..errors import AnimateMeError
+
+__all__ = ["TextureTrainConfig", "TextureData", "load_texture_data", "train_texture", "train_denoiser"]
+
+STAGES = ("all", "ae", "ldm")
+
+
+@dataclass
+class TextureTrainConfig:
+    """Settings of :func:`train_texture` (saved into the checkpoint and the log)."""
+
+    size: int = 128
+    frames: int = 40
+    # autoencoder
+    ae_steps: int = 4000
+    ae_batch: int = 8
+    ae_lr: float = 1e-3
+    ae_channels: tuple = (32, 64, 64)
+    latent_channels: int = 4
+    kl_weight: float = 1e-6
+    # latent diffusion
+    ldm_steps: int = 20000
+    ldm_batch: int = 32
+    ldm_lr: float = 2e-4
+    ldm_warmup: int = 200
+    ema: float = 0.999
+    unet_channels: tuple = (64, 128, 128)
+    attention: tuple = (False, True, True)
+    n_tokens: int = 4
+    cross_attention_dim: int = 64
+    attention_head_dim: int = 8
+    residual: bool = True
+    eps_skip: bool = True
+    scaling: str = "global"
+    # data / split (as the geometry preparation)
+    test_subjects: list | None = None
+    test_fraction: float = 0.25
+    align: bool = True
+    seed: int = 0
+    device: str | None = None
+    log_every: int = 50
+
+    def __post_init__(self):
+        self.ae_channels = tuple(int(c) for c in self.ae_channels)
+        self.unet_channels = tuple(int(c) for c in self.unet_channels)
+        self.attention = tuple(bool(a) for a in self.attention)
+        if isinstance(self.test_subjects, str):
+            self.test_subjects = [s.strip() for s in self.test_subjects.split(",") if s.strip()]
+        self.validate()
+
+    def validate(self):
+        def bad(name, expected):
+            raise AnimateMeError(f"TextureTrainConfig.{name}: expected {expected}, found {getattr(self, name)!r}")
+
+        s = int(self.size)
+        if s < 8 or s & (s - 1):
+            bad("size", "a power of two >= 8 (128 default, 256 an option)")
+        if int(self.frames) < 2:
+            bad("frames", "an integer >= 2")
+        for name in ("ae_steps", "ldm_steps"):
+            if int(getattr(self, name)) < 0:
+                bad(name, "an integer >= 0")
+        for name in ("ae_batch", "ldm_batch"):
+            if int(getattr(self, name)) < 1:
+                bad(name, "an integer >= 1")
+        if self.scaling not in ("global", "local"):
+            bad("scaling", "'global' or 'local'")
+        if len(self.attention) != len(self.unet_channels):
+            bad("attention", f"{len(self.unet_channels)} flags (one per UNet block)")
+        if not 0.0 <= float(self.ema) < 1.0:
+            bad("ema", "a decay in [0, 1)")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("ae_channels", "unet_channels", "attention"):
+            d[k] = list(d[k])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TextureTrainConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def ae_config(self):
+        from .autoencoder import AEConfig
+
+        return AEConfig(size=int(self.size), block_out_channels=self.ae_channels,
+                        latent_channels=int(self.latent_channels), kl_weight=float(self.kl_weight),
+                        lr=float(self.ae_lr), batch_size=int(self.ae_batch), steps=int(self.ae_steps),
+                        norm_num_groups=min(16, min(self.ae_channels)))
+
+    def ldm_config(self, num_classes: int, latent_size: int, schedule=None):
+        from .ldm import LDMConfig
+
+        sd = schedule.to_dict() if schedule is not None else {}
+        return LDMConfig(latent_channels=int(self.latent_channels), latent_size=int(latent_size),
+                         num_classes=int(num_classes), block_out_channels=self.unet_channels,
+                         attention=self.attention, cross_attention_dim=int(self.cross_attention_dim),
+                         n_tokens=int(self.n_tokens), attention_head_dim=int(self.attention_head_dim),
+                         norm_num_groups=min(16, min(self.unet_channels)), residual=bool(self.residual),
+                         eps_skip=bool(self.eps_skip), num_train_steps=int(sd.get("num_steps", 1000)),
+                         beta_start=float(sd.get("beta_start", 1e-4)), beta_end=float(sd.get("beta_end", 0.02)))
+
+
+@dataclass
+class TextureData:
+    """Prepared texture animations.
+
+    textures uint8 [A,K,H,W,3] (frame 0 = the neutral texture); signal float32 [A,K,M];
+    label float32 [A,M] (one-hot); progression float32 [A,K]; extremeness float32 [A];
+    is_test bool [A]; names ["subject/expression"]; classes; subjects; neutral float32 [A,N,3]
+    (aligned neutral meshes); faces int64 [F,3]; layout (UVLayout); stats.
+    """
+
+    textures: np.ndarray
+    signal: np.ndarray
+    label: np.ndarray
+    progression: np.ndarray
+    extremeness: np.ndarray
+    is_test: np.ndarray
+    names: list
+    classes: list
+    subjects: list
+    neutral: np.ndarray
+    faces: np.ndarray
+    layout: object
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def train_indices(self) -> np.ndarray:
+        return np.flatnonzero(~self.is_test)
+
+    @property
+    def test_indices(self) -> np.ndarray:
+        return np.flatnonzero(self.is_test)
+
+
+def load_texture_data(data_root, config: TextureTrainConfig | None = None, texture_root=None, raw=None,
+                      progress: Callable[[int, int, str], None] | None = None) -> TextureData:
+    """Read a textured CoMA-layout dataset and prepare it like the geometry (see module doc)."""
+    from ..data.prepare import PrepareConfig, DegenerateSequence, class_extremeness, prepare_sequence, \
+        resample_linear, split_subjects
+    from .synth import read_texture_image, texture_path_for, read_texture_sequence, _frame_number
+    from .uv import layout_for_mesh
+
+    config = config or TextureTrainConfig()
+    if raw is None:
+        from ..data.coma import read_dataset
+
+        raw = read_dataset(data_root)
+    root = Path(data_root) if data_root is not None else Path(raw.root or ".")
+    if not raw.sequences:
+        raise AnimateMeError(f"{root}: expected sequences, found none")
+    pcfg = PrepareConfig(frames=int(config.frames), align=bool(config.align),
+                         test_subjects=config.test_subjects, test_fraction=float(config.test_fraction),
+                         seed=int(config.seed))
+    try:
+        from ..data import EXPRESSIONS as ORDER  # CoMA order when defined
+    except ImportError:  # pragma: no cover
+        ORDER = []
+    present = sorted({s.expression for s in raw.sequences})
+    classes = [e for e in ORDER if e in present] + [e for e in present if e not in ORDER]
+    subjects = sorted({s.subject for s in raw.sequences})
+    test = set(split_subjects(subjects, pcfg.test_subjects, pcfg.test_fraction, pcfg.seed))
+    K = int(config.frames)
+    size = int(config.size)
+    tex_out, neu, prog, mags, lab, is_test, names = [], [], [], [], [], [], []
+    skipped = []
+    for i, seq in enumerate(raw.sequences):
+        name = f"{seq.subject}/{seq.expression}"
+        try:
+            ps = prepare_sequence(np.asarray(seq.frames), pcfg, name=name)
+        except DegenerateSequence as exc:
+            warnings.warn(f"skipping {exc}", UserWarning, stacklevel=2)
+            skipped.append(name)
+            continue
+        apex = int(ps.apex_frame)
+        nums = [_frame_number(Path(p).name) for p in (seq.frame_paths or [])][: apex + 1]
+        if texture_root is not None:
+            t = read_texture_sequence(Path(texture_root) / seq.subject / seq.expression, size, frame_numbers=nums)
+        else:
+            if not seq.frame_paths:
+                raise AnimateMeError(f"{name}: expected frame files to find the textures beside, found none")
+            files = []
+            for p in seq.frame_paths[: apex + 1]:
+                f = texture_path_for(root / p)
+                if not f.exists() and texture_path_for(root / p, ".jpg").exists():
+                    f = texture_path_for(root / p, ".jpg")
+                files.append(f)
+            missing = [f for f in files if not f.exists()]
+            if missing:
+                raise AnimateMeError(f"{missing[0]}: expected a texture beside the frame's mesh, found none "
+                                     "(`animateme synth-texture DATA` adds procedural ones to synthetic data)")
+            t = np.stack([read_texture_image(f, size) for f in files])
+        tex_out.append(np.clip(np.rint(resample_linear(t.astype(np.float32), K)), 0, 255).astype(np.uint8))
+        neu.append(np.asarray(ps.neutral, np.float32))
+        prog.append(np.asarray(ps.progression, np.float32))
+        mags.append(float(ps.apex_magnitude))
+        lab.append(classes.index(seq.expression))
+        is_test.append(seq.subject in test)
+        names.append(name)
+        if progress:
+            progress(i + 1, len(raw.sequences), name)
+    if not tex_out:
+        raise AnimateMeError(f"{root}: expected usable neutral->apex sequences, found none")
+    lab = np.asarray(lab, np.int64)
+    ext = class_extremeness(np.asarray(mags), lab)
+    prog = np.stack(prog)
+    onehot = np.eye(len(classes), dtype=np.float32)[lab]
+    scale = ext if config.scaling == "global" else np.ones_like(ext)
+    signal = (onehot[:, None, :] * prog[:, :, None] * scale[:, None, None]).astype(np.float32)
+    is_test = np.asarray(is_test, bool)
+    if (~is_test).sum() == 0:
+        raise AnimateMeError("test_subjects: expected at least one training animation, found none")
+    layout = layout_for_mesh(np.asarray(raw.sequences[0].frames[0]), np.asarray(raw.faces))
+    stats = {"animations": len(names), "train": int((~is_test).sum()), "test": int(is_test.sum()),
+             "skipped": skipped, "test_subjects": sorted(test), "classes": classes, "frames": K,
+             "size": size, "uv_method": layout.method}
+    return TextureData(np.stack(tex_out), signal, onehot, prog, ext, is_test, names, classes, subjects,
+                       np.stack(neu), np.asarray(raw.faces, np.int64), layout, stats)
+
+
+def _lr(step, total, warmup, lr):
+    if step < warmup:
+        return lr * (step + 1) / max(1, warmup)
+    p = (step - warmup) / max(1, total - warmup)
+    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
+
+
+def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray, train_idx: np.ndarray,
+                   config: TextureTrainConfig, num_classes: int, *, device=None, schedule=None,
+                   progress: Callable[[int, int, dict], None] | None = None):
+    """Train the texture denoiser on latents [A,K,C,h,w] (scaled; frame 0 the neutral) of the
+    animations ``train_idx``, one frame at a time (epsilon-prediction, DDPM schedule).
+    Returns (EMA denoiser in eval mode, log rows)."""
+    from ..diffusion.schedule import DiffusionSchedule
+    from .ldm import TextureDenoiser
+
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    sched = schedule or DiffusionSchedule()
+    A, K, C, h, w = latents.shape
+    cfg = config.ldm_config(num_classes, h, sched)
+    torch.manual_seed(int(config.seed) + 1)
+    rng = np.random.default_rng(int(config.seed) + 1)
+    den = TextureDenoiser(cfg).to(device)
+    z = latents.to(device)
+    z0 = z[:, 0]
+    tr = np.asarray(train_idx, np.int64)
+    if cfg.residual:
+        r = (z[tr, 1:] - z0[tr, None]) if K > 1 else torch.zeros(1)
+        std = float(r.std()) if r.numel() > 1 else 1.0
+        den.target_scale.fill_(1.0 / max(std, 1e-4))
+    sig = torch.as_tensor(signal, device=device)
+    lab = torch.as_tensor(label, device=device)
+    ema = copy.deepcopy(den).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(den.parameters(), lr=float(config.ldm_lr), weight_decay=0.0)
+    ab = sched.alpha_bar.to(device=device, dtype=torch.float32)
+    T = sched.num_steps
+    log, run, t0 = [], [0.0, 0], time.perf_counter()
+    steps = int(config.ldm_steps)
+    den.train()
+    for step in range(steps):
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, steps, int(config.ldm_warmup), float(config.ldm_lr))
+        ai = torch.as_tensor(rng.choice(tr, int(config.ldm_batch)), device=device)
+        ki = torch.as_tensor(rng.integers(0, K, int(config.ldm_batch)), device=device)
+        y0 = den.to_target(z[ai, ki], z0[ai])
+        t = torch.randint(0, T, (len(ai),), device=device)
+        noise = torch.randn_like(y0)
+        a = ab[t].view(-1, 1, 1, 1)
+        xt = a.sqrt() * y0 + (1 - a).sqrt() * noise
+        eps = den(xt, t, sig[ai, ki], lab[ai], z0[ai])
+        loss = torch.nn.functional.mse_loss(eps, noise)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(den.parameters(), 1.0)
+        opt.step()
+        decay = min(float(config.ema), (1.0 + step) / (10.0 + step))
+        with torch.no_grad():
+            for pe, pm in zip(ema.parameters(), den.parameters()):
+                pe.mul_(decay).add_(pm.detach(), alpha=1.0 - decay)
+            for be, bm in zip(ema.buffers(), den.buffers()):
+                be.copy_(bm)
+        run[0] += float(loss.detach())
+        run[1] += 1
+        if (step + 1) % int(config.log_every) == 0 or step + 1 == steps:
+            row = {"stage": "ldm", "step": step + 1, "loss": run[0] / run[1], "lr": opt.param_groups[0]["lr"],
+                   "time_s": round(time.perf_counter() - t0, 2)}
+            log.append(row)
+            run = [0.0, 0]
+            if progress:
+                progress(step + 1, steps, row)
+    if steps == 0:
+        ema.load_state_dict(den.state_dict())
+    ema.eval()
+    return ema, log
+
+
+def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, stage: str = "all",
+                  texture_root=None, progress: Callable[[str, int, int, dict], None] | None = None,
+                  texture_data: TextureData | None = None) -> dict:
+    """Train the texture model on a textured dataset ``data`` (CoMA layout root).
+
+    stage "ae": the autoencoder only (-> ``autoencoder.pt``); "ldm": the LDM with the existing
+    ``autoencoder.pt`` (-> ``texture.pt``); "all": both. Returns the summary written to
+    ``train_log.json``.
+    """
+    from ..diffusion.schedule import DiffusionSchedule
+    from ..utils import resolve_device, write_json_atomic
+    from .autoencoder import require_diffusers, train_autoencoder
+    from .ldm import load_autoencoder, save_autoencoder, save_texture_checkpoint
+
+    require_diffusers()
+    config = config or TextureTrainConfig()
+    config.validate()
+    if stage not in STAGES:
+        raise AnimateMeError(f"stage: expected one of {', '.join(STAGES)}, found {stage!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(config.device)
+    t0 = time.perf_counter()
+    td = texture_data or load_texture_data(data, config, texture_root=texture_root)
+    t_data = time.perf_counter() - t0
+    tr = td.train_indices
+    summary = {"format": "animateme.texture_train", "config": config.to_dict(), "data": td.stats,
+               "device": str(device), "data_s": round(t_data, 2), "log": []}
+    logp = out / "train_log.json"
+    if logp.exists() and stage == "ldm":
+        try:
+            prev = json.loads(logp.read_text())
+            summary["log"] = [r for r in prev.get("log", []) if r.get("stage") == "ae"]
+            summary["ae_s"] = prev.get("ae_s")
+        except (OSError, ValueError):
+            pass
+
+    def cb(name):
+        return (lambda i, n, row: progress(name, i, n, row)) if progress else None
+
+    ae_path = out / "autoencoder.pt"
+    if stage in ("all", "ae"):
+        t1 = time.perf_counter()
+        imgs = td.textures[tr].reshape(-1, config.size, config.size, 3)
+        ae, log = train_autoencoder(imgs, config.ae_config(), device=device, seed=config.seed,
+                                    progress=cb("ae"), log_every=config.log_every)
+        save_autoencoder(ae_path, ae, td.layout, {"train": td.stats})
+        summary["log"] += log
+        summary["ae_s"] = round(time.perf_counter() - t1, 2)
+        summary["autoencoder"] = str(ae_path)
+    else:
+        ae, _ = load_autoencoder(ae_path, device=device)
+        if ae.config.size != config.size:
+            raise AnimateMeError(f"{ae_path}: expected an autoencoder for {config.size}px textures, found "
+                                 f"{ae.config.size}px")
+    if stage in ("all", "ldm"):
+        t2 = time.perf_counter()
+        A, K = td.textures.shape[:2]
+        lat = ae.encode_images(td.textures.reshape(A * K, config.size, config.size, 3), device=device)
+        lat = lat.reshape(A, K, *lat.shape[1:])
+        sched = DiffusionSchedule()
+        den, log = train_denoiser(lat, td.signal, td.label, tr, config, len(td.classes), device=device,
+                                  schedule=sched, progress=cb("ldm"))
+        ck = save_texture_checkpoint(out / "texture.pt", ae, den, td.layout, td.classes, sched,
+                                     config.to_dict(), {"data": td.stats})
+        summary["log"] += log
+        summary["ldm_s"] = round(time.perf_counter() - t2, 2)
+        summary["checkpoint"] = str(ck)
+    summary["total_s"] = round(time.perf_counter() - t0, 2)
+    write_json_atomic(logp, summary)
+    return summary
