@@ -27,11 +27,14 @@ from animateme.diffusion import SamplerStats
 from animateme.generate import load_checkpoint, sample_deformations
 
 
-def parse_sampler(spec: str) -> tuple[str, int | None]:
+def parse_sampler(spec: str) -> tuple[str, int | None, int | None]:
+    """'ddim-50' -> (ddim, 50, None); 'consistent@400' -> (consistent, None, 400)."""
+    spec, _, ts = spec.partition("@")
+    branch = int(ts) if ts else None
     if spec.startswith("ddim"):
         _, _, n = spec.partition("-")
-        return "ddim", int(n or 50)
-    return spec, None
+        return "ddim", int(n or 50), branch
+    return spec, None, branch
 
 
 def main(argv=None) -> int:
@@ -39,7 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True)
     ap.add_argument("--ckpt", default=None, help="default: the shipped model")
     ap.add_argument("--items", type=int, default=4, help="held-out animations for specificity")
-    ap.add_argument("--samplers", default="independent,consistent,ddim-100,ddim-50,ddim-25")
+    ap.add_argument("--samplers", default="independent,consistent,consistent@400,ddim-100,ddim-50,ddim-25,ddim-50@400",
+                    help="NAME[-STEPS][@BRANCH_STEP]; the default branch step is generate's (900)")
     ap.add_argument("--spec-samplers", default=None,
                     help="samplers whose specificity is measured on all items (default: all); others on 1 item")
     ap.add_argument("--threads", type=int, default=0)
@@ -67,14 +71,15 @@ def main(argv=None) -> int:
           f"{len(items)} held-out items")
     rows = {}
     for spec in samplers:
-        name, steps = parse_sampler(spec)
+        name, steps, branch = parse_sampler(spec)
+        kw = {} if branch is None else {"branch_step": branch}
         errs, times = [], []
         use = items if spec in spec_set else items[:1]
         for j, a in enumerate(use):
             st = SamplerStats()
             t0 = time.perf_counter()
             d = sample_deformations(model, ds.neutral[a], signals[a], samples=1, seed=1000 + j, sampler=name,
-                                    steps=steps, stats=st)
+                                    steps=steps, stats=st, **kw)
             times.append(time.perf_counter() - t0)
             err = np.linalg.norm(d[0] - ds.deformations[a], axis=-1).mean() * 1000.0
             errs.append(float(err))

@@ -46,8 +46,9 @@ def dataset_path(dataset, tmp_path_factory):
 
 
 def test_training_reduces_loss_and_writes_run_folder(dataset, tmp_path):
+    # prior_skip off: the loss then starts near E|eps|^2 = 1, so a 2.5x fall is a real bound
     cfg = _cfg(steps=250, batch_size=16, log_every=25, checkpoint_every=100, eval_every=125,
-               model=DenoiserConfig(channels=(16, 32, 32), identity_dim=8, time_dim=32))
+               model=DenoiserConfig(channels=(16, 32, 32), identity_dim=8, time_dim=32, prior_skip=False))
     ck = train(dataset, tmp_path, cfg, progress=False)
     assert ck == tmp_path / "checkpoint.pt" and ck.is_file()
     assert (tmp_path / "config.json").is_file()
