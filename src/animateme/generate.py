@@ -8,19 +8,18 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 
 from .diffusion.samplers import SAMPLERS, SamplerStats, sample
 from .errors import AnimateMeError
+from .utils import staged_dir
 
 PROGRESSIONS = ("linear", "ease-in-out")
 SHIPPED_MODEL = "animateme_synthetic.pt"
@@ -293,11 +292,8 @@ def write_outputs(res: GenerationResult, out: str | os.PathLike, *,
                   fps: int = 25, labels: Sequence[str] | None = None) -> dict:
     """Write a result under ``out``. Everything is made in a staging folder first and moved in at
     the end, so a failure leaves nothing half-written. Returns paths by kind (relative to out)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out))
     files: dict[str, list[str]] = {}
-    try:
+    with staged_dir(out) as stage:
         S, K = res.animations.shape[:2]
         mesh_fmt = "obj" if "obj" in formats else ("ply" if "ply" in formats else None)
         if mesh_fmt:
@@ -333,15 +329,6 @@ def write_outputs(res: GenerationResult, out: str | os.PathLike, *,
                 if ext in formats:
                     write_video(stage / f"preview.{ext}", video, fps=fps if ext == "mp4" else min(fps, 20))
                     files[ext] = [f"preview.{ext}"]
-        for item in stage.iterdir():
-            dest = out / item.name
-            if dest.is_dir():
-                shutil.rmtree(dest)
-            elif dest.exists():
-                dest.unlink()
-            os.replace(item, dest)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
     return files
 
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
+
+from ..utils import staged_dir
 
 import numpy as np
 import torch
@@ -311,11 +311,8 @@ def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", 
     ``textured[_<s>]/frame_XXX.obj|.mtl|.png``, ``animation_textured[_<s>].glb``,
     ``preview_textured.mp4|.gif`` (samples side by side), ``textures[_<s>]/texture_XXX.png``.
     Returns paths by kind (relative to ``out``)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".staging-tex-", dir=out))
     files: dict[str, list[str]] = {}
-    try:
+    with staged_dir(out) as stage:
         S, K = res.animations.shape[:2]
         sfx = (lambda s: "") if S == 1 else (lambda s: f"_{s:03d}")
         for s in range(S):
@@ -353,13 +350,4 @@ def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", 
                     files[ext] = [f"preview_textured.{ext}"]
         (stage / "texture_metadata.json").write_text(json.dumps(res.metadata, indent=2, default=str) + "\n")
         files["metadata"] = ["texture_metadata.json"]
-        for item in stage.iterdir():
-            dest = out / item.name
-            if dest.is_dir():
-                shutil.rmtree(dest)
-            elif dest.exists():
-                dest.unlink()
-            os.replace(item, dest)
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)
     return files
