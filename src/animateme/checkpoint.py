@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -37,7 +36,7 @@ import torch
 from .diffusion.schedule import DiffusionSchedule
 from .errors import AnimateMeError
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy
-from .utils import atomic_path, resolve_device
+from .utils import load_torch_safe, resolve_device, save_torch_atomic
 
 CHECKPOINT_FORMAT = "animateme-checkpoint"
 MODEL_FORMAT = "animateme-model"
@@ -137,31 +136,12 @@ def arrays_to_tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 
 def save_checkpoint(path: str | os.PathLike, payload: dict) -> Path:
     """torch.save ``payload`` atomically (temp file + rename)."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return path
+    return save_torch_atomic(path, payload)
 
 
 def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     """torch.load(weights_only=True) with one-line AnimateMeErrors for missing/unreadable/foreign files."""
-    path = Path(path)
-    if not path.is_file():
-        raise AnimateMeError(f"{path}: expected an animateme checkpoint file, found no such file")
-    try:
-        d = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, AttributeError,
-            ImportError, TypeError, KeyError, IndexError) as exc:
-        msg = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
-        raise AnimateMeError(f"{path}: expected an animateme checkpoint (torch.save, weights_only), "
-                             f"found unreadable data ({msg})") from exc
-    except Exception as exc:  # pickle.UnpicklingError and friends
-        raise AnimateMeError(f"{path}: expected an animateme checkpoint (torch.save, weights_only), "
-                             f"found unreadable data ({type(exc).__name__})") from exc
-    if not isinstance(d, dict) or d.get("format") not in (CHECKPOINT_FORMAT, MODEL_FORMAT):
-        found = d.get("format") if isinstance(d, dict) else type(d).__name__
-        raise AnimateMeError(f"{path}: expected an animateme checkpoint (format {CHECKPOINT_FORMAT!r} "
-                             f"or {MODEL_FORMAT!r}), found {found!r}")
+    d = load_torch_safe(path, "an animateme checkpoint", (CHECKPOINT_FORMAT, MODEL_FORMAT), map_location)
     if int(d.get("version", -1)) > FORMAT_VERSION:
         raise AnimateMeError(f"{path}: expected checkpoint version <= {FORMAT_VERSION}, found {d.get('version')}")
     return d

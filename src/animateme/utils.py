@@ -99,3 +99,40 @@ def staged_dir(out: str | os.PathLike) -> Iterator[Path]:
             os.replace(item, dest)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+
+
+def save_torch_atomic(path: str | os.PathLike, payload: dict) -> Path:
+    """``torch.save`` a dict of tensors / numbers / JSON strings atomically (temp file + rename)."""
+    import torch
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def load_torch_safe(path: str | os.PathLike, what: str, formats=None, map_location="cpu") -> dict:
+    """``torch.load(weights_only=True)`` of a dict, with one-line AnimateMeErrors naming the file.
+
+    ``what`` names the expected artefact ("an animateme checkpoint", "a classifier .pt file"...);
+    ``formats``, if given, are the accepted values of the dict's ``"format"`` entry.
+    """
+    import torch
+
+    from .errors import AnimateMeError
+
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateMeError(f"{path}: expected {what}, found no such file")
+    try:
+        d = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch/pickle raise many kinds for foreign data
+        msg = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise AnimateMeError(f"{path}: expected {what} (torch.save, weights_only), "
+                             f"found unreadable data ({msg})") from None
+    if formats is not None and (not isinstance(d, dict) or d.get("format") not in tuple(formats)):
+        found = d.get("format") if isinstance(d, dict) else type(d).__name__
+        raise AnimateMeError(f"{path}: expected {what} (format {' or '.join(map(repr, formats))}), found {found!r}")
+    if not isinstance(d, dict):
+        raise AnimateMeError(f"{path}: expected {what}, found a {type(d).__name__}")
+    return d

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from ..errors import AnimateMeError
-from ..utils import atomic_path, resolve_device, write_json_atomic
+from ..utils import resolve_device, write_json_atomic, save_torch_atomic, load_torch_safe
 
 __all__ = ["ClassifierConfig", "ExpressionClassifier", "fit_pca", "train_classifier",
            "save_classifier", "load_classifier"]
@@ -216,8 +216,7 @@ def save_classifier(model: ExpressionClassifier, path) -> Path:
     }
     for name, t in model.state_dict().items():
         blob[f"state/{name}"] = t.detach().cpu().clone()
-    with atomic_path(path) as tmp:
-        torch.save(blob, tmp)
+    save_torch_atomic(path, blob)
     write_json_atomic(path.with_suffix(".json"), {
         "format": FORMAT, "config": asdict(model.config), "classes": model.classes,
         "num_vertices": model.num_vertices, "pca_dim": int(model.pca_components.shape[0])})
@@ -226,15 +225,7 @@ def save_classifier(model: ExpressionClassifier, path) -> Path:
 
 def load_classifier(path, device=None) -> ExpressionClassifier:
     """Load a classifier written by :func:`save_classifier` (``weights_only=True``)."""
-    path = Path(path)
-    if not path.exists():
-        raise AnimateMeError(f"{path}: expected a classifier .pt file, found nothing")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise AnimateMeError(f"{path}: expected a weights-only classifier checkpoint, found an unreadable file ({exc})") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise AnimateMeError(f"{path}: expected format {FORMAT!r}, found {blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r}")
+    blob = load_torch_safe(path, "a classifier .pt file", (FORMAT,))
     config = ClassifierConfig.from_dict(json.loads(blob["config"]))
     meta = json.loads(blob["meta"])
     state = {k[len("state/"):]: v for k, v in blob.items() if k.startswith("state/")}

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..utils import load_torch_safe, save_torch_atomic
 from ..diffusion.schedule import DiffusionSchedule
 from ..errors import AnimateMeError
 from .autoencoder import AEConfig, TextureAutoencoder, require_diffusers
@@ -188,7 +189,6 @@ def _state(m: nn.Module) -> dict:
 
 def save_autoencoder(path, ae: TextureAutoencoder, layout: UVLayout | None = None, metadata: dict | None = None) -> Path:
     """Stage-1 checkpoint: the autoencoder (+ layout)."""
-    from ..utils import atomic_path
 
     obj = {"format": AE_FORMAT, "version": VERSION, "ae_config": json.dumps(ae.config.to_dict()),
            "ae": _state(ae), "metadata": json.dumps(metadata or {}, default=_json_default)}
@@ -196,20 +196,12 @@ def save_autoencoder(path, ae: TextureAutoencoder, layout: UVLayout | None = Non
         obj.update(layout.to_torch())
         obj["uv_method"] = layout.method
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    save_torch_atomic(path, obj)
     return path
 
 
 def _load(path) -> dict:
-    p = Path(path)
-    if not p.is_file():
-        raise AnimateMeError(f"{p}: expected a texture checkpoint, found no such file")
-    try:
-        return torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds
-        raise AnimateMeError(f"{p}: expected a torch checkpoint loadable with weights_only=True, found "
-                             f"{type(exc).__name__}") from None
+    return load_torch_safe(path, "a texture checkpoint")
 
 
 def load_autoencoder(path, device=None) -> tuple[TextureAutoencoder, UVLayout | None]:
@@ -229,7 +221,6 @@ def save_texture_checkpoint(path, ae: TextureAutoencoder, denoiser: TextureDenoi
                             classes, schedule: DiffusionSchedule, train_config: dict | None = None,
                             metadata: dict | None = None) -> Path:
     """Write the full texture model (autoencoder + denoiser + layout) as one checkpoint."""
-    from ..utils import atomic_path
 
     obj = {"format": FORMAT, "version": VERSION,
            "ae_config": json.dumps(ae.config.to_dict()), "ldm_config": json.dumps(denoiser.config.to_dict()),
@@ -239,8 +230,7 @@ def save_texture_checkpoint(path, ae: TextureAutoencoder, denoiser: TextureDenoi
            "metadata": json.dumps(metadata or {}, default=_json_default)}
     obj.update(layout.to_torch())
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    save_torch_atomic(path, obj)
     return path
 
 

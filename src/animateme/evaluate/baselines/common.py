@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from ...errors import AnimateMeError
-from ...utils import atomic_path
+from ...utils import load_torch_safe, save_torch_atomic
 
 FORMAT = "animateme.baseline/1"
 
@@ -60,23 +60,12 @@ def save_blob(path, kind: str, config: dict, meta: dict, modules: dict[str, nn.M
     if template is not None:
         for k, v in template.to_arrays(prefix="template/").items():
             blob[k] = torch.from_numpy(np.ascontiguousarray(v))
-    with atomic_path(path) as tmp:
-        torch.save(blob, tmp)
-    return path
+    return save_torch_atomic(path, blob)
 
 
 def load_blob(path) -> dict:
     """Read a baseline checkpoint with ``weights_only=True``; validates the format."""
-    path = Path(path)
-    if not path.is_file():
-        raise AnimateMeError(f"{path}: expected a baseline checkpoint file, found nothing")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise AnimateMeError(f"{path}: expected a weights-only baseline checkpoint, found an unreadable file ({exc})") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        found = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
-        raise AnimateMeError(f"{path}: expected format {FORMAT!r}, found {found!r}")
+    blob = load_torch_safe(path, "a baseline checkpoint", (FORMAT,))
     blob = dict(blob)
     blob["config"] = json.loads(blob["config"])
     blob["meta"] = json.loads(blob["meta"])
