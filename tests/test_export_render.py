@@ -181,3 +181,21 @@ def test_write_mp4_and_gif(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "a.mp4"]  # no temp files left
     with pytest.raises(AnimateMeError, match="suffix"):
         write_video(tmp_path / "a.avi", frames)
+
+
+def test_enclosed_holes_render_as_cavity():
+    # a flat annulus (a face with an open mouth): the hole shows hole_color, outside stays background
+    ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    inner = np.stack([0.3 * np.cos(ang), 0.3 * np.sin(ang), np.zeros_like(ang)], 1)
+    outer = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], 1)
+    v = np.concatenate([inner, outer]).astype(np.float32)
+    i = np.arange(48)
+    j = (i + 1) % 48
+    f = np.concatenate([np.stack([i, 48 + j, j], 1), np.stack([i, 48 + i, 48 + j], 1)]).astype(np.int64)  # CCW
+    cam = Camera(center=(0, 0, 0), extent=2.5)
+    img = render_meshes(v, f, size=64, camera=cam, hole_color=(0, 0, 1))[0]
+    assert tuple(img[32, 32]) == (0, 0, 255)          # the hole
+    assert tuple(img[1, 1]) == (255, 255, 255)        # outside the silhouette
+    assert tuple(img[32, 52]) not in ((255, 255, 255), (0, 0, 255))  # the ring is shaded surface
+    plain = render_meshes(v, f, size=64, camera=cam, hole_color=None)[0]
+    assert tuple(plain[32, 32]) == (255, 255, 255)

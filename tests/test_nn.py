@@ -188,4 +188,6 @@ def test_prior_skip_is_the_gaussian_posterior_mean_of_eps(template):
     # configs saved before the option existed rebuild without it
     old = cfg.to_dict()
     old.pop("prior_skip")
-    assert DenoiserConfig.from_dict(old).prior_skip is False
+    assert DenoiserConfig.from_dict(old, saved=True).prior_skip is False
+    # a partial user config (TOML [model] table, overrides) keeps the default
+    assert DenoiserConfig.from_dict({"channels": [8, 16]}).prior_skip is True

@@ -152,7 +152,7 @@ def _sub(d: dict, prefix: str) -> dict:
 
 
 def build_model_from_checkpoint(d: dict) -> Denoiser:
-    cfg = DenoiserConfig.from_dict(json.loads(d["model_config"]))
+    cfg = DenoiserConfig.from_dict(json.loads(d["model_config"]), saved=True)
     hier = Hierarchy.from_arrays(_sub(d, "graph/"), prefix="graph/")
     return Denoiser(hier, cfg)
 

@@ -391,6 +391,20 @@ _ARRAY_KEYS = ("neutral", "deformations", "progression", "extremeness", "label",
 _REQUIRED_KEYS = ("format", "format_version", "config_json", "stats_json") + _ARRAY_KEYS
 
 
+def expression_signal(label, progression, extremeness, num_classes: int, scaling: str = "global") -> np.ndarray:
+    """The paper's e_i for every frame, float32 [A,K,M]: onehot(label [A]) * progression [A,K], times
+    the per-animation extremeness [A] for ``scaling="global"`` and without it for ``"local"``."""
+    if scaling not in SCALINGS:
+        raise AnimateMeError(f"scaling: expected 'global' or 'local', found {scaling!r}")
+    label = np.asarray(label, dtype=np.int64).reshape(-1)
+    onehot = np.zeros((label.shape[0], int(num_classes)), dtype=np.float32)
+    onehot[np.arange(label.shape[0]), label] = 1.0
+    amp = np.asarray(progression, dtype=np.float32)
+    if scaling == "global":
+        amp = amp * np.asarray(extremeness, dtype=np.float32).reshape(-1)[:, None]
+    return (onehot[:, None, :] * amp[:, :, None]).astype(np.float32)
+
+
 @dataclass(eq=False)
 class PreparedDataset:
     """Prepared animations, A of them, each K frames of N vertices (metres).
@@ -483,14 +497,7 @@ class PreparedDataset:
         ``scaling="global"`` multiplies by the per-class extremeness (paper's global scaling);
         ``"local"`` leaves it out, so every animation reaches 1 at its apex.
         """
-        if scaling not in SCALINGS:
-            raise AnimateMeError(f"scaling: expected 'global' or 'local', found {scaling!r}")
-        onehot = np.zeros((self.num_animations, self.num_classes), dtype=np.float32)
-        onehot[np.arange(self.num_animations), self.label] = 1.0
-        amp = self.progression.astype(np.float32)
-        if scaling == "global":
-            amp = amp * self.extremeness.astype(np.float32)[:, None]
-        return (onehot[:, None, :] * amp[:, :, None]).astype(np.float32)
+        return expression_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
 
     # -- persistence
     @staticmethod

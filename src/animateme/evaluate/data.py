@@ -93,13 +93,9 @@ class EvalData:
     def expression_signal(self, scaling: str = "global") -> np.ndarray:
         """float32 [A,K,M]: onehot(class) * progression * extremeness ("global") or without the
         extremeness ("local"), as in the paper's e_i."""
-        if scaling not in ("global", "local"):
-            raise AnimateMeError(f"scaling: expected 'global' or 'local', found {scaling!r}")
-        onehot = np.eye(self.num_classes, dtype=np.float32)[self.label]  # [A,M]
-        amp = self.progression[:, :, None]
-        if scaling == "global":
-            amp = amp * self.extremeness[:, None, None]
-        return (onehot[:, None, :] * amp).astype(np.float32)
+        from ..data.prepare import expression_signal
+
+        return expression_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
 
     def signal_for(self, label: int, progression, intensity: float) -> np.ndarray:
         """float32 [K,M]: the expression signal for one requested animation."""

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+from scipy.ndimage import binary_fill_holes
 
 from ..errors import AnimateMeError
 from ..utils import atomic_path
@@ -33,6 +34,7 @@ __all__ = [
 ]
 
 DEFAULT_COLOR = (0.8, 0.68, 0.6)
+DEFAULT_HOLE_COLOR = (0.16, 0.07, 0.07)  # mouth interior
 
 # lights in camera space (+z towards the viewer): key from upper left-front, weak fill from the right
 _KEY_LIGHT = np.array([-0.35, 0.45, 1.0])
@@ -255,7 +257,7 @@ def _check_faces(faces, n: int) -> np.ndarray:
 
 def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color=DEFAULT_COLOR,
                   background=(1.0, 1.0, 1.0), vertex_colors=None, cull_backfaces: bool = True,
-                  supersample: int = 1, uv=None, texture=None) -> np.ndarray:
+                  supersample: int = 1, uv=None, texture=None, hole_color=DEFAULT_HOLE_COLOR) -> np.ndarray:
     """Render meshes from the fixed front camera.
 
     vertices: float [B,N,3] (or [N,3]) in metres; faces: int [F,3] (CCW seen from outside);
@@ -268,6 +270,8 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
     is v = 1) and texture: an image [Ht,Wt,3] or one per mesh [B,Ht,Wt,3] (uint8, or float in
     [0,1]): the albedo is looked up per pixel (bilinear, edge-clamped) at the interpolated uv,
     replacing ``color`` / ``vertex_colors``.
+    hole_color: RGB for background pixels enclosed by the surface (an open mouth, eye sockets, a
+    culled back face), shown as a dark cavity instead of the background; None keeps the background.
     Returns uint8 [B,H,W,3].
     """
     v = np.asarray(vertices)
@@ -289,6 +293,7 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
         raise AnimateMeError(f"camera: expected animateme.export.render.Camera, found {type(camera).__name__}")
     base_col = _as_color(color, "color")
     bg = _as_color(background, "background")
+    hole = None if hole_color is None else _as_color(hole_color, "hole_color")
 
     vc = None
     if vertex_colors is not None:
@@ -357,6 +362,12 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
                 vci = vc[i if vc.shape[0] > 1 else 0]
                 albedo = l0[:, None] * vci[a] + l1[:, None] * vci[bb] + l2[:, None] * vci[c]
             img[cov] = albedo * diffuse[:, None] + spec[:, None]
+            if hole is not None:
+                covered = np.zeros(H * W, dtype=bool)
+                covered[cov] = True
+                covered = covered.reshape(H, W)
+                enclosed = binary_fill_holes(covered) & ~covered
+                img[enclosed.reshape(-1)] = hole
         img = img.reshape(H, W, 3)
         if ss > 1:
             img = img.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))

@@ -152,7 +152,10 @@ class DenoiserConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DenoiserConfig":
+    def from_dict(cls, d: dict, *, saved: bool = False) -> "DenoiserConfig":
+        """Build from a (possibly partial) dict; missing fields take the defaults. ``saved=True`` is
+        for configs read back from a checkpoint, which are always written complete: one without
+        ``prior_skip`` predates the option and was trained without it."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -160,8 +163,8 @@ class DenoiserConfig:
 
             raise AnimateMeError(f"model config: unknown field(s) {unknown}; expected some of {sorted(names)}")
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
-        # configs are always saved complete; one without prior_skip predates it (trained without)
-        kw.setdefault("prior_skip", False)
+        if saved:
+            kw.setdefault("prior_skip", False)
         return cls(**kw)
 
 
