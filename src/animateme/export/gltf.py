@@ -55,6 +55,79 @@ def _check_inputs(frames, faces):
     return fr, f.astype(np.int64)
 
 
+class _Buffer:
+    """The single binary buffer of a .glb being written: 4-byte aligned bufferViews and accessors
+    (``min``/``max`` where the spec asks for them)."""
+
+    def __init__(self):
+        self.blob = bytearray()
+        self.views: list = []
+        self.accessors: list = []
+
+    def _align(self) -> None:
+        while len(self.blob) % 4:
+            self.blob.append(0)
+
+    def view(self, raw: bytes, target: int | None = None) -> int:
+        import pygltflib as g
+
+        self._align()
+        bv = g.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=len(raw))
+        if target is not None:
+            bv.target = target
+        self.blob.extend(raw)
+        self.views.append(bv)
+        return len(self.views) - 1
+
+    def add(self, arr: np.ndarray, atype: str, ctype: int, target: int | None, minmax: bool) -> int:
+        import pygltflib as g
+
+        arr = np.ascontiguousarray(arr)
+        count = arr.shape[0]
+        acc = g.Accessor(bufferView=self.view(arr.tobytes(), target), byteOffset=0, componentType=ctype,
+                         count=int(count), type=atype)
+        if minmax:
+            flat = arr.reshape(count, -1)
+            acc.min = [float(x) for x in flat.min(axis=0)]
+            acc.max = [float(x) for x in flat.max(axis=0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def save(self, gltf, path: Path) -> Path:
+        """Attach the buffer to ``gltf`` (a pygltflib.GLTF2) and write it atomically to ``path``."""
+        import pygltflib as g
+
+        self._align()
+        gltf.accessors = self.accessors
+        gltf.bufferViews = self.views
+        gltf.buffers = [g.Buffer(byteLength=len(self.blob))]
+        gltf.set_binary_blob(bytes(self.blob))
+        with atomic_path(path) as tmp:
+            gltf.save_binary(str(tmp))
+        return path
+
+
+def _check_fps(fps) -> float:
+    fps = float(fps)
+    if not (math.isfinite(fps) and fps > 0):
+        raise AnimateMeError(f"fps: expected a positive number, found {fps}")
+    return fps
+
+
+def _load_glb(path):
+    """(gltf, blob) of a .glb file, or a one-line AnimateMeError naming it."""
+    import pygltflib as g
+
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateMeError(f"{path}: expected a .glb file, found nothing")
+    try:
+        gltf = g.GLTF2().load_binary(str(path))
+    except Exception as e:  # noqa: BLE001 - pygltflib raises many kinds
+        raise AnimateMeError(f"{path}: expected a glTF binary, found unreadable data ({type(e).__name__})") from None
+    return gltf, gltf.binary_blob()
+
+
 def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals: bool = True,
                        interpolation: str = "LINEAR", color=(0.8, 0.68, 0.6),
                        name: str = "animateme") -> Path:
@@ -69,9 +142,7 @@ def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals:
     path = Path(path)
     fr, f = _check_inputs(frames, faces)
     k, n, _ = fr.shape
-    fps = float(fps)
-    if not (math.isfinite(fps) and fps > 0):
-        raise AnimateMeError(f"fps: expected a positive number, found {fps}")
+    fps = _check_fps(fps)
     interpolation = str(interpolation).upper()
     if interpolation not in ("LINEAR", "STEP"):
         raise AnimateMeError(f"interpolation: expected LINEAR or STEP, found {interpolation!r}")
@@ -82,30 +153,8 @@ def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals:
         if b.shape != (n, 3) or not np.all(np.isfinite(b)):
             raise AnimateMeError(f"base: expected finite float [{n},3], found shape {list(b.shape)}")
 
-    blob = bytearray()
-    buffer_views: list = []
-    accessors: list = []
-
-    def add(arr: np.ndarray, atype: str, ctype: int, target: int | None, minmax: bool) -> int:
-        arr = np.ascontiguousarray(arr)
-        while len(blob) % 4:
-            blob.append(0)
-        offset = len(blob)
-        raw = arr.tobytes()
-        blob.extend(raw)
-        bv = g.BufferView(buffer=0, byteOffset=offset, byteLength=len(raw))
-        if target is not None:
-            bv.target = target
-        buffer_views.append(bv)
-        count = arr.shape[0]
-        acc = g.Accessor(bufferView=len(buffer_views) - 1, byteOffset=0, componentType=ctype,
-                         count=int(count), type=atype)
-        if minmax:
-            flat = arr.reshape(count, -1)
-            acc.min = [float(x) for x in flat.min(axis=0)]
-            acc.max = [float(x) for x in flat.max(axis=0)]
-        accessors.append(acc)
-        return len(accessors) - 1
+    buf = _Buffer()
+    add = buf.add
 
     idx = add(f.reshape(-1).astype(np.uint32), "SCALAR", g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER, True)
     pos = add(b, "VEC3", g.FLOAT, g.ARRAY_BUFFER, True)
@@ -123,8 +172,6 @@ def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals:
     times = (np.arange(k, dtype=np.float64) / fps).astype(np.float32)
     t_acc = add(times, "SCALAR", g.FLOAT, None, True)
     w_acc = add(np.eye(k, dtype=np.float32).reshape(-1), "SCALAR", g.FLOAT, None, False)
-    while len(blob) % 4:
-        blob.append(0)
 
     col = [float(c) for c in np.clip(np.asarray(color, dtype=np.float64).reshape(3), 0, 1)] + [1.0]
     material = g.Material(
@@ -149,16 +196,10 @@ def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals:
         nodes=[g.Node(mesh=0, name=name)],
         meshes=[mesh],
         materials=[material],
-        accessors=accessors,
-        bufferViews=buffer_views,
-        buffers=[g.Buffer(byteLength=len(blob))],
         animations=[anim],
         extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f))},
     )
-    gltf.set_binary_blob(bytes(blob))
-    with atomic_path(path) as tmp:
-        gltf.save_binary(str(tmp))
-    return path
+    return buf.save(gltf, path)
 
 
 def decode_accessor(gltf, blob: bytes, index: int) -> np.ndarray:
@@ -197,16 +238,7 @@ def read_glb_morph_targets(path):
     Returns ``(base float32 [N,3], targets float32 [K,N,3] ABSOLUTE positions (base + delta),
     faces int64 [F,3], times float32 [K] (animation key times in s; empty if no animation))``.
     """
-    import pygltflib as g
-
-    path = Path(path)
-    if not path.is_file():
-        raise AnimateMeError(f"{path}: expected a .glb file, found nothing")
-    try:
-        gltf = g.GLTF2().load_binary(str(path))
-    except Exception as e:  # noqa: BLE001 - pygltflib raises many kinds
-        raise AnimateMeError(f"{path}: expected a glTF binary, found unreadable data ({type(e).__name__})") from None
-    blob = gltf.binary_blob()
+    gltf, blob = _load_glb(path)
     if not gltf.meshes or not gltf.meshes[0].primitives or blob is None:
         raise AnimateMeError(f"{path}: expected a mesh with a binary buffer, found none")
     prim = gltf.meshes[0].primitives[0]
@@ -258,9 +290,7 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
     path = Path(path)
     fr, f = _check_inputs(frames, faces)
     k, n, _ = fr.shape
-    fps = float(fps)
-    if not (math.isfinite(fps) and fps > 0):
-        raise AnimateMeError(f"fps: expected a positive number, found {fps}")
+    fps = _check_fps(fps)
     t = np.asarray(uv, dtype=np.float64)
     if t.shape != (n, 2) or not np.all(np.isfinite(t)):
         raise AnimateMeError(f"uv: expected finite float [{n},2], found shape {list(t.shape)}")
@@ -272,31 +302,8 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
         raise AnimateMeError(f"textures: expected [K,H,W,3] with K={k} or one [H,W,3], found shape "
                              f"{list(np.shape(textures))}")
 
-    blob = bytearray()
-    buffer_views: list = []
-    accessors: list = []
-
-    def view(raw: bytes, target=None) -> int:
-        while len(blob) % 4:
-            blob.append(0)
-        bv = g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(raw))
-        if target is not None:
-            bv.target = target
-        blob.extend(raw)
-        buffer_views.append(bv)
-        return len(buffer_views) - 1
-
-    def add(arr: np.ndarray, atype: str, ctype: int, target, minmax: bool) -> int:
-        arr = np.ascontiguousarray(arr)
-        bvi = view(arr.tobytes(), target)
-        count = arr.shape[0]
-        acc = g.Accessor(bufferView=bvi, byteOffset=0, componentType=ctype, count=int(count), type=atype)
-        if minmax:
-            flat = arr.reshape(count, -1)
-            acc.min = [float(x) for x in flat.min(axis=0)]
-            acc.max = [float(x) for x in flat.max(axis=0)]
-        accessors.append(acc)
-        return len(accessors) - 1
+    buf = _Buffer()
+    add, view = buf.add, buf.view
 
     idx = add(f.reshape(-1).astype(np.uint32), "SCALAR", g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER, True)
     tc = np.stack([t[:, 0], 1.0 - t[:, 1]], 1).astype(np.float32)
@@ -327,8 +334,6 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
         samplers.append(g.AnimationSampler(input=t_acc, output=add(sc, "VEC3", g.FLOAT, None, False),
                                            interpolation="STEP"))
         channels.append(g.AnimationChannel(sampler=i, target=g.AnimationChannelTarget(node=i + 1, path="scale")))
-    while len(blob) % 4:
-        blob.append(0)
     gltf = g.GLTF2(
         asset=g.Asset(version="2.0", generator="animateme"),
         scene=0,
@@ -339,16 +344,10 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
         textures=textures_g,
         images=images,
         samplers=[g.Sampler(magFilter=9729, minFilter=9729, wrapS=33071, wrapT=33071)],
-        accessors=accessors,
-        bufferViews=buffer_views,
-        buffers=[g.Buffer(byteLength=len(blob))],
         animations=[g.Animation(name="expression", samplers=samplers, channels=channels)],
         extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f)), "kind": "textured-flipbook"},
     )
-    gltf.set_binary_blob(bytes(blob))
-    with atomic_path(path) as tmp:
-        gltf.save_binary(str(tmp))
-    return path
+    return buf.save(gltf, path)
 
 
 def read_textured_glb(path) -> dict:
@@ -359,17 +358,9 @@ def read_textured_glb(path) -> dict:
     """
     import io
 
-    import pygltflib as g
     from PIL import Image
 
-    path = Path(path)
-    if not path.is_file():
-        raise AnimateMeError(f"{path}: expected a .glb file, found nothing")
-    try:
-        gltf = g.GLTF2().load_binary(str(path))
-    except Exception as e:  # noqa: BLE001
-        raise AnimateMeError(f"{path}: expected a glTF binary, found unreadable data ({type(e).__name__})") from None
-    blob = gltf.binary_blob()
+    gltf, blob = _load_glb(path)
     if not gltf.meshes or blob is None:
         raise AnimateMeError(f"{path}: expected meshes with a binary buffer, found none")
     imgs = []

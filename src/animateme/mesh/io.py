@@ -6,6 +6,7 @@ with more than 3 corners are fan-triangulated ``(p0, p_i, p_{i+1})`` in file ord
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -121,51 +122,42 @@ def read_ply_vertices(path: str | os.PathLike, expected_n: int | None = None) ->
     Raises AnimateMeError when missing/malformed, non-finite, or N != ``expected_n``.
     """
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(4096)
+    with _mesh_file_errors(path), open(path, "rb") as fh:
+        head = fh.read(4096)
+        end = head.find(b"end_header")
+        while end < 0:
+            more = fh.read(65536)
+            if not more:
+                break
+            head += more
             end = head.find(b"end_header")
-            while end < 0:
-                more = fh.read(65536)
-                if not more:
+        if end < 0:
+            raise AnimateMeError(f"{path}: expected a PLY header ending in 'end_header', found none")
+        fmt, elements, body_start = _parse_ply_header(head, path)
+        if fmt == "ascii":
+            rest = fh.read()
+            verts, _ = _parse_ply(head + rest, path, need_faces=False)
+        else:
+            offset = body_start
+            verts = None
+            for name, count, props in elements:
+                if any(p[1] == "list" for p in props):
+                    break  # variable-size element before the vertices: full parse
+                dt = _element_dtype(props, fmt)
+                if name == "vertex":
+                    fh.seek(offset)
+                    nbytes = dt.itemsize * count
+                    buf = fh.read(nbytes)
+                    if len(buf) < nbytes:
+                        raise AnimateMeError(
+                            f"{path}: expected {count} vertices ({nbytes} bytes), found a truncated file"
+                        )
+                    verts = _xyz(np.frombuffer(buf, dtype=dt, count=count), path)
                     break
-                head += more
-                end = head.find(b"end_header")
-            if end < 0:
-                raise AnimateMeError(f"{path}: expected a PLY header ending in 'end_header', found none")
-            fmt, elements, body_start = _parse_ply_header(head, path)
-            if fmt == "ascii":
-                rest = fh.read()
-                verts, _ = _parse_ply(head + rest, path, need_faces=False)
-            else:
-                offset = body_start
-                verts = None
-                for name, count, props in elements:
-                    if any(p[1] == "list" for p in props):
-                        break  # variable-size element before the vertices: full parse
-                    dt = _element_dtype(props, fmt)
-                    if name == "vertex":
-                        fh.seek(offset)
-                        nbytes = dt.itemsize * count
-                        buf = fh.read(nbytes)
-                        if len(buf) < nbytes:
-                            raise AnimateMeError(
-                                f"{path}: expected {count} vertices ({nbytes} bytes), found a truncated file"
-                            )
-                        verts = _xyz(np.frombuffer(buf, dtype=dt, count=count), path)
-                        break
-                    offset += dt.itemsize * count
-                if verts is None:
-                    fh.seek(0)
-                    verts, _ = _parse_ply(fh.read(), path, need_faces=False)
-    except FileNotFoundError:
-        raise AnimateMeError(f"{path}: expected a mesh file, found no such file") from None
-    except IsADirectoryError:
-        raise AnimateMeError(f"{path}: expected a mesh file, found a directory") from None
-    except PermissionError:
-        raise AnimateMeError(f"{path}: expected a readable mesh file, found permission denied") from None
-    except OSError as exc:
-        raise AnimateMeError(f"{path}: expected a readable mesh file, found {exc.strerror or exc}") from None
+                offset += dt.itemsize * count
+            if verts is None:
+                fh.seek(0)
+                verts, _ = _parse_ply(fh.read(), path, need_faces=False)
     if expected_n is not None and verts.shape[0] != int(expected_n):
         raise AnimateMeError(f"{path}: expected {int(expected_n)} vertices (the template's), found {verts.shape[0]}")
     if not np.isfinite(verts).all():
@@ -200,9 +192,11 @@ def write_mesh(
 
 
 # ---------------------------------------------------------------------------- PLY parsing
-def _read_bytes(path: Path) -> bytes:
+@contextlib.contextmanager
+def _mesh_file_errors(path: Path):
+    """Turn the OS errors of opening/reading ``path`` into one-line AnimateMeErrors."""
     try:
-        return path.read_bytes()
+        yield
     except FileNotFoundError:
         raise AnimateMeError(f"{path}: expected a mesh file, found no such file") from None
     except IsADirectoryError:
@@ -211,6 +205,11 @@ def _read_bytes(path: Path) -> bytes:
         raise AnimateMeError(f"{path}: expected a readable mesh file, found permission denied") from None
     except OSError as exc:
         raise AnimateMeError(f"{path}: expected a readable mesh file, found {exc.strerror or exc}") from None
+
+
+def _read_bytes(path: Path) -> bytes:
+    with _mesh_file_errors(path):
+        return path.read_bytes()
 
 
 def _parse_ply_header(data: bytes, path: Path):

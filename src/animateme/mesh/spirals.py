@@ -63,16 +63,18 @@ def ordered_one_rings(faces: np.ndarray, n_vertices: int) -> list[list[int]]:
         preds = set(bb)
         heads = [x for x in aa if x not in preds]  # sorted already (lexsort by a)
         start = heads[0] if heads else aa[0]
-        ring = [start]
-        seen = {start}
-        x = start
-        while True:
-            y = succ.get(x)
-            if y is None or y in seen:
-                break
-            ring.append(y)
-            seen.add(y)
-            x = y
+        ring: list = []
+        seen: set = set()
+
+        def follow(x):  # append x and its successors until the chain ends or closes
+            ring.append(x)
+            seen.add(x)
+            while (y := succ.get(x)) is not None and y not in seen:
+                ring.append(y)
+                seen.add(y)
+                x = y
+
+        follow(start)
         if len(seen) < len(preds.union(aa)):
             # non-manifold / multiple fans: walk the remaining chains deterministically
             while True:
@@ -84,16 +86,7 @@ def ordered_one_rings(faces: np.ndarray, n_vertices: int) -> list[list[int]]:
                         seen.add(x)
                     break
                 rest_heads = [x for x in rest if not any(succ.get(p) == x for p in aa if p not in seen)]
-                x = rest_heads[0] if rest_heads else rest[0]
-                ring.append(x)
-                seen.add(x)
-                while True:
-                    y = succ.get(x)
-                    if y is None or y in seen:
-                        break
-                    ring.append(y)
-                    seen.add(y)
-                    x = y
+                follow(rest_heads[0] if rest_heads else rest[0])
         rings.append(ring)
     return rings
 
