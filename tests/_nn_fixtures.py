@@ -19,6 +19,17 @@ def grid_mesh(n: int = 12, size: float = 0.1):
     return v, np.asarray(f, dtype=np.int64)
 
 
+def open_grid(nx=12, ny=10, width=0.15):
+    """Open, counter-clockwise (seen from +z) triangulated grid centred at 0: float32 [nx*ny,3]
+    metres, int64 faces [F,3]."""
+    xs, ys = np.meshgrid(np.linspace(-width / 2, width / 2, nx), np.linspace(-width / 2, width / 2, ny))
+    v = np.stack([xs.ravel(), ys.ravel(), 0.02 * np.cos(12 * xs.ravel()) * np.cos(12 * ys.ravel())], 1)
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return v.astype(np.float32), f.astype(np.int64)
+
+
 def tiny_template(n: int = 12, factors=(4, 4)):
     from animateme.mesh.template import Template
 

@@ -15,12 +15,7 @@ from animateme.evaluate.baselines.mo3dgan import farthest_point_sampling, select
 from animateme.evaluate.data import EvalData, toy_eval_data
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

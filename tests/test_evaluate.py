@@ -20,12 +20,7 @@ from animateme.evaluate.run import run_evaluation
 FAST_CLF = ClassifierConfig(pca_dim=16, hidden=32, fc_hidden=32, steps=250, batch_size=16, lr=5e-3, seed=0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

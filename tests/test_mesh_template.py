@@ -8,16 +8,10 @@ import trimesh
 
 from animateme.errors import AnimateMeError
 from animateme.mesh import Template, topology_hash
+from _nn_fixtures import open_grid
 
 
-def grid(nx=12, ny=10, width=0.15):
-    """Open, counter-clockwise triangulated grid, float32 [nx*ny, 3] metres, int64 faces."""
-    xs, ys = np.meshgrid(np.linspace(-width / 2, width / 2, nx), np.linspace(-width / 2, width / 2, ny))
-    v = np.stack([xs.ravel(), ys.ravel(), 0.02 * np.cos(12 * xs.ravel()) * np.cos(12 * ys.ravel())], 1)
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
-    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return v.astype(np.float32), f.astype(np.int64)
+grid = open_grid
 
 
 def _boundary(faces, n):

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .synthetic_face import MOUTH_CORNER_X, MOUTH_Y, FaceShape, FaceTemplate, evaluate_surface
+from .synthetic_face import MOUTH_CORNER_X, MOUTH_Y, FaceShape, FaceTemplate, _bump, _sig, _smoothstep
 
 EXPRESSIONS = [
     "bareteeth", "cheeks_in", "eyebrow", "high_smile", "lips_back", "lips_up",
@@ -63,19 +63,6 @@ AU_NAMES = [
 ]
 
 HINGE_YZ = (-0.008, -0.012)  # jaw hinge (y, z) on the template (m), axis along x
-
-
-def _bump(x, y, cx, cy, sx, sy):
-    return np.exp(-0.5 * (((x - cx) / sx) ** 2 + ((y - cy) / sy) ** 2))
-
-
-def _sig(t):
-    return 0.5 * (1.0 + np.tanh(0.5 * t))
-
-
-def _smoothstep(e0, e1, x):
-    t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
 
 
 # ----------------------------------------------------------------------------- spatial fields
