@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     from animateme.data.synthetic import synthesize_dataset
     from animateme.texture.generate import sample_textures
     from animateme.texture.ldm import load_texture_model
-    from animateme.texture.metrics import texture_metrics
+    from animateme.texture.metrics import texture_scores
     from animateme.texture.synth import synthesize_texture_dataset
     from animateme.texture.train import TextureTrainConfig, load_texture_data, train_texture
     from animateme.texture.uv import UVRaster
@@ -122,26 +122,10 @@ def main(argv=None) -> int:
     copy = np.repeat(gt[:, :1], K, 1)
 
     def evaluate(p, g):
-        per, dyn, fl, flg, cc = [], [], [], [], []
-        for i in range(len(p)):
-            m = texture_metrics(p[i], g[i], mask=used)
-            per.append(m["psnr_per_frame"])
-            fl.append(m["flicker"])
-            flg.append(m["flicker_gt"])
-            # texels where the ground truth's apex differs from its neutral by > 8/255
-            gd = g[i, -1].astype(np.float64) - g[i, 0]
-            change = (np.abs(gd).max(-1) > 8) & used
-            if change.sum() >= 4:
-                dyn.append(texture_metrics(p[i, -1:], g[i, -1:], mask=change)["psnr"])
-                pd = p[i, -1].astype(np.float64) - p[i, 0]
-                a_, b_ = pd[change].ravel(), gd[change].ravel()
-                cc.append(float(a_ @ b_ / (np.linalg.norm(a_) * np.linalg.norm(b_) + 1e-9)))
-        per = np.asarray(per)
-        return {"psnr": float(per.mean()), "psnr_late": float(per[:, K // 2:].mean()),
-                "psnr_per_frame": [round(float(x), 2) for x in per.mean(0)],
-                "psnr_dynamic": float(np.mean(dyn)) if dyn else None,
-                "change_corr": float(np.mean(cc)) if cc else None, "flicker": float(np.mean(fl)),
-                "flicker_gt": float(np.mean(flg)), "flicker_ratio": float(np.mean(fl) / max(np.mean(flg), 1e-12))}
+        # the evaluation report's scores (animateme.texture.metrics.texture_scores)
+        sc = texture_scores(p, g, used)
+        return {**sc, "psnr": sc["psnr"]["mean"], "psnr_std": sc["psnr"]["std"],
+                "psnr_per_frame": [round(float(x), 2) for x in sc["psnr_per_frame"]]}
 
     res["metrics"] = {f"ldm_consistent_ts{ts}": evaluate(p, gt) for ts, p in preds.items()}
     res["metrics"].update({

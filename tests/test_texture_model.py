@@ -10,7 +10,7 @@ import torch
 
 pytest.importorskip("diffusers")
 
-from _texture_fixtures import open_mouth as _open_mouth, raise_brows as _raise_brows  # noqa: E402
+from _texture_fixtures import open_mouth as _open_mouth, raise_brows as _raise_brows, tiny_texture_model  # noqa: E402,E501
 from animateme.data.synthetic_face import make_face_template  # noqa: E402
 from animateme.errors import AnimateMeError  # noqa: E402
 from animateme.texture.metrics import texture_metrics  # noqa: E402
@@ -32,20 +32,7 @@ def layout(tpl):
 
 # ----------------------------------------------------------------------------- models
 def _tiny_model(layout, classes=("eyebrow", "mouth_open"), size=32, residual=True, seed=0):
-    from animateme.diffusion.schedule import DiffusionSchedule
-    from animateme.texture.autoencoder import AEConfig, TextureAutoencoder
-    from animateme.texture.ldm import LDMConfig, TextureDenoiser, TextureModel
-
-    torch.manual_seed(seed)
-    ae_cfg = AEConfig(size=size, block_out_channels=(8, 16), norm_num_groups=8, steps=0)
-    ae = TextureAutoencoder(ae_cfg).eval()
-    c, h, _ = ae_cfg.latent_shape
-    ldm_cfg = LDMConfig(latent_channels=c, latent_size=h, num_classes=len(classes), block_out_channels=(16, 16),
-                        attention=(False, True), norm_num_groups=8, cross_attention_dim=16, n_tokens=2,
-                        attention_head_dim=8, token_hidden=16, residual=residual, num_train_steps=50)
-    den = TextureDenoiser(ldm_cfg).eval()
-    # a 50-step schedule keeps the full-chain samplers fast in tests
-    return TextureModel(ae, den, layout, list(classes), DiffusionSchedule(num_steps=50), ae_cfg, ldm_cfg, {}, {})
+    return tiny_texture_model(layout, classes, size=size, residual=residual, seed=seed)
 
 
 @pytest.fixture(scope="module")

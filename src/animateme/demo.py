@@ -1,7 +1,8 @@
 """`animateme demo`: the first thing a new user runs.
 
 The shipped model animates built-in synthetic subjects (never seen in training) through a handful
-of expressions, two samples each, and writes every output plus an ``index.html`` that shows them.
+of expressions, two samples each, plus one textured animation (the shipped texture model on the
+same geometry sampler), and writes every output plus an ``index.html`` that shows them.
 """
 from __future__ import annotations
 
@@ -14,13 +15,23 @@ from .generate import generate, load_checkpoint
 DEMO_EXPRESSIONS = ("high_smile", "mouth_open", "eyebrow", "bareteeth", "mouth_side", "lips_up")
 DEMO_SAMPLER = "ddim"
 DEMO_STEPS = 50
+# the textured animation: expression, built-in subject, skin seed of its procedural neutral texture;
+# DDIM steps of its geometry and texture sampling (25 keeps the geometry's held-out specificity,
+# README "Sampler cost", and halves the texture LDM's time)
+DEMO_TEXTURED = ("high_smile", 0, 0)
+DEMO_TEXTURED_STEPS = 25
 
 
 def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_EXPRESSIONS, samples: int = 2,
              frames: int = 40, sampler: str = DEMO_SAMPLER, steps: int | None = DEMO_STEPS, seed: int = 0,
-             checkpoint=None, device: str | None = None, render_size: int = 224,
-             log: Callable[[str], None] = print) -> dict:
-    """Generate the demo animations under ``out``; returns a summary dict (paths, timings)."""
+             checkpoint=None, device: str | None = None, render_size: int = 224, texture: bool = True,
+             texture_checkpoint=None, log: Callable[[str], None] = print) -> dict:
+    """Generate the demo animations under ``out``; returns a summary dict (paths, timings).
+
+    ``texture``: add one textured animation (:data:`DEMO_TEXTURED`, one sample, DDIM with at most
+    :data:`DEMO_TEXTURED_STEPS` steps for geometry and texture) with the texture
+    model ``texture_checkpoint`` (default: the shipped one). With a custom geometry ``checkpoint``
+    whose topology the texture model does not share it is skipped (the summary says why)."""
     from .export.html import write_index
 
     out = Path(out)
@@ -41,7 +52,38 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
                         "details": f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
                                    f"sampled in {res.metadata['sampling_seconds']:.1f} s"})
         log(f"  {expr:<14} {dt:6.1f} s  -> {out / expr}")
+    skipped = None
+    if texture:
+        from .errors import AnimateMeError
+
+        expr, subject, skin = DEMO_TEXTURED
+        name = f"{expr}_textured"
+        t1 = time.perf_counter()
+        tsteps = min(int(steps or DEMO_TEXTURED_STEPS), DEMO_TEXTURED_STEPS) if sampler == "ddim" else None
+        try:
+            res = generate(None, expr, 1.0, frames=frames, samples=1, seed=seed, sampler=sampler,
+                           steps=tsteps, checkpoint=model, builtin_seed=subject,
+                           out=out / name, render_size=render_size, formats=("ply", "glb", "mp4"),
+                           texture=True, texture_checkpoint=texture_checkpoint, neutral_texture=skin)
+        except AnimateMeError as exc:
+            if checkpoint is None and texture_checkpoint is None:
+                raise                                   # the shipped models must work together
+            skipped = str(exc)
+            log(f"  textured demo skipped: {exc}")
+        else:
+            dt = time.perf_counter() - t1
+            tm = res.metadata["texture"]
+            rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
+                         "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(out / name),
+                         "texture_sampling_seconds": tm["sampling_seconds"], "textured": True})
+            entries.append({"title": f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
+                            "video": f"{name}/preview_textured.mp4", "glb": f"{name}/animation_textured.glb",
+                            "details": f"{sampler}{'-' + str(tsteps) if sampler == 'ddim' else ''} geometry + "
+                                       f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
+                                       f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s; "
+                                       f"textured OBJ+MTL+PNG per frame in {name}/textured/"})
+            log(f"  {name:<14} {dt:6.1f} s  -> {out / name}")
     index = write_index(out, entries, title="animateme demo: the shipped model on unseen synthetic faces")
     total = time.perf_counter() - t0
     return {"out": str(out), "index": str(index), "rows": rows, "seconds": round(total, 1),
-            "sampler": sampler, "steps": steps}
+            "sampler": sampler, "steps": steps, "texture_skipped": skipped}

@@ -2,7 +2,10 @@
 
 The Python API does everything the CLI does: ``animateme.generate(...)`` parses the expression and
 progression, samples with consistent noise (by default), and optionally writes every output
-(per-frame meshes, ``animation.npz``, ``animation.glb``, ``preview.mp4``/``.gif``).
+(per-frame meshes, ``animation.npz``, ``animation.glb``, ``preview.mp4``/``.gif``). With
+``texture=True`` it also samples the texture animation (the shipped or a given texture model, the
+same sampler and condition) and writes the textured outputs (``textured/frame_XXX.obj|.mtl|.png``,
+``animation_textured.glb``, ``preview_textured.mp4``; see :mod:`animateme.texture.generate`).
 """
 from __future__ import annotations
 
@@ -40,8 +43,12 @@ class GenerationResult:
     deformations: float32 [S, K, N, 3] d_i = x_i - x_0, metres.
     neutral:      float32 [N, 3]; faces: int64 [F, 3].
     signal:       float32 [K, M] the expression signal e_i given to every sample.
-    metadata:     every input and the sampler's work, JSON-serialisable.
-    files:        output paths by kind, when ``out`` was given.
+    metadata:     every input and the sampler's work, JSON-serialisable (``metadata["texture"]``:
+                  the texture sampling's, with ``texture=True``).
+    files:        output paths by kind, when ``out`` was given (textured ones as
+                  ``textured_obj`` / ``textured_glb`` / ``textured_mp4`` / ``textured_metadata``).
+    texture:      the :class:`animateme.texture.generate.TexturedResult` (textures uint8
+                  [S, K, H, W, 3], UVs, ...) with ``texture=True``, else None.
     """
 
     animations: np.ndarray
@@ -51,6 +58,7 @@ class GenerationResult:
     signal: np.ndarray
     metadata: dict
     files: dict = field(default_factory=dict)
+    texture: object = None
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -229,7 +237,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
              eta: float = 0.0, checkpoint=None, subject: str | None = None, data=None, builtin_seed: int = 0,
              device: str | None = None, out: str | os.PathLike | None = None,
              formats: Sequence[str] = ("ply", "npz", "glb", "mp4", "gif"), render_size: int = 256,
-             fps: int = 25) -> GenerationResult:
+             fps: int = 25, texture: bool = False, texture_checkpoint=None, neutral_texture=None,
+             texture_branch_step: int | None = None) -> GenerationResult:
     """Animate a neutral face performing an expression.
 
     Args:
@@ -243,6 +252,17 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         sampler: consistent (default) | independent | shared | ddim; ``steps`` for ddim.
         branch_step: t_s, the final steps over which frames 1..K-1 branch from frame 0.
         out: if given, write the outputs there (formats from ply|obj, npz, glb, mp4, gif).
+        texture: also sample the texture animation of the generated geometry, with the same
+            sampler / steps / seed / eta and the same expression signal (consistent noise across
+            frames), from ``neutral_texture``; with ``out``, write the textured outputs there: per
+            frame OBJ+MTL+PNG (with a mesh format), ``animation_textured.glb`` (with glb),
+            ``preview_textured.mp4`` (with mp4).
+        texture_checkpoint: texture model path or loaded TextureModel (default: the shipped one,
+            ``animateme/assets/animateme_texture.pt``).
+        neutral_texture: PNG/JPEG path or uint8 [H,W,3] of the neutral face's UV texture, or None /
+            an int: the procedural texture of the neutral mesh with that skin seed (None = 0).
+        texture_branch_step: t_s of the texture sampling (default
+            :data:`animateme.texture.generate.TEXTURE_BRANCH_STEP`, 800 of T = 1000).
     """
     if not isinstance(frames, (int, np.integer)) or not 2 <= frames <= 1000:
         raise AnimateMeError(f"frames: expected an integer in 2..1000, found {frames}")
@@ -261,6 +281,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     neu, neutral_source = load_neutral(neutral, model.template, subject=subject, data=data,
                                        builtin_seed=builtin_seed)
     signal = expression_signal(weights, prog, intensity)
+    tex = _prepare_texture(texture_checkpoint, neutral_texture, neu, model, device) if texture else None
     stats = SamplerStats()
     t0 = time.perf_counter()
     d = sample_deformations(model, neu, signal, samples=samples, seed=seed, sampler=sampler, steps=steps,
@@ -280,9 +301,50 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         "sampling_seconds": round(elapsed, 3), **stats.to_dict(),
     }
     res = GenerationResult(anims, d, neu, np.asarray(model.template.faces, np.int64), signal, metadata)
+    if tex is not None:
+        from .texture.generate import default_texture_branch_step, generate_textured
+
+        tm, nt_img, nt_source, tex_ckpt = tex
+        res.texture = generate_textured(res, neutral_texture=nt_img, checkpoint=tm, seed=seed, sampler=sampler,
+                                        steps=steps, eta=eta, branch_step=default_texture_branch_step(tm)
+                                        if texture_branch_step is None else int(texture_branch_step))
+        res.texture.metadata.update(neutral_texture=nt_source, checkpoint=tex_ckpt)
+        metadata["texture"] = {k: res.texture.metadata[k] for k in (
+            "checkpoint", "texture_size", "sampler", "steps", "branch_step", "neutral_texture",
+            "sampling_seconds", "network_calls") if k in res.texture.metadata}
     if out is not None:
         res.files = write_outputs(res, out, formats=formats, render_size=render_size, fps=fps)
+        if res.texture is not None:
+            from .texture.generate import write_textured_outputs
+
+            tf = [f for f, g in (("obj", "ply"), ("obj", "obj"), ("glb", "glb"), ("mp4", "mp4")) if g in formats]
+            written = write_textured_outputs(res.texture, out, layout=tex[0].layout, formats=tuple(dict.fromkeys(tf)),
+                                             render_size=render_size, fps=fps)
+            res.files.update({f"textured_{k}": v for k, v in written.items()})
     return res
+
+
+def _prepare_texture(checkpoint, neutral_texture, neutral: np.ndarray, model, device):
+    """Load and check the texture model and the neutral texture before any sampling (bad input
+    fails fast). Returns (TextureModel, neutral texture uint8 [H,W,3], its source, checkpoint name)."""
+    from .texture.generate import load_neutral_texture
+    from .texture.ldm import SHIPPED_TEXTURE_MODEL, TextureModel, load_texture_model
+    from .utils import resolve_device
+
+    if isinstance(checkpoint, TextureModel):
+        tm, name = checkpoint, "object"
+    else:
+        tm = load_texture_model(checkpoint, device=resolve_device(device))
+        name = str(checkpoint) if checkpoint is not None else SHIPPED_TEXTURE_MODEL
+    where = name if name != "object" else "texture model"
+    tm.layout.check_vertices(neutral[None, None], f"neutral mesh (for the texture model {where})")
+    tm.layout.check_faces(np.asarray(model.template.faces, np.int64), f"faces (for the texture model {where})")
+    missing = [c for c in model.classes if c not in tm.classes]
+    if missing:
+        raise AnimateMeError(f"{where}: expected the geometry model's expression classes, found it lacks "
+                             f"{', '.join(missing)}")
+    img, source = load_neutral_texture(neutral_texture, tm.size, neutral, np.asarray(model.template.faces), tm.layout)
+    return tm, img, source, name
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -124,8 +124,19 @@ def register(app: typer.Typer) -> None:
         threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default)."),
         landmarks: Optional[str] = typer.Option(None, "--landmarks",
                                                 help="Landmarks for a MO3DGAN trained by --train-baselines (as in `baseline train`)."),
+        texture_ckpt: Optional[str] = typer.Option(None, "--texture-ckpt",
+                                                   help="Also evaluate this texture model (PATH, or 'shipped'): "
+                                                        "the report's 'Textured faces' section."),
+        texture_data: Optional[Path] = typer.Option(None, "--texture-data",
+                                                    help="CoMA-layout folder with textures (e.g. data/synth after "
+                                                         "`animateme synth-texture`), for --texture-ckpt."),
+        texture_samples: int = typer.Option(1, "--texture-samples", help="Texture animations per held-out item."),
+        texture_sampler: str = typer.Option("ddim", "--texture-sampler",
+                                            help="Texture sampler: ddim (consistent noise, fast) | consistent | ..."),
+        texture_steps: int = typer.Option(25, "--texture-steps", help="DDIM steps of the texture sampler."),
     ) -> None:
-        """Evaluate AnimateMe and the baselines: accuracy, specificity, diversity, smoothness, FD, time."""
+        """Evaluate AnimateMe and the baselines: accuracy, specificity, diversity, smoothness, FD, time
+        (and with --texture-ckpt the texture model: PSNR, flicker)."""
         from rich.console import Console
         from rich.table import Table
 
@@ -141,7 +152,9 @@ def register(app: typer.Typer) -> None:
                            samples=samples, sampler=sampler, steps=steps, seed=seed, classifier=classifier,
                            classifier_config=ClassifierConfig(pca_dim=pca_dim, steps=classifier_steps, seed=seed),
                            train_baselines=train_baselines, baseline_steps=baseline_steps, max_items=max_items,
-                           device=device, landmarks=_landmarks_arg(landmarks), progress=progress)
+                           device=device, landmarks=_landmarks_arg(landmarks), progress=progress,
+                           texture_ckpt=texture_ckpt, texture_data=texture_data, texture_samples=texture_samples,
+                           texture_sampler=texture_sampler, texture_steps=texture_steps)
         table = Table(title=f"{out}/report.md")
         for col in ("Method", "Accuracy (%)", "Specificity (mm)", "Diversity (mm)", "s / anim"):
             table.add_column(col)
@@ -153,3 +166,8 @@ def register(app: typer.Typer) -> None:
         con.print(table)
         for s in res["skipped"]:
             con.print(f"skipped {s['name']}: {s['reason']}")
+        tx = res.get("texture")
+        if tx:
+            con.print(f"textures: PSNR {fmt_num(tx['psnr_db']['mean'])} ± {fmt_num(tx['psnr_db']['std'])} dB "
+                      f"(autoencoder ceiling {fmt_num(tx['autoencoder_ceiling']['psnr_db']['mean'])}), flicker "
+                      f"{fmt_num(tx['flicker_ratio'])}x the ground truth's, {tx['test_animations']} held-out animations")

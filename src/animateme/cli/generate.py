@@ -35,8 +35,20 @@ def register(app: typer.Typer) -> None:
         mesh_format: str = typer.Option("ply", "--format", help="Per-frame mesh format: ply | obj."),
         no_video: bool = typer.Option(False, "--no-video", help="Skip the MP4/GIF previews."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda (default: cuda when present)."),
+        texture: Optional[bool] = typer.Option(None, "--texture/--no-texture",
+                                               help="Also sample the texture animation and write textured "
+                                                    "OBJ+MTL+PNG per frame, GLB and MP4 (default: on when "
+                                                    "--texture-ckpt or --neutral-texture is given)."),
+        texture_ckpt: Optional[Path] = typer.Option(None, "--texture-ckpt",
+                                                    help="Texture model (default: the shipped texture model)."),
+        skin: int = typer.Option(0, "--skin", help="Skin seed of the procedural neutral texture."),
+        neutral_texture: Optional[Path] = typer.Option(None, "--neutral-texture",
+                                                       help="Neutral UV texture image (PNG/JPEG) instead of --skin."),
+        texture_branch_step: Optional[int] = typer.Option(None, "--texture-branch-step",
+                                                          help="Texture branch step t_s (default 800)."),
     ) -> None:
-        """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif."""
+        """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif
+        (and with --texture the textured OBJ/GLB/MP4)."""
         from ..errors import AnimateMeError
         from ..generate import generate
 
@@ -47,7 +59,11 @@ def register(app: typer.Typer) -> None:
                        progression=progression, samples=samples, seed=seed, sampler=sampler, steps=steps,
                        branch_step=branch_step, eta=eta, checkpoint=str(ckpt) if ckpt else None,
                        subject=subject, data=str(data) if data else None, builtin_seed=builtin,
-                       device=device, out=out, formats=formats)
+                       device=device, out=out, formats=formats,
+                       texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),
+                       texture_checkpoint=str(texture_ckpt) if texture_ckpt else None,
+                       neutral_texture=str(neutral_texture) if neutral_texture else skin,
+                       texture_branch_step=texture_branch_step)
         m = res.metadata
         typer.echo(f"{samples} animation(s) of {frames} frames, {m['sampler']} sampler, "
                    f"{m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
@@ -63,12 +79,17 @@ def register(app: typer.Typer) -> None:
         steps: int = typer.Option(50, help="DDIM steps."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
+        texture: bool = typer.Option(True, "--texture/--no-texture", help="Add the textured animation."),
+        texture_ckpt: Optional[Path] = typer.Option(None, "--texture-ckpt",
+                                                    help="Texture model (default: the shipped texture model)."),
     ) -> None:
-        """Generate a handful of expressions on built-in synthetic faces with the shipped model."""
+        """Generate a handful of expressions on built-in synthetic faces with the shipped model
+        (and one textured animation with the shipped texture model)."""
         from ..demo import run_demo
 
         typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler == 'ddim' else ''} "
                    f"sampler with consistent noise, {samples} samples per expression")
         summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
-                           checkpoint=str(ckpt) if ckpt else None, device=device)
+                           checkpoint=str(ckpt) if ckpt else None, device=device, texture=texture,
+                           texture_checkpoint=str(texture_ckpt) if texture_ckpt else None)
         typer.echo(f"done in {summary['seconds']:.1f} s. Open {summary['index']} to see the previews.")

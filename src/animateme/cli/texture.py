@@ -29,21 +29,27 @@ def register(app: typer.Typer) -> None:
     def train_texture_cmd(
         data: Path = typer.Option(..., "--data", help="CoMA-layout dataset root with a texture per frame."),
         out: Path = typer.Option(..., "--out", help="Run folder (autoencoder.pt, texture.pt, train_log.json)."),
+        config: Optional[Path] = typer.Option(None, "--config",
+                                              help="TOML file of TextureTrainConfig keys (flags override)."),
         steps: Optional[int] = typer.Option(None, "--steps", help="LDM steps (and autoencoder steps unless --ae-steps)."),
         ae_steps: Optional[int] = typer.Option(None, "--ae-steps", help="Autoencoder steps."),
         stage: str = typer.Option("all", "--stage", help="all | ae | ldm (ldm reuses OUT/autoencoder.pt)."),
-        size: int = typer.Option(128, "--size", help="Texture size (128; 256 an option)."),
-        frames: int = typer.Option(40, "--frames", help="Frames per prepared animation K."),
+        size: Optional[int] = typer.Option(None, "--size", help="Texture size (default 128; 256 an option)."),
+        frames: Optional[int] = typer.Option(None, "--frames", help="Frames per prepared animation K (default 40)."),
         batch_size: Optional[int] = typer.Option(None, "--batch-size", help="LDM frames per step."),
         lr: Optional[float] = typer.Option(None, "--lr", help="LDM learning rate."),
         textures: Optional[Path] = typer.Option(None, "--textures",
                                                 help="Texture root <subject>/<expression>/ (default: beside the PLYs)."),
         test_subjects: Optional[str] = typer.Option(None, "--test-subjects", help="Comma-separated held-out subjects."),
-        residual: bool = typer.Option(True, "--residual/--no-residual",
-                                      help="Diffuse latent residuals z_k - z_0 (default) or latents z_k."),
+        residual: Optional[bool] = typer.Option(None, "--residual/--no-residual",
+                                                help="Diffuse latent residuals z_k - z_0 (default) or latents z_k."),
+        checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every",
+                                                       help="LDM: save texture.pt + ldm_state.pt every N steps."),
+        resume: bool = typer.Option(False, "--resume", help="Reuse OUT/autoencoder.pt and continue the LDM "
+                                    "from OUT/ldm_state.pt (same settings)."),
         device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda when present)."),
         threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch."),
-        seed: int = typer.Option(0, "--seed"),
+        seed: Optional[int] = typer.Option(None, "--seed"),
         quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
     ) -> None:
         """Train the texture model: the autoencoder on all textures, then the LDM one frame at a time."""
@@ -54,30 +60,41 @@ def register(app: typer.Typer) -> None:
 
             torch.set_num_threads(int(threads))
         kw = dict(size=size, frames=frames, residual=residual, device=device, seed=seed,
-                  test_subjects=test_subjects)
+                  test_subjects=test_subjects, checkpoint_every=checkpoint_every, ldm_batch=batch_size,
+                  ldm_lr=lr)
         if steps is not None:
             kw["ldm_steps"] = steps
             kw["ae_steps"] = steps
         if ae_steps is not None:
             kw["ae_steps"] = ae_steps
-        if batch_size is not None:
-            kw["ldm_batch"] = batch_size
-        if lr is not None:
-            kw["ldm_lr"] = lr
-        cfg = TextureTrainConfig(**kw)
+        kw = {k: v for k, v in kw.items() if v is not None}
+        cfg = TextureTrainConfig.from_toml(config, kw) if config else TextureTrainConfig(**kw)
 
         def progress(name, i, n, row):
             if not quiet:
                 loss = row.get("loss", row.get("l1"))
                 typer.echo(f"[{name}] {i}/{n} loss {loss:.4f} ({row['time_s']:.0f} s)")
 
-        s = train_texture(data, out, cfg, stage=stage, texture_root=textures, progress=progress)
+        s = train_texture(data, out, cfg, stage=stage, texture_root=textures, progress=progress, resume=resume)
         typer.echo(f"trained on {s['data']['train']} animations ({s['data']['test']} held out) in "
                    f"{s['total_s']:.0f} s -> {s.get('checkpoint') or s.get('autoencoder')}")
 
+    @app.command("export-texture")
+    def export_texture_cmd(
+        checkpoint: Path = typer.Argument(..., help="Texture checkpoint (OUT/texture.pt of train-texture)."),
+        out: Path = typer.Argument(..., help="Texture model file to write (.pt)."),
+        full: bool = typer.Option(False, "--float32", help="Keep float32 weights (default: float16, half the size)."),
+    ) -> None:
+        """Write a texture model for shipping (float16 weights; loaded back as float32)."""
+        from ..texture.ldm import export_texture_model
+
+        p = export_texture_model(checkpoint, out, half=not full)
+        typer.echo(f"{p} ({p.stat().st_size / 1e6:.1f} MB)")
+
     @app.command("generate-texture")
     def generate_texture_cmd(
-        ckpt: Path = typer.Option(..., "--ckpt", help="Texture checkpoint (OUT/texture.pt of train-texture)."),
+        ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Texture checkpoint (OUT/texture.pt of "
+                                            "train-texture; default: the shipped texture model)."),
         animation: Optional[Path] = typer.Option(None, "--animation",
                                                  help="animation.npz of `animateme generate` (default: generate one)."),
         neutral_texture: Optional[Path] = typer.Option(None, "--neutral-texture",
@@ -90,7 +107,8 @@ def register(app: typer.Typer) -> None:
         sampler: str = typer.Option("consistent", help="consistent | ddim | independent | shared."),
         steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler)."),
         branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
-        geometry_branch_step: int = typer.Option(400, help="Geometry branch step (when generating it)."),
+        geometry_branch_step: Optional[int] = typer.Option(
+            None, help="Geometry branch step (when generating it; default animateme.generate.DEFAULT_BRANCH_STEP, 900)."),
         seed: int = typer.Option(0, help="Noise seed."),
         out: Path = typer.Option(Path("out_textured"), "--out", "-o"),
         size: int = typer.Option(256, "--render-size", help="Preview video size."),
@@ -122,11 +140,12 @@ def register(app: typer.Typer) -> None:
         else:
             from ..generate import generate
 
-            geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps,
-                           branch_step=geometry_branch_step, seed=seed,
-                           checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device)
+            kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
+            geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
+                           checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device, **kw)
         nt = str(neutral_texture) if neutral_texture else skin
-        res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt), sampler=sampler, steps=steps,
+        res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
+                                steps=steps,
                                 branch_step=branch_step, seed=seed, device=device, out=out, formats=formats,
                                 render_size=size)
         m = res.metadata

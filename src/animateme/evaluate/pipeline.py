@@ -61,7 +61,9 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
              sampler: str = "consistent", steps: int | None = None, seed: int = 0, classifier=None,
              classifier_config: ClassifierConfig | None = None, train_baselines: bool = False,
              baseline_steps: int | None = None, max_items: int | None = None, device=None,
-             extra_methods: Sequence[Method] = (), landmarks=None, progress: Callable[[str, int, int], None] | None = None) -> dict:
+             extra_methods: Sequence[Method] = (), landmarks=None, progress: Callable[[str, int, int], None] | None = None,
+             texture_ckpt=None, texture_data=None, texture_samples: int = 1, texture_sampler: str | None = None,
+             texture_steps: int | None = None, texture_max_items: int | None = None) -> dict:
     """Run the full evaluation and write ``out/report.{md,json}``, figures and the classifier.
 
     data: PreparedDataset, EvalData or path. ckpt / local_ckpt: "ours" checkpoints (global /
@@ -69,7 +71,12 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     baselines are trained into ``out/baselines/<kind>`` when ``train_baselines`` (``baseline_steps``
     per stage), else their rows are skipped with a note — except ``mean``, which is fitted on the
     fly. landmarks: vertex indices for a MO3DGAN trained here. classifier: a saved classifier path to reuse (else trained with ``classifier_config``).
-    extra_methods: further :class:`Method` objects (any callable plugs in). Returns the results dict.
+    extra_methods: further :class:`Method` objects (any callable plugs in).
+    texture_ckpt: also evaluate this texture model (path, or "shipped" for the packaged one) on the
+    held-out animations of ``texture_data`` (a CoMA-layout folder with textures; its own split,
+    the geometry one's), ``texture_samples`` per item, ``texture_sampler`` / ``texture_steps``
+    (default DDIM 25 steps with consistent noise): the report's ``texture`` section (see
+    :func:`animateme.texture.evaluate.evaluate_texture`). Returns the results dict.
     """
     t_start = time.perf_counter()
     data = as_eval_data(data)
@@ -79,6 +86,23 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     bck = parse_baseline_ckpts(baseline_ckpts)
     if samples < 1:
         raise AnimateMeError(f"--samples: expected >= 1, found {samples}")
+    tex_model = None
+    if texture_ckpt is not None or texture_data is not None:
+        # checked before the (long) geometry evaluation so bad texture inputs fail fast
+        if texture_ckpt is None or texture_data is None:
+            raise AnimateMeError("--texture-ckpt / --texture-data: expected both (a texture model and the "
+                                 "CoMA-layout folder with textures), found only "
+                                 f"{'--texture-ckpt' if texture_ckpt is not None else '--texture-data'}")
+        if texture_samples < 1:
+            raise AnimateMeError(f"--texture-samples: expected >= 1, found {texture_samples}")
+        from ..texture.ldm import load_texture_model
+        from ..utils import resolve_device
+
+        tex_model = load_texture_model(None if str(texture_ckpt) == "shipped" else texture_ckpt,
+                                       device=resolve_device(device))
+        if not Path(texture_data).is_dir():
+            raise AnimateMeError(f"{texture_data}: expected a CoMA-layout dataset folder with textures, "
+                                 "found no such folder")
 
     # 1. classifier
     if classifier is not None and not hasattr(classifier, "predict"):
@@ -145,6 +169,16 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     results["config"] = {"ckpt": None if ckpt is None else str(ckpt), "local_ckpt": None if local_ckpt is None else str(local_ckpt),
                          "methods": keys, "baseline_ckpts": bck, "samples": samples, "sampler": sampler, "steps": steps,
                          "seed": seed, "max_items": max_items}
+    if tex_model is not None:
+        from ..texture.evaluate import DEFAULT_SAMPLER, DEFAULT_STEPS, evaluate_texture
+
+        ts = texture_sampler or DEFAULT_SAMPLER
+        results["texture"] = evaluate_texture(
+            tex_model, texture_data, samples=texture_samples, sampler=ts,
+            steps=(texture_steps or DEFAULT_STEPS) if ts == "ddim" else None, seed=seed,
+            max_items=texture_max_items, device=device, progress=progress)
+        results["texture"]["checkpoint"] = ("animateme_texture.pt (shipped)" if str(texture_ckpt) == "shipped"
+                                            else str(texture_ckpt))
     results["total_seconds"] = time.perf_counter() - t_start
     mean_mesh = (data.template.vertices if data.template is not None else data.neutral.mean(0))
     if data.template is not None and np.asarray(mean_mesh).shape[0] != data.num_vertices:

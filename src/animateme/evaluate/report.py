@@ -13,7 +13,7 @@ import numpy as np
 
 from ..utils import atomic_path, write_json_atomic, write_text_atomic
 
-__all__ = ["write_report", "render_markdown", "fmt_num"]
+__all__ = ["write_report", "render_markdown", "render_texture_markdown", "fmt_num"]
 
 
 def fmt_num(v, digits: int = 2) -> str:
@@ -68,6 +68,8 @@ def render_markdown(results: dict) -> str:
                  "Accuracy: the classifier's accuracy on all generated animations (target = requested expression).")
     lines.append("- Diversity: mean pairwise distance between the samples of one subject + expression. Accel.: mean "
                  "vertex acceleration |x[k+1] - 2x[k] + x[k-1]|; Accel. / GT compares it with the held-out animations'.")
+    if results.get("texture"):
+        lines += render_texture_markdown(results["texture"])
     paper = results.get("paper_coma") or {}
     if paper:
         lines += ["", "## Paper (CoMA, Table 1) for reference", "", "| Method | Accuracy (%) | Specificity (mm) |", "|---|---:|---:|"]
@@ -81,6 +83,51 @@ def render_markdown(results: dict) -> str:
             lines.append("")
     lines.append("")
     return "\n".join(lines)
+
+
+def render_texture_markdown(tx: dict) -> list[str]:
+    """The "Textured faces" section (lines) from the report's ``texture`` dict."""
+    def flick(v):
+        return fmt_num(None if v is None else v * 255.0, 3)
+
+    steps = f"-{tx['steps']}" if tx.get("sampler") == "ddim" else ""
+    lines = ["", "## Textured faces", "",
+             f"Texture model `{tx['checkpoint']}` ({tx['texture_size']}x{tx['texture_size']} UV textures) on "
+             f"{tx['test_animations']} held-out animations of {', '.join(tx['test_subjects'])} ({tx['frames']} frames; "
+             f"{tx['samples_per_item']} sample(s) per animation, from the ground truth's neutral texture and expression "
+             f"signal). Sampler: {tx['sampler']}{steps} with consistent noise (t_s = {tx['branch_step']}), seed "
+             f"{tx['seed']}; {fmt_num(tx['seconds_per_animation'])} s per animation, "
+             f"{fmt_num(tx['total_seconds'], 1)} s in all. Measured on the {tx['mask']}.", "",
+             "| Textures | PSNR (dB) | Apex PSNR, dynamic texels (dB) | Flicker (levels/frame) | Flicker / GT |",
+             "|---|---:|---:|---:|---:|"]
+    ae, cp = tx["autoencoder_ceiling"], tx["neutral_copy"]
+    refs = [("Autoencoder reconstruction (ceiling)", ae)]
+    if tx.get("neutral_copy_autoencoded"):
+        refs.append(("Neutral copy through the autoencoder (no change)", tx["neutral_copy_autoencoded"]))
+    refs.append(("Neutral copy (exact, no change)", cp))
+    rows = [("Texture LDM", tx["psnr_db"], tx["psnr_dynamic_db"], tx["flicker"], tx["flicker_ratio"])]
+    rows += [(n, r["psnr_db"], r["psnr_dynamic_db"], r.get("flicker"), r["flicker_ratio"]) for n, r in refs]
+    rows.append(("Ground truth", None, None, tx["flicker_gt"], 1.0))
+    for name, psnr, dyn, fl, ratio in rows:
+        ps = "—" if psnr is None else f"{fmt_num(psnr['mean'])} ± {fmt_num(psnr['std'])}"
+        lines.append(f"| {name} | {ps} | {fmt_num(dyn)} | {flick(fl)} | {fmt_num(ratio)} |")
+    lines += ["", "PSNR per frame (dB, mean over animations):", "",
+              "| Frame | " + " | ".join(str(k + 1) for k in range(len(tx["psnr_per_frame_db"]))) + " |",
+              "|---|" + "---:|" * len(tx["psnr_per_frame_db"]),
+              "| Texture LDM | " + " | ".join(fmt_num(v, 1) for v in tx["psnr_per_frame_db"]) + " |",
+              "| Autoencoder | " + " | ".join(fmt_num(v, 1) for v in ae["psnr_per_frame_db"]) + " |",
+              "", "- PSNR: per generated animation the mean over frames 2..K (data range 1; frame 1 is the given "
+              "neutral texture, in every row); mean ± std over animations. "
+              "Flicker: mean absolute frame-to-frame change (8-bit levels per texel and frame); Flicker / GT: against "
+              "the held-out ground truth's (1 = as much temporal change as the real sequence, ≪ 1 frozen, ≫ 1 "
+              "flickering). Dynamic texels: where the ground truth's last frame differs from its first by > 8 levels; "
+              f"change correlation (cosine of last - first frame with the ground truth's there): "
+              f"{fmt_num(tx.get('change_corr'), 3)}.",
+              "- The whole-face PSNR is bounded by the autoencoder (every generated frame is decoded from a latent) "
+              "and most texels do not change, so the exact neutral copy scores highest there (identical frames count "
+              "as 100 dB); the apex PSNR on the dynamic texels and the comparison with the neutral copy through the "
+              "autoencoder show how much of the expression-dependent change the model reproduces."]
+    return lines
 
 
 def _savefig(fig, path: Path) -> None:

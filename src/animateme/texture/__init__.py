@@ -10,15 +10,20 @@
 - :mod:`.train` — ``train_texture`` (autoencoder, then LDM one frame at a time);
 - :mod:`.generate` — ``sample_textures`` (the geometry's consistent noise sampler) and
   ``generate_textured`` (textured OBJ+MTL+PNG, flipbook GLB, MP4);
-- :mod:`.metrics` — ``texture_metrics`` (PSNR per frame, temporal flicker).
+- :mod:`.metrics` — ``texture_metrics`` (PSNR per frame, temporal flicker), ``texture_scores``;
+- :mod:`.evaluate` — ``evaluate_texture`` (the evaluation report's "texture" section).
+
+The shipped texture model (``animateme/assets/animateme_texture.pt``, trained on the built-in
+synthetic faces) is what ``load_texture_model(None)`` and ``animateme generate --texture`` use.
 
 ``diffusers`` is needed only for the models; it is imported lazily.
 """
 from __future__ import annotations
 
-__all__ = ["generate_textured", "sample_textures", "train_texture", "texture_metrics",
+__all__ = ["generate_textured", "sample_textures", "train_texture", "texture_metrics", "texture_scores",
            "synthesize_textures", "synthesize_texture_dataset", "read_texture_sequence",
-           "load_texture_model", "layout_for_mesh"]
+           "load_texture_model", "export_texture_model", "shipped_texture_checkpoint", "layout_for_mesh",
+           "evaluate_texture"]
 
 
 def __getattr__(name):
@@ -26,11 +31,13 @@ def __getattr__(name):
         from . import generate as m
     elif name == "train_texture":
         from . import train as m
-    elif name == "texture_metrics":
+    elif name in ("texture_metrics", "texture_scores"):
         from . import metrics as m
+    elif name == "evaluate_texture":
+        from . import evaluate as m
     elif name in ("synthesize_textures", "synthesize_texture_dataset", "read_texture_sequence"):
         from . import synth as m
-    elif name == "load_texture_model":
+    elif name in ("load_texture_model", "export_texture_model", "shipped_texture_checkpoint"):
         from . import ldm as m
     elif name == "layout_for_mesh":
         from . import uv as m

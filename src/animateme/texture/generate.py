@@ -24,7 +24,7 @@ from ..diffusion.samplers import SAMPLERS, SamplerStats, sample
 from ..errors import AnimateMeError
 
 __all__ = ["TexturedResult", "sample_textures", "generate_textured", "write_textured_outputs",
-           "label_from_signal", "load_neutral_texture"]
+           "label_from_signal", "load_neutral_texture", "default_texture_branch_step", "TEXTURE_BRANCH_STEP"]
 
 FORMATS = ("obj", "glb", "mp4", "gif", "png")
 # Branch step t_s of consistent noise sampling for textures (of T = 1000). The geometry uses 400;
@@ -33,6 +33,13 @@ FORMATS = ("obj", "glb", "mp4", "gif", "png")
 # ~8x too weak); at 800 the frames' temporal change matches the ground truth's
 # (benchmarks/bench_texture.py).
 TEXTURE_BRANCH_STEP = 800
+
+
+def default_texture_branch_step(model) -> int:
+    """:data:`TEXTURE_BRANCH_STEP` for the model's schedule (800 of T = 1000; the same fraction of
+    a shorter one)."""
+    T = int(model.schedule.num_steps)
+    return int(round(TEXTURE_BRANCH_STEP * T / 1000.0))
 
 
 @dataclass
@@ -66,9 +73,6 @@ def _load_model(checkpoint, device=None):
 
     if isinstance(checkpoint, TextureModel):
         return checkpoint
-    if checkpoint is None:
-        raise AnimateMeError("texture checkpoint: expected a path (animateme train-texture --out DIR "
-                             "writes DIR/texture.pt), found none")
     from ..utils import resolve_device
 
     return load_texture_model(checkpoint, device=resolve_device(device))
@@ -166,7 +170,12 @@ def load_neutral_texture(spec, size: int, neutral_vertices=None, faces=None, lay
         img = neutral_texture(neutral_vertices, faces, skin=seed, size=size, layout=layout)
         return img, f"procedural:{seed}"
     if isinstance(spec, (str, os.PathLike)):
-        return read_texture_image(spec, size), str(spec)
+        img = read_texture_image(spec)
+        h, w = img.shape[:2]
+        if h != w or h < 8:
+            raise AnimateMeError(f"{spec}: expected a square UV texture image (the model's is {size}x{size}), "
+                                 f"found {w}x{h}")
+        return (img if h == size else read_texture_image(spec, size)), str(spec)
     a = np.asarray(spec)
     if a.ndim != 3 or a.shape[-1] != 3:
         raise AnimateMeError(f"neutral texture: expected an image [H,W,3], found shape {list(a.shape)}")
@@ -219,7 +228,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
         neutral_texture: image path, uint8 [H,W,3] array, or None / an int: a procedural texture
             of the animation's first frame (that skin seed).
         checkpoint: texture checkpoint path (``train-texture`` writes ``<out>/texture.pt``) or a
-            loaded TextureModel.
+            loaded TextureModel; None: the shipped model (``animateme/assets/animateme_texture.pt``).
         sampler: consistent (default) | ddim | independent | shared (the geometry sampler);
             ``branch_step`` t_s defaults to :data:`TEXTURE_BRANCH_STEP` (800), not the geometry's 400.
         out: write outputs there: ``obj`` (per frame textured OBJ+MTL+PNG), ``glb`` (textured
@@ -273,7 +282,8 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
         "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
         "sampler": sampler, "steps": steps if sampler == "ddim" else model.schedule.num_steps,
         "branch_step": int(branch_step), "eta": float(eta), "neutral_texture": nt_source,
-        "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else "object",
+        "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
+        ("animateme_texture.pt" if checkpoint is None else "object"),
         "classes": list(model.classes), "uv_method": layout.method, "mouth_fill": bool(mouth_fill),
         "sampling_seconds": round(elapsed, 3), **stats.to_dict(),
         "geometry": {k: meta_geo[k] for k in ("expression", "intensity", "sampler", "seed") if k in meta_geo},

@@ -21,7 +21,11 @@ epsilon-prediction; it keeps briefly trained models from drifting on determinist
 trajectories).
 
 Checkpoints are ``torch.save`` of a dict of state dicts, tensors and JSON strings, loadable with
-``torch.load(..., weights_only=True)``.
+``torch.load(..., weights_only=True)``. ``texture.pt`` of ``train-texture`` already holds only the
+EMA denoiser (no optimizer state); :func:`export_texture_model` (``animateme export-texture``)
+stores its weights as float16 (half the size; loaded back as float32) for shipping.
+:func:`shipped_texture_checkpoint` is the model shipped in the package
+(``animateme/assets/animateme_texture.pt``), what ``load_texture_model(None)`` loads.
 """
 from __future__ import annotations
 
@@ -40,11 +44,24 @@ from .autoencoder import AEConfig, TextureAutoencoder, require_diffusers
 from .uv import UVLayout
 
 __all__ = ["LDMConfig", "ConditionTokens", "TextureDenoiser", "TextureModel", "save_texture_checkpoint",
-           "load_texture_model", "save_autoencoder", "load_autoencoder", "FORMAT", "AE_FORMAT"]
+           "load_texture_model", "save_autoencoder", "load_autoencoder", "export_texture_model",
+           "shipped_texture_checkpoint", "FORMAT", "AE_FORMAT", "SHIPPED_TEXTURE_MODEL"]
 
 FORMAT = "animateme.texture"
 AE_FORMAT = "animateme.texture_ae"
 VERSION = 1
+SHIPPED_TEXTURE_MODEL = "animateme_texture.pt"
+
+
+def shipped_texture_checkpoint() -> Path:
+    """Path of the texture model shipped with the package (trained on the built-in synthetic faces)."""
+    from importlib import resources
+
+    p = Path(str(resources.files("animateme") / "assets" / SHIPPED_TEXTURE_MODEL))
+    if not p.exists():
+        raise AnimateMeError(f"{p}: the shipped texture model is missing from this installation; "
+                             "pass --texture-ckpt")
+    return p
 
 
 @dataclass
@@ -234,8 +251,15 @@ def save_texture_checkpoint(path, ae: TextureAutoencoder, denoiser: TextureDenoi
     return path
 
 
-def load_texture_model(path, device=None) -> TextureModel:
-    """Load a checkpoint written by :func:`save_texture_checkpoint` (``weights_only=True``)."""
+def _float32(state: dict) -> dict:
+    return {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in state.items()}
+
+
+def load_texture_model(path=None, device=None) -> TextureModel:
+    """Load a checkpoint written by :func:`save_texture_checkpoint` or :func:`export_texture_model`
+    (``weights_only=True``); ``path`` None: the shipped model (:func:`shipped_texture_checkpoint`)."""
+    if path is None:
+        path = shipped_texture_checkpoint()
     d = _load(path)
     if d.get("format") != FORMAT:
         raise AnimateMeError(f"{path}: expected a texture model (format {FORMAT}), found {d.get('format')!r}")
@@ -245,14 +269,18 @@ def load_texture_model(path, device=None) -> TextureModel:
         ae_cfg = AEConfig.from_dict(json.loads(d["ae_config"]))
         ldm_cfg = LDMConfig.from_dict(json.loads(d["ldm_config"]))
         ae = TextureAutoencoder(ae_cfg)
-        ae.load_state_dict(d["ae"])
+        ae.load_state_dict(_float32(d["ae"]))
         den = TextureDenoiser(ldm_cfg)
-        den.load_state_dict(d["ldm"])
+        den.load_state_dict(_float32(d["ldm"]))
         layout = UVLayout.from_torch(d, d.get("uv_method", "planar"))
         schedule = DiffusionSchedule.from_dict(json.loads(d["schedule"]))
         classes = list(json.loads(d["classes"]))
     except KeyError as exc:
         raise AnimateMeError(f"{path}: expected field {exc.args[0]!r} in the texture checkpoint, found none") from None
+    except (RuntimeError, ValueError, TypeError) as exc:
+        msg = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise AnimateMeError(f"{path}: expected weights matching the stored texture model config, found "
+                             f"a broken checkpoint ({msg})") from None
     ae.eval()
     den.eval()
     if device is not None:
@@ -260,6 +288,30 @@ def load_texture_model(path, device=None) -> TextureModel:
         den.to(device)
     return TextureModel(ae, den, layout, classes, schedule, ae_cfg, ldm_cfg,
                         json.loads(d.get("train_config", "{}")), json.loads(d.get("metadata", "{}")))
+
+
+def export_texture_model(ckpt, path, half: bool = True) -> Path:
+    """Write a texture model for shipping from ``train-texture``'s ``texture.pt``: the same format,
+    its weight tensors (not the scalar buffers) stored as float16 when ``half`` (loaded back as
+    float32). Returns the path."""
+    d = _load(ckpt)
+    if d.get("format") != FORMAT:
+        raise AnimateMeError(f"{ckpt}: expected a texture model (format {FORMAT}), found {d.get('format')!r}")
+    out = dict(d)
+
+    def conv(state):
+        return {k: (v.detach().to(torch.float16).clone() if half and torch.is_tensor(v) and v.is_floating_point()
+                    and v.numel() > 1 else v.detach().clone() if torch.is_tensor(v) else v) for k, v in state.items()}
+
+    out["ae"], out["ldm"] = conv(d["ae"]), conv(d["ldm"])
+    meta = json.loads(d.get("metadata", "{}"))
+    meta["exported_from"] = Path(ckpt).name
+    meta["weights_dtype"] = "float16" if half else "float32"
+    out["metadata"] = json.dumps(meta, default=_json_default)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_torch_atomic(path, out)
+    return path
 
 
 def _json_default(o):

@@ -9,8 +9,12 @@ per-class extremeness and the subject-wise train/test split are the geometry pip
 condition of a texture frame is exactly the geometry model's expression signal
 (one-hot x progression x extremeness) and the held-out subjects are the same.
 
-Outputs in ``out_dir``: ``autoencoder.pt`` (stage 1), ``texture.pt`` (the full model),
-``train_log.json`` (config, data summary, loss curves, timings).
+Outputs in ``out_dir``: ``autoencoder.pt`` (stage 1), ``texture.pt`` (the full model: the
+EMA denoiser + autoencoder + layout, no optimizer state), ``train_log.json`` (config, data summary,
+loss curves, timings). With ``checkpoint_every`` N > 0 the LDM stage also writes, every N steps,
+``texture.pt`` (the EMA so far) and ``ldm_state.pt`` (weights, EMA, optimizer and RNG states, log
+rows); ``train_texture(..., resume=True)`` continues from it (and skips an autoencoder already
+trained in ``out_dir``).
 """
 from __future__ import annotations
 
@@ -67,6 +71,7 @@ class TextureTrainConfig:
     seed: int = 0
     device: str | None = None
     log_every: int = 50
+    checkpoint_every: int = 0
 
     def __post_init__(self):
         self.ae_channels = tuple(int(c) for c in self.ae_channels)
@@ -88,6 +93,8 @@ class TextureTrainConfig:
         for name in ("ae_steps", "ldm_steps"):
             if int(getattr(self, name)) < 0:
                 bad(name, "an integer >= 0")
+        if int(self.checkpoint_every) < 0:
+            bad("checkpoint_every", "an integer >= 0 (0 = only at the end)")
         for name in ("ae_batch", "ldm_batch"):
             if int(getattr(self, name)) < 1:
                 bad(name, "an integer >= 1")
@@ -108,6 +115,33 @@ class TextureTrainConfig:
     def from_dict(cls, d: dict) -> "TextureTrainConfig":
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in known})
+
+    @classmethod
+    def from_toml(cls, path, overrides: dict | None = None) -> "TextureTrainConfig":
+        """Read a TOML file of TextureTrainConfig keys (top level or a ``[texture]`` table);
+        ``overrides`` (non-None values) win. Unknown keys are errors."""
+        import tomllib
+
+        p = Path(path)
+        if not p.is_file():
+            raise AnimateMeError(f"{p}: expected a TOML config file, found no such file")
+        try:
+            d = tomllib.loads(p.read_text("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise AnimateMeError(f"{p}: expected valid TOML, found {exc}") from exc
+        if isinstance(d.get("texture"), dict):
+            d = {**d.pop("texture"), **d}
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise AnimateMeError(f"{p}: unknown key(s) {unknown}; expected some of {sorted(known)}")
+        d.update({k: v for k, v in (overrides or {}).items() if v is not None})
+        try:
+            return cls(**d)
+        except AnimateMeError as exc:
+            raise AnimateMeError(f"{p}: {exc}") from exc
+        except (TypeError, ValueError) as exc:
+            raise AnimateMeError(f"{p}: expected TextureTrainConfig values, found {exc}") from exc
 
     def ae_config(self):
         from .autoencoder import AEConfig
@@ -255,12 +289,40 @@ def _lr(step, total, warmup, lr):
     return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
 
 
+LDM_STATE_FORMAT = "animateme.texture_ldm_state"
+
+
+def _save_ldm_state(path, step, den, ema, opt, rng, log, cfg) -> None:
+    from ..utils import save_torch_atomic
+
+    save_torch_atomic(path, {
+        "format": LDM_STATE_FORMAT, "version": 1, "step": int(step), "ldm_config": json.dumps(cfg.to_dict()),
+        "model": {k: v.detach().cpu().clone() for k, v in den.state_dict().items()},
+        "ema": {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()},
+        "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
+        "numpy_rng": json.dumps(rng.bit_generator.state), "log": json.dumps(log)})
+
+
+def _load_ldm_state(path, cfg) -> dict:
+    from ..utils import load_torch_safe
+
+    d = load_torch_safe(path, "a texture LDM training state", (LDM_STATE_FORMAT,))
+    if json.loads(d["ldm_config"]) != json.loads(json.dumps(cfg.to_dict())):
+        raise AnimateMeError(f"{path}: expected a training state of this LDM config, found another one "
+                             "(train into a fresh --out, or drop --resume)")
+    return d
+
+
 def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray, train_idx: np.ndarray,
                    config: TextureTrainConfig, num_classes: int, *, device=None, schedule=None,
-                   progress: Callable[[int, int, dict], None] | None = None):
+                   progress: Callable[[int, int, dict], None] | None = None, state_path=None,
+                   resume: bool = False, on_checkpoint: Callable[[object, int], None] | None = None):
     """Train the texture denoiser on latents [A,K,C,h,w] (scaled; frame 0 the neutral) of the
     animations ``train_idx``, one frame at a time (epsilon-prediction, DDPM schedule).
-    Returns (EMA denoiser in eval mode, log rows)."""
+
+    With ``state_path`` and ``config.checkpoint_every`` N > 0 the training state is saved there
+    every N steps (and ``on_checkpoint(ema, step)`` called); ``resume`` continues from it when it
+    exists. Returns (EMA denoiser in eval mode, log rows)."""
     from ..diffusion.schedule import DiffusionSchedule
     from .ldm import TextureDenoiser
 
@@ -288,8 +350,20 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
     T = sched.num_steps
     log, run, t0 = [], [0.0, 0], time.perf_counter()
     steps = int(config.ldm_steps)
+    start, t_prev = 0, 0.0
+    if resume and state_path is not None and Path(state_path).is_file():
+        st = _load_ldm_state(state_path, cfg)
+        den.load_state_dict(st["model"])
+        ema.load_state_dict(st["ema"])
+        opt.load_state_dict(st["optimizer"])
+        torch.set_rng_state(st["torch_rng"])
+        rng.bit_generator.state = json.loads(st["numpy_rng"])
+        log = json.loads(st["log"])
+        start = min(int(st["step"]), steps)
+        t_prev = float(log[-1]["time_s"]) if log else 0.0
+    every = int(getattr(config, "checkpoint_every", 0) or 0)
     den.train()
-    for step in range(steps):
+    for step in range(start, steps):
         for g in opt.param_groups:
             g["lr"] = _lr(step, steps, int(config.ldm_warmup), float(config.ldm_lr))
         ai = torch.as_tensor(rng.choice(tr, int(config.ldm_batch)), device=device)
@@ -315,11 +389,15 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
         run[1] += 1
         if (step + 1) % int(config.log_every) == 0 or step + 1 == steps:
             row = {"stage": "ldm", "step": step + 1, "loss": run[0] / run[1], "lr": opt.param_groups[0]["lr"],
-                   "time_s": round(time.perf_counter() - t0, 2)}
+                   "time_s": round(t_prev + time.perf_counter() - t0, 2)}
             log.append(row)
             run = [0.0, 0]
             if progress:
                 progress(step + 1, steps, row)
+        if state_path is not None and every > 0 and (step + 1) % every == 0 and step + 1 < steps:
+            _save_ldm_state(state_path, step + 1, den, ema, opt, rng, log, cfg)
+            if on_checkpoint:
+                on_checkpoint(ema, step + 1)
     if steps == 0:
         ema.load_state_dict(den.state_dict())
     ema.eval()
@@ -328,12 +406,13 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
 
 def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, stage: str = "all",
                   texture_root=None, progress: Callable[[str, int, int, dict], None] | None = None,
-                  texture_data: TextureData | None = None) -> dict:
+                  texture_data: TextureData | None = None, resume: bool = False) -> dict:
     """Train the texture model on a textured dataset ``data`` (CoMA layout root).
 
     stage "ae": the autoencoder only (-> ``autoencoder.pt``); "ldm": the LDM with the existing
-    ``autoencoder.pt`` (-> ``texture.pt``); "all": both. Returns the summary written to
-    ``train_log.json``.
+    ``autoencoder.pt`` (-> ``texture.pt``); "all": both. ``resume``: reuse ``out_dir``'s
+    ``autoencoder.pt`` (stage "all") and continue the LDM from ``ldm_state.pt`` (written every
+    ``config.checkpoint_every`` steps). Returns the summary written to ``train_log.json``.
     """
     from ..diffusion.schedule import DiffusionSchedule
     from ..utils import resolve_device, write_json_atomic
@@ -355,7 +434,9 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     summary = {"format": "animateme.texture_train", "config": config.to_dict(), "data": td.stats,
                "device": str(device), "data_s": round(t_data, 2), "log": []}
     logp = out / "train_log.json"
-    if logp.exists() and stage == "ldm":
+    ae_path = out / "autoencoder.pt"
+    reuse_ae = stage == "ldm" or (stage == "all" and resume and ae_path.is_file())
+    if logp.exists() and reuse_ae:
         try:
             prev = json.loads(logp.read_text())
             summary["log"] = [r for r in prev.get("log", []) if r.get("stage") == "ae"]
@@ -366,8 +447,7 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     def cb(name):
         return (lambda i, n, row: progress(name, i, n, row)) if progress else None
 
-    ae_path = out / "autoencoder.pt"
-    if stage in ("all", "ae"):
+    if not reuse_ae:
         t1 = time.perf_counter()
         imgs = td.textures[tr].reshape(-1, config.size, config.size, 3)
         ae, log = train_autoencoder(imgs, config.ae_config(), device=device, seed=config.seed,
@@ -376,6 +456,7 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
         summary["log"] += log
         summary["ae_s"] = round(time.perf_counter() - t1, 2)
         summary["autoencoder"] = str(ae_path)
+        write_json_atomic(logp, summary)          # the autoencoder's log survives an interrupted LDM
     else:
         ae, _ = load_autoencoder(ae_path, device=device)
         if ae.config.size != config.size:
@@ -387,10 +468,15 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
         lat = ae.encode_images(td.textures.reshape(A * K, config.size, config.size, 3), device=device)
         lat = lat.reshape(A, K, *lat.shape[1:])
         sched = DiffusionSchedule()
+
+        def save(den_, step):
+            return save_texture_checkpoint(out / "texture.pt", ae, den_, td.layout, td.classes, sched,
+                                           config.to_dict(), {"data": td.stats, "ldm_step": int(step)})
+
         den, log = train_denoiser(lat, td.signal, td.label, tr, config, len(td.classes), device=device,
-                                  schedule=sched, progress=cb("ldm"))
-        ck = save_texture_checkpoint(out / "texture.pt", ae, den, td.layout, td.classes, sched,
-                                     config.to_dict(), {"data": td.stats})
+                                  schedule=sched, progress=cb("ldm"), state_path=out / "ldm_state.pt",
+                                  resume=resume, on_checkpoint=save)
+        ck = save(den, config.ldm_steps)
         summary["log"] += log
         summary["ldm_s"] = round(time.perf_counter() - t2, 2)
         summary["checkpoint"] = str(ck)
