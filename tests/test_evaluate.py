@@ -151,6 +151,9 @@ def test_protocol_numbers(data, evaluated):
     assert nz["samples_per_item"] == 4 and nz["animations"] == 4 * data.test_indices.size
     assert nz["specificity_mm"]["mean"] == pytest.approx(1.596, rel=0.03)
     assert nz["diversity_mm"] == pytest.approx(np.sqrt(2) * 1.596, rel=0.03)
+    # the mean of 4 such samples has per-coordinate std 0.5 mm -> 0.5 * 1.596 mm
+    assert nz["specificity_of_sample_mean_mm"]["mean"] == pytest.approx(0.5 * 1.596, rel=0.05)
+    assert o["specificity_of_sample_mean_mm"]["mean"] == 0.0
     assert nz["acceleration_ratio"] > 2.0  # white noise is far rougher than the ground truth
     assert len(nz["per_frame_mm"]) == data.num_frames
     assert arrays["final_vertex_mm"]["noisy"].shape == (data.num_vertices,)
@@ -178,7 +181,8 @@ def test_report_rows_and_json_markdown_agree(data, evaluated, tmp_path):
     for r in js["rows"]:
         line = next(ln for ln in extra.splitlines() if ln.startswith(f"| {r['name']} |"))
         cells = [c.strip() for c in line.strip("|").split("|")]
-        assert cells[3] == fmt_num(r["diversity_mm"]) and cells[6] == fmt_num(r["fd"])
+        assert cells[4] == fmt_num(r["diversity_mm"]) and cells[7] == fmt_num(r["fd"])
+        assert cells[3] == fmt_num(r.get("specificity_of_sample_mean_mm", r["specificity_mm"])["mean"])
     assert "**Ours-Local** skipped: no --local-ckpt given" in md
     assert "| Ours-Varying | 78.90 | 1.61 |" in md  # paper reference table
 

@@ -44,14 +44,15 @@ def render_markdown(results: dict) -> str:
         sp = r["specificity_mm"]
         lines.append(f"| {r['name']} | {fmt_num(r['accuracy'])} | {fmt_num(sp['mean'])} ± {fmt_num(sp['std'])} |")
     lines += ["", "## More metrics", "",
-              "| Method | Samples / item | Best-of-S spec. (mm) | Diversity (mm) | Accel. (mm/frame²) | Accel. / GT | "
-              "FD (classifier features) | ms / animation | Sampler | Intensity |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+              "| Method | Samples / item | Best-of-S spec. (mm) | Spec. of the sample mean (mm) | Diversity (mm) | "
+              "Accel. (mm/frame²) | Accel. / GT | FD (classifier features) | ms / animation | Sampler | Intensity |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for r in results["rows"]:
         if r["status"] != "ok":
             continue
         b = r["specificity_best_of_samples_mm"]
-        lines.append(f"| {r['name']} | {r['samples_per_item']} | {fmt_num(b['mean'])} | {fmt_num(r['diversity_mm'])} | "
+        sm = (r.get("specificity_of_sample_mean_mm") or r["specificity_mm"])["mean"]
+        lines.append(f"| {r['name']} | {r['samples_per_item']} | {fmt_num(b['mean'])} | {fmt_num(sm)} | {fmt_num(r['diversity_mm'])} | "
                      f"{fmt_num(r['acceleration_mm'], 4)} | {fmt_num(r['acceleration_ratio'])} | {fmt_num(r['fd'])} | "
                      f"{fmt_num(None if r['seconds_per_animation'] is None else r['seconds_per_animation'] * 1000)} | {r['sampler']} | {r['intensity']} |")
     if results.get("fd_train_vs_test") is not None:
@@ -68,6 +69,14 @@ def render_markdown(results: dict) -> str:
                  "Accuracy: the classifier's accuracy on all generated animations (target = requested expression).")
     lines.append("- Diversity: mean pairwise distance between the samples of one subject + expression. Accel.: mean "
                  "vertex acceleration |x[k+1] - 2x[k] + x[k-1]|; Accel. / GT compares it with the held-out animations'.")
+    lines.append("- Spec. of the sample mean: the specificity of the average of an item's S samples (= the specificity "
+                 "for deterministic methods). Specificity rewards the conditional mean: for a sampler that draws from "
+                 "the true distribution of animations, E|x - y| with x, y independent draws is about √2 times the "
+                 "error of the mean, so a faithful generative model scores worse than a good deterministic regressor "
+                 "on this metric; the sample mean separates the model's bias from its (intended) variance.")
+    if results.get("total_seconds") is not None:
+        lines.append(f"- Wall time of this evaluation: {fmt_num(results['total_seconds'] / 60, 1)} min "
+                     f"(classifier, every method's generation and scoring{', textures' if results.get('texture') else ''}).")
     if results.get("texture"):
         lines += render_texture_markdown(results["texture"])
     paper = results.get("paper_coma") or {}

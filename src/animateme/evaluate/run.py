@@ -110,7 +110,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
 
     for m in methods:
         s = int(samples) if m.stochastic else 1
-        spec, best, divs, preds, targets, feats = [], [], [], [], [], []
+        spec, best, divs, preds, targets, feats, of_mean = [], [], [], [], [], [], []
         pf_sum = np.zeros(k)
         accel_sum, n_anim, seconds = 0.0, 0, 0.0
         fv_sum = np.zeros(n)
@@ -132,6 +132,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
             pf = M.per_frame_error(gen, gt)  # [S,K]
             per_anim = pf.mean(1)
             spec.extend(per_anim.tolist()); best.append(float(per_anim.min()))
+            of_mean.append(float(M.per_frame_error(gen.mean(0), gt).mean()))
             pf_sum += pf.sum(0)
             if gen.shape[0] > 1:
                 divs.append(M.diversity(gen))
@@ -154,6 +155,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
                          M.mean_std(spec), pf_sum / n_anim, M.mean_std(best),
                          float(np.mean(divs)) if divs else 0.0, accel_sum / n_anim, gt_accel, fd,
                          seconds / n_anim, n_anim, s, m.stochastic, m.intensity, m.sampler, m.notes))
+        rows[-1]["specificity_of_sample_mean_mm"] = dict(zip(("mean", "std"), M.mean_std(of_mean)))
         arrays["final_vertex_mm"][m.key] = fv_sum / test.size
         arrays["examples_mm"][m.key] = np.stack([ex[a] for a in examples])
 
