@@ -85,7 +85,7 @@ def main(argv=None) -> int:
             errs.append(float(err))
         rows[spec] = {"network_calls": st.network_calls, "frame_evaluations": st.frame_evaluations,
                       "seconds": float(np.median(times)), "specificity_mm": float(np.mean(errs)),
-                      "items": len(use)}
+                      "items": len(use), "specificity_per_item_mm": errs, "branch_step": branch}
         r = rows[spec]
         print(f"{spec:<12} calls {r['network_calls']:>6}  frame-evals {r['frame_evaluations']:>6}  "
               f"time {r['seconds']:8.2f} s  specificity {r['specificity_mm']:.3f} mm ({r['items']} items)")
@@ -93,19 +93,30 @@ def main(argv=None) -> int:
     def ratio(a, b):
         return rows[a]["seconds"] / rows[b]["seconds"] if a in rows and b in rows else float("nan")
 
-    if "independent" in rows and "consistent" in rows:
-        print(f"consistent speed-up over batched independent: {ratio('independent', 'consistent'):.2f}x (target >= 2.2x)")
-    if "consistent" in rows:
-        base = rows["consistent"]["specificity_mm"]
-        for spec in rows:
-            if spec.startswith("ddim"):
-                rel = rows[spec]["specificity_mm"] / base
-                print(f"{spec}: {ratio('consistent', spec):.1f}x faster than consistent, specificity "
-                      f"{rel:.3f}x of consistent's (target >= 10x at ddim-50, within 1.10x)")
-        keep = [s for s in rows if rows[s]["specificity_mm"] <= 1.10 * base]
+    def paired(a, b):
+        """specificity of a / b on the items both measured (the first item is always shared)."""
+        ea, eb = rows[a]["specificity_per_item_mm"], rows[b]["specificity_per_item_mm"]
+        m = min(len(ea), len(eb))
+        return float(np.mean(ea[:m]) / np.mean(eb[:m])), m
+
+    # compare every sampler with the consistent sampler at the same branch step
+    for ref in [s for s in rows if s.startswith("consistent")]:
+        rb = rows[ref]["branch_step"]
+        tag = f"t_s = {rb if rb is not None else 'default'}"
+        if "independent" in rows:
+            print(f"[{tag}] {ref}: {ratio('independent', ref):.2f}x faster than batched independent "
+                  f"({rows['independent']['frame_evaluations'] / rows[ref]['frame_evaluations']:.2f}x fewer "
+                  "frame-evaluations; target >= 2.2x at the paper's t_s = 400)")
+        same = [s for s in rows if s.startswith("ddim") and rows[s]["branch_step"] == rb]
+        for spec in same:
+            rel, m = paired(spec, ref)
+            print(f"[{tag}] {spec}: {ratio(ref, spec):.1f}x faster than {ref}, specificity {rel:.3f}x of its "
+                  f"(paired on {m} item{'s' if m > 1 else ''}; target >= 10x at ddim-50, within 1.10x)")
+        keep = [s for s in same + [ref] if paired(s, ref)[0] <= 1.10]
         fastest = min(keep, key=lambda s: rows[s]["seconds"])
-        print(f"fastest sampler within 10% of consistent's specificity: {fastest}, "
-              f"{rows[fastest]['seconds']:.2f} s per 40-frame animation (target < 2 s)")
+        print(f"[{tag}] fastest sampler within 10% of {ref}'s specificity: {fastest}, "
+              f"{rows[fastest]['seconds']:.2f} s per {K}-frame animation on {torch.get_num_threads()} thread(s) "
+              "(target < 2 s on 2 cores)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)

@@ -13,9 +13,25 @@ from ..errors import AnimateMeError
 
 @contextlib.contextmanager
 def _progress_bars():
-    """Yield a ``progress(stage, done, total)`` callback backed by rich progress bars."""
+    """Yield a ``progress(stage, done, total)`` callback: rich progress bars on a terminal, and plain
+    lines (every 10% of a stage, with elapsed time) when the output goes to a log file."""
+    import sys
+    import time
+
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+    if not sys.stderr.isatty():
+        t0 = time.perf_counter()
+        shown: dict[str, int] = {}
+
+        def plain(stage: str, done: int, total: int) -> None:
+            tenth = (10 * done) // max(total, 1)
+            if shown.get(stage, -1) < tenth:
+                shown[stage] = tenth
+                print(f"{stage}: {done}/{total} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+
+        yield plain
+        return
     tasks: dict[str, int] = {}
     with Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), transient=False) as bar:
