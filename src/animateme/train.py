@@ -140,17 +140,10 @@ class TrainConfig:
     def from_toml(cls, path: str | os.PathLike, overrides: dict | None = None) -> "TrainConfig":
         """Read a TOML file (top-level TrainConfig keys, a [model] table for DenoiserConfig);
         ``overrides`` (non-None values) win. Unknown keys are errors."""
-        import tomllib
+        from .utils import read_toml
 
         p = Path(path)
-        if not p.is_file():
-            raise AnimateMeError(f"{p}: expected a TOML config file, found no such file")
-        try:
-            d = tomllib.loads(p.read_text("utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise AnimateMeError(f"{p}: expected valid TOML, found {exc}") from exc
-        if "train" in d and isinstance(d["train"], dict):  # allow a [train] table too
-            d = {**d.pop("train"), **d}
+        d = read_toml(p, table="train")  # a [train] table is allowed too
         try:
             cfg = cls.from_dict(d)
         except AnimateMeError as exc:

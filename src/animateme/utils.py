@@ -136,3 +136,22 @@ def load_torch_safe(path: str | os.PathLike, what: str, formats=None, map_locati
     if not isinstance(d, dict):
         raise AnimateMeError(f"{path}: expected {what}, found a {type(d).__name__}")
     return d
+
+
+def read_toml(path: str | os.PathLike, table: str | None = None) -> dict:
+    """The dict of a TOML config file; with ``table``, the keys of a ``[table]`` section are merged
+    into the top level (top-level keys win). One-line AnimateMeError for a missing or invalid file."""
+    import tomllib
+
+    from .errors import AnimateMeError
+
+    p = Path(path)
+    if not p.is_file():
+        raise AnimateMeError(f"{p}: expected a TOML config file, found no such file")
+    try:
+        d = tomllib.loads(p.read_text("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise AnimateMeError(f"{p}: expected valid TOML, found {exc}") from exc
+    if table is not None and isinstance(d.get(table), dict):
+        d = {**d.pop(table), **d}
+    return d

@@ -120,17 +120,10 @@ class TextureTrainConfig:
     def from_toml(cls, path, overrides: dict | None = None) -> "TextureTrainConfig":
         """Read a TOML file of TextureTrainConfig keys (top level or a ``[texture]`` table);
         ``overrides`` (non-None values) win. Unknown keys are errors."""
-        import tomllib
+        from ..utils import read_toml
 
         p = Path(path)
-        if not p.is_file():
-            raise AnimateMeError(f"{p}: expected a TOML config file, found no such file")
-        try:
-            d = tomllib.loads(p.read_text("utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise AnimateMeError(f"{p}: expected valid TOML, found {exc}") from exc
-        if isinstance(d.get("texture"), dict):
-            d = {**d.pop("texture"), **d}
+        d = read_toml(p, table="texture")
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
