@@ -132,7 +132,7 @@ class DenoiserConfig:
     time_embedding: str = "sinusoidal"
     time_dim: int = 64
     signal_dim: int = 12
-    identity_encoder: bool = False
+    identity_encoder: bool = True
     identity_dim: int = 32
     identity_level: int = 2
     identity_channels: tuple = (32, 64, 64)
