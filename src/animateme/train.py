@@ -486,7 +486,10 @@ def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, r
     import torch.distributed as dist
 
     try:
-        return _train(data, out, ckpt_path, cfg, resume, callback, progress, dist_info)
+        path = _train(data, out, ckpt_path, cfg, resume, callback, progress, dist_info)
+        if dist_info.initialised_here and dist.is_initialized():
+            dist.barrier()  # no rank tears the group down while another is still in a collective
+        return path
     finally:
         if dist_info.initialised_here and dist.is_initialized():
             dist.destroy_process_group()
