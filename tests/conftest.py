@@ -12,3 +12,19 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def tpl():
+    """The synthetic face template at ~600 vertices (a module may define its own ``tpl``)."""
+    from animateme.data.synthetic_face import make_face_template
+
+    return make_face_template(600)
+
+
+@pytest.fixture(scope="module")
+def layout(tpl):
+    """The UV layout of ``tpl``."""
+    from animateme.texture.uv import layout_for_mesh
+
+    return layout_for_mesh(tpl.vertices, tpl.faces)

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import torch
 
 from animateme.nn import (ConditionedSpiralBlock, Denoiser, DenoiserConfig, Hierarchy, SpiralConv,

@@ -11,23 +11,11 @@ import torch
 pytest.importorskip("diffusers")
 
 from _texture_fixtures import open_mouth as _open_mouth, raise_brows as _raise_brows, tiny_texture_model  # noqa: E402,E501
-from animateme.data.synthetic_face import make_face_template  # noqa: E402
 from animateme.errors import AnimateMeError  # noqa: E402
 from animateme.texture.metrics import texture_metrics  # noqa: E402
 from animateme.texture.synth import TextureSynthesizer, sample_skin  # noqa: E402
-from animateme.texture.uv import layout_for_mesh  # noqa: E402
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def tpl():
-    return make_face_template(600)
-
-
-@pytest.fixture(scope="module")
-def layout(tpl):
-    return layout_for_mesh(tpl.vertices, tpl.faces)
 
 
 # ----------------------------------------------------------------------------- models

@@ -6,22 +6,11 @@ import numpy as np
 import pytest
 
 from _texture_fixtures import open_mouth as _open_mouth, raise_brows as _raise_brows
-from animateme.data.synthetic_face import make_face_template
 from animateme.errors import AnimateMeError
 from animateme.texture.metrics import psnr, texture_metrics
 from animateme.texture.synth import (SkinParams, TextureSynthesizer, read_texture_sequence, sample_skin,
                                      write_texture_sequence)
-from animateme.texture.uv import UVLayout, UVRaster, layout_for_mesh, planar_layout, texel_centers
-
-
-@pytest.fixture(scope="module")
-def tpl():
-    return make_face_template(600)
-
-
-@pytest.fixture(scope="module")
-def layout(tpl):
-    return layout_for_mesh(tpl.vertices, tpl.faces)
+from animateme.texture.uv import UVLayout, UVRaster, planar_layout, texel_centers
 
 
 # ----------------------------------------------------------------------------- UV layout

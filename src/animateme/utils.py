@@ -155,3 +155,12 @@ def read_toml(path: str | os.PathLike, table: str | None = None) -> dict:
     if table is not None and isinstance(d.get(table), dict):
         d = {**d.pop(table), **d}
     return d
+
+
+def from_known_fields(cls, d: dict):
+    """``cls(**d)`` for a dataclass, ignoring keys that are not its fields (configs saved by newer or
+    older versions load with the fields they share)."""
+    from dataclasses import fields
+
+    known = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in d.items() if k in known})

@@ -7,6 +7,13 @@ from typing import Optional
 import typer
 
 
+def echo_files(files: dict) -> None:
+    """Print the written outputs, one line per kind (the first path and how many more)."""
+    for kind, paths in files.items():
+        shown = paths[0] + (f" (+{len(paths) - 1} more)" if len(paths) > 1 else "")
+        typer.echo(f"  {kind:<8} {shown}")
+
+
 def register(app: typer.Typer) -> None:
     """Attach `generate` and `demo` to the main app."""
 
@@ -67,9 +74,7 @@ def register(app: typer.Typer) -> None:
         m = res.metadata
         typer.echo(f"{samples} animation(s) of {frames} frames, {m['sampler']} sampler, "
                    f"{m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
-        for kind, paths in res.files.items():
-            shown = paths[0] + (f" (+{len(paths) - 1} more)" if len(paths) > 1 else "")
-            typer.echo(f"  {kind:<8} {shown}")
+        echo_files(res.files)
 
     @app.command("demo")
     def demo_cmd(

@@ -7,6 +7,8 @@ from typing import Optional
 
 import typer
 
+from .generate import echo_files
+
 
 def register(app: typer.Typer) -> None:
     """Attach the texture commands to the main app."""
@@ -151,6 +153,4 @@ def register(app: typer.Typer) -> None:
         m = res.metadata
         typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
                    f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
-        for kind, paths in res.files.items():
-            shown = paths[0] + (f" (+{len(paths) - 1} more)" if len(paths) > 1 else "")
-            typer.echo(f"  {kind:<8} {shown}")
+        echo_files(res.files)

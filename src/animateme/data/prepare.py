@@ -45,14 +45,14 @@ import os
 import time
 import warnings
 import zipfile
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from ..errors import AnimateMeError
-from ..utils import save_npz_atomic, write_json_atomic
+from ..utils import from_known_fields, save_npz_atomic, write_json_atomic
 from .align import align_sequence, weighted_kabsch
 
 FORMAT_NAME = "animateme.prepared"
@@ -146,8 +146,7 @@ class PrepareConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "PrepareConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return from_known_fields(cls, d)
 
 
 # ----------------------------------------------------------------------------- per-sequence steps

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Callable
 
 import numpy as np
@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from ..errors import AnimateMeError
+from ..utils import from_known_fields
 
 __all__ = ["AEConfig", "TextureAutoencoder", "train_autoencoder", "images_to_tensor", "tensor_to_images",
            "require_diffusers"]
@@ -30,12 +31,10 @@ __all__ = ["AEConfig", "TextureAutoencoder", "train_autoencoder", "images_to_ten
 def require_diffusers():
     """Import diffusers or raise a one-line AnimateMeError saying how to install it."""
     try:
-        import diffusers  # noqa: F401
+        import diffusers
     except ImportError:
         raise AnimateMeError("diffusers: expected the 'diffusers' package for the texture models "
                              "(pip install diffusers), found it missing") from None
-    import diffusers
-
     return diffusers
 
 
@@ -92,8 +91,7 @@ class AEConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "AEConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return from_known_fields(cls, d)
 
 
 def images_to_tensor(images, device=None) -> torch.Tensor:

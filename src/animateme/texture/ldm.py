@@ -30,14 +30,14 @@ stores its weights as float16 (half the size; loaded back as float32) for shippi
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from ..utils import load_torch_safe, save_torch_atomic
+from ..utils import from_known_fields, load_torch_safe, save_torch_atomic
 from ..diffusion.schedule import DiffusionSchedule
 from ..errors import AnimateMeError
 from .autoencoder import AEConfig, TextureAutoencoder, require_diffusers
@@ -113,8 +113,7 @@ class LDMConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "LDMConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return from_known_fields(cls, d)
 
 
 class ConditionTokens(nn.Module):

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import AnimateMeError
+from ..utils import from_known_fields
 
 __all__ = ["TextureTrainConfig", "TextureData", "load_texture_data", "train_texture", "train_denoiser"]
 
@@ -113,8 +114,7 @@ class TextureTrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TextureTrainConfig":
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return from_known_fields(cls, d)
 
     @classmethod
     def from_toml(cls, path, overrides: dict | None = None) -> "TextureTrainConfig":

@@ -10,7 +10,7 @@ Works in normalised units (deformation / one global std, stored in the checkpoin
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from ...errors import AnimateMeError
-from ...utils import resolve_device
+from ...utils import from_known_fields, resolve_device
 from ..data import EvalData, as_eval_data
 from .common import (Baseline, SpiralDecoder, SpiralEncoder, blob_array, check_template, module_state,
                      rng, save_blob, template_from_blob)
@@ -43,8 +43,7 @@ class LSTMConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "LSTMConfig":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        return from_known_fields(cls, d)
 
 
 class _SeqModel(nn.Module):

@@ -14,7 +14,7 @@ Stochastic: different seeds give different sequences. Progression and intensity 
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ...errors import AnimateMeError
-from ...utils import resolve_device
+from ...utils import from_known_fields, resolve_device
 from ..data import EvalData, as_eval_data
 from .common import (Baseline, SpiralDecoder, blob_array, check_template, module_state, rng, save_blob,
                      template_from_blob)
@@ -50,8 +50,7 @@ class MO3DGANConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "MO3DGANConfig":
-        names = {f.name for f in fields(cls)}
-        out = cls(**{k: v for k, v in d.items() if k in names})
+        out = from_known_fields(cls, d)
         out.channels = tuple(out.channels)
         return out
 
