@@ -260,9 +260,9 @@ def test_ours_adapter_passes_the_protocol_inputs(data, clf, monkeypatch, tmp_pat
         assert e[0] == v[0] == data.classes[data.label[a]]
         assert e[1] == 1.0 and v[1] == pytest.approx(float(data.extremeness[a]))
         assert np.array_equal(e[2], data.progression[a]) and e[3] == 3 and e[4] == 5 + a
-        assert e[5] == "ddim" and e[6] == {"steps": 7} and v[5] == "consistent"
+        assert e[5] == "ddim" and e[6] == {"steps": 7, "temperature": 1.0} and v[5] == "consistent"
     rows = {r["key"]: r for r in res["rows"]}
-    assert rows["ours-varying"]["intensity"] == "varying" and rows["ours-extreme"]["sampler"] == "ddim (7 steps)"
+    assert rows["ours-varying"]["intensity"] == "varying" and rows["ours-extreme"]["sampler"] == "ddim (7 steps), t_s = T"
     assert rows["ours-extreme"]["animations"] == 3 * test.size
 
 
@@ -284,11 +284,19 @@ def test_ours_end_to_end_with_a_tiny_checkpoint(data, clf, tmp_path):
     except Exception as exc:  # the generate module is not usable yet
         pytest.skip(f"animateme.generate.generate fails on a tiny checkpoint: {type(exc).__name__}: {exc}")
     res = evaluate(data, tmp_path / "rep", ckpt=ckpt, local_ckpt=ckpt, methods="ours-extreme,ours-varying,ours-local",
-                   samples=2, sampler="ddim", steps=3, classifier=clf, max_items=3)
+                   samples=2, sampler="ddim", steps=3, classifier=clf, max_items=3, extra_temperatures=(0.0,))
     rows = {r["key"]: r for r in res["rows"]}
-    assert set(rows) == {"gt", "ours-extreme", "ours-varying", "ours-local"}
-    assert all(rows[k]["animations"] == 6 and rows[k]["seconds_per_animation"] > 0 for k in rows if k != "gt")
+    assert set(rows) == {"gt", "ours-extreme", "ours-varying", "ours-varying@0", "ours-local"}
+    stochastic = [k for k in rows if k not in ("gt", "ours-varying@0")]
+    assert all(rows[k]["animations"] == 6 and rows[k]["seconds_per_animation"] > 0 for k in stochastic)
     assert rows["ours-extreme"]["diversity_mm"] > 0  # different noise, different samples
+    # temperature 0 draws no noise: a deterministic method, one animation per item
+    t0 = rows["ours-varying@0"]
+    assert t0["name"] == "Ours-Varying (τ = 0)" and t0["intensity"] == "varying" and "τ = 0" in t0["sampler"]
+    assert t0["animations"] == 3 and t0["samples_per_item"] == 1 and t0["diversity_mm"] == 0.0
+    assert t0["specificity_of_sample_mean_mm"]["mean"] == pytest.approx(t0["specificity_mm"]["mean"], rel=1e-6)
+    assert "Ours-Varying (τ = 0)" in (tmp_path / "rep" / "report.md").read_text()
+    assert res["config"]["extra_temperatures"] == [0.0]
 
 
 def test_cli_user_errors_are_one_line(tmp_path, capsys):
@@ -302,3 +310,9 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["baseline", "train", "vae", "--data", str(tmp_path / "x.npz"), "--out", str(tmp_path / "o")])
     assert e.value.code == 2 and "expected one of lstm, mo3dgan, mean" in capsys.readouterr().err
+    for flag, value, needle in (("--temperature", "2.5", "--temperature"), ("--extra-temperatures", "0.5,x", "--extra-temperatures"),
+                                ("--extra-temperatures", "-1", "--temperature")):
+        with pytest.raises(SystemExit) as e:
+            main(["evaluate", "--data", str(tmp_path / "missing.npz"), flag, value])
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2 and needle in err and "\n" not in err  # checked before the data is read

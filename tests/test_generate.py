@@ -73,6 +73,38 @@ def test_seeds_reproduce_and_differ(trained):
     assert np.abs(a - c).max() > 1e-5
 
 
+def test_temperature_trades_diversity_for_the_average_take(trained):
+    ds, _, model = trained
+    kw = dict(frames=4, samples=3, sampler="ddim", steps=8, checkpoint=model, seed=3)
+    warm = generate(_neutral(ds), "bareteeth", **kw)
+    cool = generate(_neutral(ds), "bareteeth", temperature=0.3, **kw)
+    cold = generate(_neutral(ds), "bareteeth", temperature=0.0, **kw)
+    spread = [float(np.abs(r.deformations - r.deformations.mean(0)).mean()) for r in (warm, cool, cold)]
+    # tau 0: one deterministic take (up to float summation order across batch rows)
+    assert spread[0] > spread[1] > 1e-3 * spread[0] and spread[2] < 1e-6 * spread[0]
+    assert cold.metadata["temperature"] == 0.0 and warm.metadata["temperature"] == 1.0
+    with pytest.raises(AnimateMeError, match="temperature"):
+        generate(_neutral(ds), "bareteeth", temperature=3.0, **kw)
+
+
+def test_default_branch_step_is_T_every_frame_from_the_shared_noise(trained):
+    ds, _, model = trained
+    kw = dict(frames=5, sampler="ddim", steps=10, checkpoint=model, seed=4)
+    res = generate(_neutral(ds), "bareteeth", **kw)
+    T = model.schedule.num_steps
+    assert res.metadata["branch_step"] == T
+    assert res.metadata["frame_evaluations"] == 5 * 10  # no shared trunk: K chains of 10 steps
+    # the apex frame of the animation equals a one-frame animation with the apex's signal
+    alone = generate(_neutral(ds), "bareteeth", frames=2, progression=np.array([1.0, 1.0]), sampler="ddim",
+                     steps=10, checkpoint=model, seed=4)
+    assert np.abs(alone.deformations[0, 1] - res.deformations[0, -1]).max() <= 1e-5 * (
+        np.abs(res.deformations[0, -1]).max() + 1e-9)
+    trunk = generate(_neutral(ds), "bareteeth", branch_step=500, **kw)
+    assert trunk.metadata["frame_evaluations"] == 10 + 5 * 4  # frame 0 alone until t < 500
+    with pytest.raises(AnimateMeError, match="branch-step"):
+        generate(_neutral(ds), "bareteeth", branch_step=T + 1, **kw)
+
+
 def test_consistent_sampler_identical_conditions_identical_frames(trained):
     ds, _, model = trained
     # intensity 0: every frame gets the same (zero) expression signal
@@ -120,6 +152,7 @@ def test_cli_bad_inputs(trained, tmp_path, capsys):
     assert "unknown 'grin'" in err and "cheeks_in" in err and len(err.splitlines()) == 1
     assert "intensity" in _cli_error(base + ["-i", "1.5"], capsys)
     assert "frames" in _cli_error(base + ["-k", "1"], capsys)
+    assert "temperature" in _cli_error(base + ["--temperature", "-1"], capsys)
     wrong = tmp_path / "wrong.ply"
     write_mesh(wrong, _neutral(ds)[:-3], ds.template.faces[:10])
     assert "wrong.ply" in _cli_error(["generate", str(wrong)] + base[2:], capsys)

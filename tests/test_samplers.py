@@ -119,7 +119,35 @@ def test_ddpm_recovers_known_x0_with_oracle():
     assert torch.allclose(out[0, 1].float(), target[0], atol=1e-3)
 
 
+@pytest.mark.parametrize("sampler,kw", [("consistent", {"branch_step": 300}), ("ddim", {"steps": 20, "eta": 1.0}),
+                                        ("independent", {})])
+def test_temperature_scales_the_output_of_a_linear_model(sampler, kw):
+    """With an eps model linear in x and no other input, every sampler is a linear map of all its
+    noise draws, so scaling the draws by the temperature scales the result by it exactly."""
+    def linear_eps(x, t, cond):
+        return (0.3 + 1e-4 * t.view(-1, 1, 1).to(x.dtype)) * x
+
+    cond = signals(2, 3)
+    one = sample(linear_eps, cond, FRAME, sampler=sampler, seed=5, dtype=torch.float64, **kw)
+    half = sample(linear_eps, cond, FRAME, sampler=sampler, seed=5, temperature=0.5, dtype=torch.float64, **kw)
+    default = sample(linear_eps, cond, FRAME, sampler=sampler, seed=5, temperature=1.0, dtype=torch.float64, **kw)
+    assert torch.equal(one, default)
+    assert torch.allclose(half, 0.5 * one, rtol=1e-9, atol=1e-12)
+    assert one.abs().max() > 1e-3
+
+
+def test_temperature_zero_is_one_deterministic_take():
+    out = sample(mock_eps, signals(3, 4), FRAME, sampler="ddim", steps=10, seed=1, temperature=0.0)
+    assert torch.equal(out[0], out[1]) and torch.equal(out[0], out[2])
+    other_seed = sample(mock_eps, signals(1, 4), FRAME, sampler="ddim", steps=10, seed=9, temperature=0.0)
+    assert torch.equal(other_seed[0], out[0])
+    warm = sample(mock_eps, signals(3, 4), FRAME, sampler="ddim", steps=10, seed=1, temperature=0.7)
+    assert not torch.equal(warm[0], warm[1])
+
+
 def test_bad_arguments():
+    with pytest.raises(ValueError, match="temperature"):
+        sample(mock_eps, signals(1, 2), FRAME, temperature=-0.1)
     with pytest.raises(ValueError, match="sampler"):
         sample(mock_eps, signals(1, 2), FRAME, sampler="nope")
     with pytest.raises(ValueError, match="steps"):

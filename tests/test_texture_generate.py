@@ -159,7 +159,7 @@ def test_generate_texture_geometry_branch_step_follows_the_generator(monkeypatch
     r = CliRunner().invoke(app, ["generate-texture", "--out", str(tmp_path / "x")])
     assert isinstance(r.exception, AnimateMeError)
     default = inspect.signature(real).parameters["branch_step"].default
-    assert seen.get("branch_step", default) == G.DEFAULT_BRANCH_STEP == 900
+    assert seen.get("branch_step", default) is G.DEFAULT_BRANCH_STEP is None  # = the model's T
     CliRunner().invoke(app, ["generate-texture", "--geometry-branch-step", "400", "--out", str(tmp_path / "x")])
     assert seen["branch_step"] == 400
 

@@ -28,11 +28,15 @@ PROGRESSIONS = ("linear", "ease-in-out")
 SHIPPED_MODEL = "animateme_synthetic.pt"
 # The paper branches at t_s = 400. Our deformations are normalised to unit variance, so at
 # t = 400 x_t still holds sqrt(alpha_bar_400) ~ 0.44 of frame 0's (neutral) deformation and the
-# branched frames barely leave it (measured on held-out subjects with the shipped model: apex
-# magnitude ~15% of the ground truth's at 400, ~95% at 900; specificity 0.96 mm at 400, 0.43 mm at
-# 900). 900 keeps frame 0 as the shared trunk for the first 100 steps and lets every frame reach
-# its own expression. `--branch-step 400` gives the paper's setting.
-DEFAULT_BRANCH_STEP = 900
+# branched frames barely leave it (held-out apex magnitude ~15% of the ground truth's with the
+# first shipped model). Even a short shared trunk costs expression: on 12 held-out animations
+# (DDIM-25, intensity = the animation's own extremeness) t_s = 900 / 950 / 1000 gave apex
+# magnitudes 0.79 / 0.82 / 0.87 of the ground truth's and specificity 0.377 / 0.355 / 0.330 mm
+# (temperature 0: 0.307 / 0.282 / 0.251 mm). So by default every frame branches from the shared
+# initial noise (t_s = T): one noise draw (and one z_t sequence) for all frames, each frame
+# denoised under its own signal, at K*T frame-evaluations (13% more than t_s = 900 with DDIM-25).
+# `--branch-step 400` gives the paper's setting. None = the model's T.
+DEFAULT_BRANCH_STEP = None
 
 
 @dataclass
@@ -193,10 +197,20 @@ def load_checkpoint(checkpoint=None, device=None):
 
 # ----------------------------------------------------------------------------- sampling
 
+def resolve_branch_step(model, branch_step: int | None) -> int:
+    """The branch step t_s to use: ``None`` = the model's T (every frame from the shared initial noise)."""
+    T = model.schedule.num_steps
+    if branch_step is None:
+        return T
+    if not 0 <= int(branch_step) <= T:
+        raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
+    return int(branch_step)
+
+
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
                         sampler: str = "consistent", steps: int | None = None,
-                        branch_step: int = DEFAULT_BRANCH_STEP, eta: float = 0.0, sample_ids=None,
-                        max_batch: int = 256, stats: SamplerStats | None = None) -> np.ndarray:
+                        branch_step: int | None = DEFAULT_BRANCH_STEP, eta: float = 0.0, temperature: float = 1.0,
+                        sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None) -> np.ndarray:
     """Batched sampling: deformations float32 [S, K, N, 3] metres.
 
     ``neutral`` is [N, 3] (shared) or [S, N, 3] (one per sample); ``signal`` is [K, M] (shared) or
@@ -214,18 +228,20 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     cond = {"signal": sig.contiguous(), "neutral": neu[:, None].contiguous()}
     frame_shape = tuple(neu.shape[1:])
     T = model.schedule.num_steps
-    if not 0 <= branch_step <= T:
-        raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
+    branch_step = resolve_branch_step(model, branch_step)
     if steps is not None and sampler != "ddim" and steps != T:
         raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
     if steps is not None and not 1 <= steps <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
+    if not 0.0 <= float(temperature) <= 2.0:
+        raise AnimateMeError(f"temperature: expected a value in [0, 2], found {temperature}")
     with torch.inference_mode():
         def eps_fn(x, t, c):
             return model.eps(x, t, c["signal"], c["neutral"])
 
         x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
-                   branch_step=branch_step, steps=steps, eta=eta, sample_ids=sample_ids, device=dev,
+                   branch_step=branch_step, steps=steps, eta=eta, temperature=temperature,
+                   sample_ids=sample_ids, device=dev,
                    max_batch=max_batch, stats=stats)
         d = model.denormalise(x)
     return d.float().cpu().numpy()
@@ -233,8 +249,8 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
 
 def generate(neutral=None, expression: str | Mapping[str, float] | None = None, intensity: float = 1.0, *,
              frames: int = 40, progression="linear", samples: int = 1, seed: int = 0,
-             sampler: str = "consistent", steps: int | None = None, branch_step: int = DEFAULT_BRANCH_STEP,
-             eta: float = 0.0, checkpoint=None, subject: str | None = None, data=None, builtin_seed: int = 0,
+             sampler: str = "consistent", steps: int | None = None, branch_step: int | None = DEFAULT_BRANCH_STEP,
+             eta: float = 0.0, temperature: float = 1.0, checkpoint=None, subject: str | None = None, data=None, builtin_seed: int = 0,
              device: str | None = None, out: str | os.PathLike | None = None,
              formats: Sequence[str] = ("ply", "npz", "glb", "mp4", "gif"), render_size: int = 256,
              fps: int = 25, texture: bool = False, texture_checkpoint=None, neutral_texture=None,
@@ -250,7 +266,10 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         progression: 'linear', 'ease-in-out', a file of values or an array.
         samples: S different animations (different noise draws).
         sampler: consistent (default) | independent | shared | ddim; ``steps`` for ddim.
-        branch_step: t_s, the final steps over which frames 1..K-1 branch from frame 0.
+        branch_step: t_s, the final steps over which frames 1..K-1 branch from frame 0 (default
+            None = T: every frame starts from the shared initial noise; see ``DEFAULT_BRANCH_STEP``).
+        temperature: scale of every noise draw (1 = the learned distribution; lower = less
+            diverse takes closer to the model's average animation; 0 = one deterministic take).
         out: if given, write the outputs there (formats from ply|obj, npz, glb, mp4, gif).
         texture: also sample the texture animation of the generated geometry, with the same
             sampler / steps / seed / eta and the same expression signal (consistent noise across
@@ -274,6 +293,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     if bad:
         raise AnimateMeError(f"formats: unknown {', '.join(sorted(bad))}")
     model = load_checkpoint(checkpoint, device)
+    branch_step = resolve_branch_step(model, branch_step)
     if expression is None:
         expression = "high_smile" if "high_smile" in model.classes else model.classes[0]
     weights = parse_expression(expression, model.classes)
@@ -285,7 +305,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     stats = SamplerStats()
     t0 = time.perf_counter()
     d = sample_deformations(model, neu, signal, samples=samples, seed=seed, sampler=sampler, steps=steps,
-                            branch_step=branch_step, eta=eta, stats=stats)
+                            branch_step=branch_step, eta=eta, temperature=temperature, stats=stats)
     elapsed = time.perf_counter() - t0
     anims = (neu[None, None] + d).astype(np.float32)
     metadata = {
@@ -294,7 +314,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         "progression": progression if isinstance(progression, str) else "array",
         "samples": int(samples), "seed": int(seed), "sampler": sampler,
         "steps": steps if sampler == "ddim" else model.schedule.num_steps,
-        "branch_step": int(branch_step), "eta": float(eta), "neutral": neutral_source,
+        "branch_step": int(branch_step), "eta": float(eta), "temperature": float(temperature),
+        "neutral": neutral_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         (SHIPPED_MODEL if checkpoint is None else "object"),
         "classes": list(model.classes), "units": "metres",

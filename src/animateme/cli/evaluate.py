@@ -128,6 +128,13 @@ def register(app: typer.Typer) -> None:
         samples: int = typer.Option(50, "--samples", help="Animations per test subject & expression (stochastic methods)."),
         sampler: str = typer.Option("consistent", "--sampler", help="consistent | independent | shared | ddim."),
         steps: Optional[int] = typer.Option(None, "--steps", help="Sampler steps (ddim)."),
+        temperature: float = typer.Option(1.0, "--temperature",
+                                          help="Sampling temperature of the Ours rows (1 = the learned distribution)."),
+        extra_temperatures: Optional[str] = typer.Option(None, "--extra-temperatures",
+                                                         help="Comma list: more Ours-Varying rows at these "
+                                                              "temperatures, e.g. 0.5,0 (diversity vs specificity)."),
+        branch_step: Optional[int] = typer.Option(None, "--branch-step",
+                                                  help="Branch step t_s of the Ours rows (default: T, as generate)."),
         seed: int = typer.Option(0, "--seed"),
         classifier: Optional[Path] = typer.Option(None, "--classifier", help="Reuse a saved classifier.pt."),
         classifier_steps: int = typer.Option(1500, "--classifier-steps"),
@@ -162,6 +169,13 @@ def register(app: typer.Typer) -> None:
         from ..evaluate.report import fmt_num
 
         _set_threads(threads)
+        try:
+            taus = [float(t) for t in (extra_temperatures or "").split(",") if t.strip()]
+        except ValueError:
+            raise AnimateMeError(f"--extra-temperatures: expected a comma list of numbers, found {extra_temperatures!r}") from None
+        for tau in [temperature, *taus]:
+            if not 0.0 <= tau <= 2.0:
+                raise AnimateMeError(f"--temperature: expected values in [0, 2], found {tau:g}")
         ds = load_eval_data(data)
         with _progress_bars() as progress:
             res = evaluate(ds, out, ckpt=ckpt, local_ckpt=local_ckpt, methods=methods, baseline_ckpts=baseline_ckpt,
@@ -170,7 +184,8 @@ def register(app: typer.Typer) -> None:
                            train_baselines=train_baselines, baseline_steps=baseline_steps, max_items=max_items,
                            device=device, landmarks=_landmarks_arg(landmarks), progress=progress,
                            texture_ckpt=texture_ckpt, texture_data=texture_data, texture_samples=texture_samples,
-                           texture_sampler=texture_sampler, texture_steps=texture_steps)
+                           texture_sampler=texture_sampler, texture_steps=texture_steps,
+                           temperature=temperature, extra_temperatures=taus, branch_step=branch_step)
         table = Table(title=f"{out}/report.md")
         for col in ("Method", "Accuracy (%)", "Specificity (mm)", "Diversity (mm)", "s / anim"):
             table.add_column(col)

@@ -31,9 +31,15 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
         sampler: str = typer.Option("consistent", help="consistent | independent | shared | ddim."),
         steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler; default 50)."),
-        branch_step: int = typer.Option(900, help="Branch step t_s of consistent noise sampling "
-                                        "(the paper's 400 under-expresses with our normalisation; see README)."),
+        branch_step: Optional[int] = typer.Option(None, "--branch-step",
+                                                  help="Branch step t_s of consistent noise sampling (default: "
+                                                       "T, every frame from the shared initial noise; the "
+                                                       "paper's 400 under-expresses with our normalisation; "
+                                                       "see README)."),
         eta: float = typer.Option(0.0, help="DDIM stochasticity (0 = deterministic)."),
+        temperature: float = typer.Option(1.0, "--temperature", "-t",
+                                          help="Noise scale in [0, 2]: 1 = the learned variety of takes, lower = "
+                                               "takes closer to the average animation, 0 = one deterministic take."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         subject: Optional[str] = typer.Option(None, help="Use this subject's neutral from --data."),
         data: Optional[Path] = typer.Option(None, help="Prepared dataset (for --subject)."),
@@ -64,7 +70,8 @@ def register(app: typer.Typer) -> None:
         formats = [mesh_format, "npz", "glb"] + ([] if no_video else ["mp4", "gif"])
         res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
                        progression=progression, samples=samples, seed=seed, sampler=sampler, steps=steps,
-                       branch_step=branch_step, eta=eta, checkpoint=str(ckpt) if ckpt else None,
+                       branch_step=branch_step, eta=eta, temperature=temperature,
+                       checkpoint=str(ckpt) if ckpt else None,
                        subject=subject, data=str(data) if data else None, builtin_seed=builtin,
                        device=device, out=out, formats=formats,
                        texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),

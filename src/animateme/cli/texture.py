@@ -110,7 +110,7 @@ def register(app: typer.Typer) -> None:
         steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler)."),
         branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
         geometry_branch_step: Optional[int] = typer.Option(
-            None, help="Geometry branch step (when generating it; default animateme.generate.DEFAULT_BRANCH_STEP, 900)."),
+            None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generate.DEFAULT_BRANCH_STEP)."),
         seed: int = typer.Option(0, help="Noise seed."),
         out: Path = typer.Option(Path("out_textured"), "--out", "-o"),
         size: int = typer.Option(256, "--render-size", help="Preview video size."),

@@ -67,8 +67,10 @@ def _mix(*values: int) -> int:
 class KeyedNoise:
     """Standard normal noise addressed by (sample, frame, step); ``step = -1`` is the initial noise."""
 
-    def __init__(self, seed: int, frame_shape: tuple[int, ...], device, dtype=torch.float32):
+    def __init__(self, seed: int, frame_shape: tuple[int, ...], device, dtype=torch.float32,
+                 scale: float = 1.0):
         self.seed = int(seed)
+        self.scale = float(scale)
         self.frame_shape = tuple(frame_shape)
         self.device = device
         self.dtype = dtype
@@ -80,6 +82,8 @@ class KeyedNoise:
         for i, (s, k) in enumerate(zip(samples, frames)):
             self._gen.manual_seed(_mix(self.seed, s, k, step))
             out[i] = torch.randn(self.frame_shape, generator=self._gen)
+        if self.scale != 1.0:
+            out.mul_(self.scale)
         return out.to(device=self.device, dtype=self.dtype)
 
 
@@ -169,6 +173,7 @@ def sample(
     branch_step: int = 400,
     steps: int | None = None,
     eta: float = 0.0,
+    temperature: float = 1.0,
     sample_ids: list[int] | None = None,
     device=None,
     dtype=torch.float32,
@@ -189,6 +194,9 @@ def sample(
         branch_step: t_s, the number of final steps that frames 1..K-1 are denoised over.
         steps: DDIM steps (``ddim`` only; default 50).
         eta: DDIM stochasticity (0 deterministic, 1 DDPM-like).
+        temperature: scales every noise draw (the initial noise and each step's z_t); 1 samples
+            the learned distribution, < 1 trades diversity for samples closer to the conditional
+            mean (0: the noise-free trajectory, one deterministic output per condition).
         sample_ids: noise keys of the S samples (default 0..S-1).
     Returns:
         ``[S, K, *frame_shape]`` denoised frames (in the model's normalised space), and with
@@ -196,6 +204,8 @@ def sample(
     """
     if sampler not in SAMPLERS:
         raise ValueError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
+    if not 0.0 <= float(temperature) <= 2.0:
+        raise ValueError(f"temperature: expected a value in [0, 2], found {temperature}")
     sched = schedule or DiffusionSchedule()
     T = sched.num_steps
     if not 0 <= branch_step <= T:
@@ -208,7 +218,7 @@ def sample(
         raise ValueError(f"sample_ids: expected {S} ids, found {len(sample_ids)}")
     stats = stats if stats is not None else SamplerStats()
     call = _Caller(eps_fn, cond, stats, max_batch)
-    noise = KeyedNoise(seed, frame_shape, device, dtype)
+    noise = KeyedNoise(seed, frame_shape, device, dtype, scale=temperature)
 
     if sampler == "ddim":
         ts = ddim_timesteps(T, steps or 50)

@@ -63,7 +63,8 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
              baseline_steps: int | None = None, max_items: int | None = None, device=None,
              extra_methods: Sequence[Method] = (), landmarks=None, progress: Callable[[str, int, int], None] | None = None,
              texture_ckpt=None, texture_data=None, texture_samples: int = 1, texture_sampler: str | None = None,
-             texture_steps: int | None = None, texture_max_items: int | None = None) -> dict:
+             texture_steps: int | None = None, texture_max_items: int | None = None,
+             temperature: float = 1.0, extra_temperatures: Sequence[float] = (), branch_step: int | None = None) -> dict:
     """Run the full evaluation and write ``out/report.{md,json}``, figures and the classifier.
 
     data: PreparedDataset, EvalData or path. ckpt / local_ckpt: "ours" checkpoints (global /
@@ -76,7 +77,10 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     held-out animations of ``texture_data`` (a CoMA-layout folder with textures; its own split,
     the geometry one's), ``texture_samples`` per item, ``texture_sampler`` / ``texture_steps``
     (default DDIM 25 steps with consistent noise): the report's ``texture`` section (see
-    :func:`animateme.texture.evaluate.evaluate_texture`). Returns the results dict.
+    :func:`animateme.texture.evaluate.evaluate_texture`). temperature: the sampling temperature of
+    every "ours" row; extra_temperatures: more Ours-Varying rows at these temperatures (the
+    specificity / diversity trade-off); branch_step: t_s of the Ours rows (default None = T).
+    Returns the results dict.
     """
     t_start = time.perf_counter()
     data = as_eval_data(data)
@@ -137,7 +141,15 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
                        else "no --ckpt given")
                 skipped.append({"key": key, "name": name, "reason": why})
                 continue
-            built.append(ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device))
+            built.append(ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device,
+                                     temperature=temperature, branch_step=branch_step))
+            if key == "ours-varying":
+                for tau in extra_temperatures:
+                    if float(tau) != float(temperature):
+                        built.append(ours_method(path, f"ours-varying@{float(tau):g}", data.classes, sampler=sampler,
+                                                 steps=steps, device=device, temperature=float(tau),
+                                                 branch_step=branch_step,
+                                                 name=f"Ours-Varying (τ = {float(tau):g})"))
             continue
         from .baselines import load_baseline, train_baseline, fit_mean
 
@@ -168,6 +180,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     results["classifier"] = clf_info
     results["config"] = {"ckpt": None if ckpt is None else str(ckpt), "local_ckpt": None if local_ckpt is None else str(local_ckpt),
                          "methods": keys, "baseline_ckpts": bck, "samples": samples, "sampler": sampler, "steps": steps,
+                         "temperature": float(temperature), "branch_step": branch_step, "extra_temperatures": [float(t) for t in extra_temperatures],
                          "seed": seed, "max_items": max_items}
     if tex_model is not None:
         from ..texture.evaluate import DEFAULT_SAMPLER, DEFAULT_STEPS, evaluate_texture
