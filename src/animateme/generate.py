@@ -197,6 +197,14 @@ def load_checkpoint(checkpoint=None, device=None):
 
 # ----------------------------------------------------------------------------- sampling
 
+def check_temperature(temperature: float, flag: str = "temperature") -> float:
+    """A sampling temperature in [0, 2] as float, else a one-line user error naming ``flag``."""
+    t = float(temperature)
+    if not 0.0 <= t <= 2.0:
+        raise AnimateMeError(f"{flag}: expected a value in [0, 2], found {temperature:g}")
+    return t
+
+
 def resolve_branch_step(model, branch_step: int | None) -> int:
     """The branch step t_s to use: ``None`` = the model's T (every frame from the shared initial noise)."""
     T = model.schedule.num_steps
@@ -233,8 +241,7 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
         raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
     if steps is not None and not 1 <= steps <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
-    if not 0.0 <= float(temperature) <= 2.0:
-        raise AnimateMeError(f"temperature: expected a value in [0, 2], found {temperature}")
+    temperature = check_temperature(temperature)
     with torch.inference_mode():
         def eps_fn(x, t, c):
             return model.eps(x, t, c["signal"], c["neutral"])

@@ -173,9 +173,10 @@ def register(app: typer.Typer) -> None:
             taus = [float(t) for t in (extra_temperatures or "").split(",") if t.strip()]
         except ValueError:
             raise AnimateMeError(f"--extra-temperatures: expected a comma list of numbers, found {extra_temperatures!r}") from None
-        for tau in [temperature, *taus]:
-            if not 0.0 <= tau <= 2.0:
-                raise AnimateMeError(f"--temperature: expected values in [0, 2], found {tau:g}")
+        from ..generate import check_temperature
+
+        for tau in [temperature, *taus]:  # before the (slow) classifier and generation
+            check_temperature(tau, "--temperature")
         ds = load_eval_data(data)
         with _progress_bars() as progress:
             res = evaluate(ds, out, ckpt=ckpt, local_ckpt=local_ckpt, methods=methods, baseline_ckpts=baseline_ckpt,

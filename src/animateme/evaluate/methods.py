@@ -71,7 +71,7 @@ def from_baseline(baseline, key: str | None = None) -> Method:
 
 def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = None, sampler: str = "consistent",
                 steps: int | None = None, branch_step: int | None = None, device=None,
-                temperature: float = 1.0, name: str | None = None) -> Method:
+                temperature: float = 1.0) -> Method:
     """"Ours" through :func:`animateme.generate.generate`, with the model loaded once.
 
     checkpoint: a path or an already loaded ``animateme.checkpoint.LoadedModel``.
@@ -79,11 +79,11 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
     extremeness) or ours-local (a model trained with ``--scaling local``; intensity 1).
     The held-out animation's own progression curve [K] is passed as ``progression``; the S samples
     of one item are drawn in one batched call (noise keys 0..S-1 of the item's seed).
-    temperature: the sampler's noise scale (1 = the learned distribution); name: the report row's
-    name (default from ``METHOD_NAMES``, with the temperature appended when it is not 1).
+    temperature: the sampler's noise scale (1 = the learned distribution; the row's name gets
+    it appended when it is not 1). A key "ours-varying@0.5" is an extra Ours-Varying row.
     """
     try:
-        from ..generate import generate, load_checkpoint
+        from ..generate import check_temperature, generate, load_checkpoint
     except ImportError as exc:  # pragma: no cover - the lead's module
         raise AnimateMeError(f"--ckpt: animateme.generate is not available ({exc})") from None
     model = load_checkpoint(checkpoint, device)
@@ -95,9 +95,7 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
     extra = {"steps": steps} if steps is not None else {}
     if branch_step is not None:
         extra["branch_step"] = branch_step
-    temperature = float(temperature)
-    if not 0.0 <= temperature <= 2.0:
-        raise AnimateMeError(f"--temperature: expected a value in [0, 2], found {temperature}")
+    temperature = check_temperature(temperature, "--temperature")
 
     def fn(neutral, label, progression, intensity, n_samples, seed):
         prog = np.asarray(progression, dtype=np.float32).reshape(-1)
@@ -106,15 +104,14 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
                        sampler=sampler, temperature=temperature, checkpoint=model, **extra)
         return np.asarray(res.deformations, dtype=np.float32)
 
-    base = key.split("@")[0]  # "ours-varying@0.5": an extra temperature row
+    base = key.split("@")[0]
     intensity = "varying" if base == "ours-varying" else "extreme"
     notes = {"ours-extreme": "intensity 1", "ours-varying": "intensity = the held-out animation's own extremeness",
              "ours-local": "model trained with --scaling local; intensity 1"}.get(base, "")
     notes += f"; progression = the held-out animation's own curve; checkpoint {getattr(model, 'path', '') or checkpoint}"
     samp = (sampler + (f" ({steps} steps)" if steps else "") + f", t_s = {branch_step if branch_step is not None else 'T'}"
             + (f", τ = {temperature:g}" if temperature != 1.0 else ""))
-    if name is None:
-        name = METHOD_NAMES.get(key, key) + (f" (τ = {temperature:g})" if temperature != 1.0 else "")
+    name = METHOD_NAMES.get(base, key) + (f" (τ = {temperature:g})" if temperature != 1.0 else "")
     if temperature != 1.0:
         notes += f"; sampling temperature {temperature:g} (every noise draw scaled by it)"
     # temperature 0 draws no noise at all: one deterministic animation per test item

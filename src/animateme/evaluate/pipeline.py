@@ -144,12 +144,9 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
             built.append(ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device,
                                      temperature=temperature, branch_step=branch_step))
             if key == "ours-varying":
-                for tau in extra_temperatures:
-                    if float(tau) != float(temperature):
-                        built.append(ours_method(path, f"ours-varying@{float(tau):g}", data.classes, sampler=sampler,
-                                                 steps=steps, device=device, temperature=float(tau),
-                                                 branch_step=branch_step,
-                                                 name=f"Ours-Varying (τ = {float(tau):g})"))
+                built.extend(ours_method(path, f"ours-varying@{tau:g}", data.classes, sampler=sampler, steps=steps,
+                                         device=device, temperature=tau, branch_step=branch_step)
+                             for tau in map(float, extra_temperatures) if tau != float(temperature))
             continue
         from .baselines import load_baseline, train_baseline, fit_mean
 
