@@ -19,7 +19,7 @@ import torch
 
 from animateme.evaluate import metrics as M
 from animateme.evaluate.data import load_eval_data
-from animateme.generate import load_checkpoint, sample_deformations
+from animateme.generation import load_checkpoint, sample_deformations
 
 
 def main(argv=None) -> int:

@@ -24,7 +24,7 @@ import torch
 
 from animateme.data.prepare import PreparedDataset
 from animateme.diffusion import SamplerStats
-from animateme.generate import load_checkpoint, sample_deformations
+from animateme.generation import load_checkpoint, sample_deformations
 
 
 def parse_sampler(spec: str) -> tuple[str, int | None, int | None]:

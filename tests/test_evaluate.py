@@ -232,11 +232,11 @@ def test_cli_evaluate_and_baseline_train(data, tmp_path):
 
 # ------------------------------------------------------------------------------------ "ours"
 def test_ours_adapter_passes_the_protocol_inputs(data, clf, monkeypatch, tmp_path):
-    """ours_method -> animateme.generate.generate: class name, the held-out progression, intensity
+    """ours_method -> animateme.generation.generate: class name, the held-out progression, intensity
     1 (extreme) or the item's extremeness (varying), S samples, the item's seed; uses .deformations."""
     import types
 
-    import animateme.generate as G
+    import animateme.generation as G
     from animateme.evaluate.methods import ours_method
 
     calls = []
@@ -268,7 +268,7 @@ def test_ours_adapter_passes_the_protocol_inputs(data, clf, monkeypatch, tmp_pat
 
 def test_ours_end_to_end_with_a_tiny_checkpoint(data, clf, tmp_path):
     from animateme.evaluate.pipeline import evaluate
-    from animateme.generate import generate
+    from animateme.generation import generate
     from animateme.nn.denoiser import DenoiserConfig
     from animateme.train import TrainConfig, train
 
@@ -282,7 +282,7 @@ def test_ours_end_to_end_with_a_tiny_checkpoint(data, clf, tmp_path):
     except AnimateMeError:
         raise
     except Exception as exc:  # the generate module is not usable yet
-        pytest.skip(f"animateme.generate.generate fails on a tiny checkpoint: {type(exc).__name__}: {exc}")
+        pytest.skip(f"animateme.generation.generate fails on a tiny checkpoint: {type(exc).__name__}: {exc}")
     res = evaluate(data, tmp_path / "rep", ckpt=ckpt, local_ckpt=ckpt, methods="ours-extreme,ours-varying,ours-local",
                    samples=2, sampler="ddim", steps=3, classifier=clf, max_items=3, extra_temperatures=(0.0,))
     rows = {r["key"]: r for r in res["rows"]}

@@ -10,7 +10,7 @@ import pytest
 from animateme.cli import main
 from animateme.errors import AnimateMeError
 from animateme.export.gltf import read_glb_morph_targets
-from animateme.generate import generate, load_checkpoint, parse_expression, progression_curve
+from animateme.generation import generate, load_checkpoint, parse_expression, progression_curve
 from animateme.mesh.io import write_mesh
 from animateme.nn import DenoiserConfig
 from animateme.train import TrainConfig, train
@@ -168,3 +168,18 @@ def test_cli_bad_inputs(trained, tmp_path, capsys):
     junk.write_bytes(b"not a checkpoint")
     assert "junk.pt" in _cli_error(["generate", str(good), "--ckpt", str(junk), "--out", str(out)], capsys)
     assert not out.exists()
+
+
+def test_top_level_api_works_twice_in_one_process(trained):
+    """``animateme.generate`` stays the function after the first call (no submodule of that name
+    shadows it), and a second call gives the same animation for the same seed."""
+    import animateme
+
+    ds, ckpt, model = trained
+    first = animateme.generate(_neutral(ds), "cheeks_in", 0.5, frames=4, samples=1, sampler="ddim", steps=5,
+                               checkpoint=model, seed=3)
+    assert callable(animateme.generate)
+    second = animateme.generate(_neutral(ds), "cheeks_in", 0.5, frames=4, samples=1, sampler="ddim", steps=5,
+                                checkpoint=model, seed=3)
+    assert np.array_equal(first.animations, second.animations)
+    assert first.animations.shape[:2] == (1, 4)

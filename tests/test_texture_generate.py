@@ -57,7 +57,7 @@ def _cli_error(args, capsys):
 
 
 def test_generate_with_texture_api(geo, tmp_path):
-    from animateme.generate import generate
+    from animateme.generation import generate
     from animateme.texture.ldm import load_texture_model
 
     ds, ckpt, tm, tex = geo
@@ -144,7 +144,7 @@ def test_generate_texture_cli_and_bad_inputs(geo, tmp_path, capsys):
 
 
 def test_generate_texture_geometry_branch_step_follows_the_generator(monkeypatch, tmp_path):
-    import animateme.generate as G
+    import animateme.generation as G
     from animateme.cli import app
     from typer.testing import CliRunner
 
@@ -286,7 +286,7 @@ def test_evaluation_report_texture_section(tmp_path):
 # ----------------------------------------------------------------------------- the shipped model
 def test_shipped_texture_model_and_textured_demo(tmp_path):
     from animateme.demo import run_demo
-    from animateme.generate import load_checkpoint
+    from animateme.generation import load_checkpoint
     from animateme.texture.ldm import load_texture_model, shipped_texture_checkpoint
 
     p = shipped_texture_checkpoint()

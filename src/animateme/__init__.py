@@ -11,7 +11,7 @@ from .errors import AnimateMeError  # noqa: F401
 
 
 def generate(*args, **kwargs):
-    """Generate expression animations; see :func:`animateme.generate.generate`."""
-    from .generate import generate as _generate
+    """Generate expression animations; see :func:`animateme.generation.generate`."""
+    from .generation import generate as _generate
 
     return _generate(*args, **kwargs)

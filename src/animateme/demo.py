@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from .generate import generate, load_checkpoint
+from .generation import generate, load_checkpoint
 
 DEMO_EXPRESSIONS = ("high_smile", "mouth_open", "eyebrow", "bareteeth", "mouth_side", "lips_up")
 DEMO_SAMPLER = "ddim"

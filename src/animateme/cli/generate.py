@@ -63,7 +63,7 @@ def register(app: typer.Typer) -> None:
         """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif
         (and with --texture the textured OBJ/GLB/MP4)."""
         from ..errors import AnimateMeError
-        from ..generate import generate
+        from ..generation import generate
 
         if mesh_format not in ("ply", "obj"):
             raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")

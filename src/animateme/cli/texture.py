@@ -110,7 +110,7 @@ def register(app: typer.Typer) -> None:
         steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler)."),
         branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
         geometry_branch_step: Optional[int] = typer.Option(
-            None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generate.DEFAULT_BRANCH_STEP)."),
+            None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generation.DEFAULT_BRANCH_STEP)."),
         seed: int = typer.Option(0, help="Noise seed."),
         out: Path = typer.Option(Path("out_textured"), "--out", "-o"),
         size: int = typer.Option(256, "--render-size", help="Preview video size."),
@@ -140,7 +140,7 @@ def register(app: typer.Typer) -> None:
 
             geo = SimpleNamespace(animations=anims, faces=faces, signal=sig, metadata=meta)
         else:
-            from ..generate import generate
+            from ..generation import generate
 
             kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
             geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,

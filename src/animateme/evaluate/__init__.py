@@ -2,7 +2,7 @@
 
 - :mod:`.classifier` — PCA + LSTM + 2 FC expression classifier (accuracy, features for FD);
 - :mod:`.metrics` — specificity (mm), per-frame curve, per-vertex error, diversity, smoothness, FD;
-- :mod:`.methods` — the method calling convention, "ours" via animateme.generate;
+- :mod:`.methods` — the method calling convention, "ours" via animateme.generation;
 - :mod:`.baselines` — LSTM, MO3DGAN, mean interpolation (train / save / load);
 - :mod:`.run` — the protocol; :mod:`.report` — report.md / report.json / figures;
 - :func:`evaluate` — all of it (``animateme evaluate``).

@@ -4,7 +4,7 @@
        n_samples int, seed int) -> deformations float32 [S,K,N,3] metres
 
 (:class:`Method` wraps such a callable with its name and whether it is stochastic). "Ours" goes
-through the lead's :mod:`animateme.generate`; the baselines through
+through the lead's :mod:`animateme.generation`; the baselines through
 :func:`animateme.evaluate.baselines.load_baseline`.
 """
 from __future__ import annotations
@@ -72,7 +72,7 @@ def from_baseline(baseline, key: str | None = None) -> Method:
 def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = None, sampler: str = "consistent",
                 steps: int | None = None, branch_step: int | None = None, device=None,
                 temperature: float = 1.0) -> Method:
-    """"Ours" through :func:`animateme.generate.generate`, with the model loaded once.
+    """"Ours" through :func:`animateme.generation.generate`, with the model loaded once.
 
     checkpoint: a path or an already loaded ``animateme.checkpoint.LoadedModel``.
     key: ours-extreme (intensity 1), ours-varying (intensity = the held-out animation's own
@@ -83,9 +83,9 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
     it appended when it is not 1). A key "ours-varying@0.5" is an extra Ours-Varying row.
     """
     try:
-        from ..generate import check_temperature, generate, load_checkpoint
+        from ..generation import check_temperature, generate, load_checkpoint
     except ImportError as exc:  # pragma: no cover - the lead's module
-        raise AnimateMeError(f"--ckpt: animateme.generate is not available ({exc})") from None
+        raise AnimateMeError(f"--ckpt: animateme.generation is not available ({exc})") from None
     model = load_checkpoint(checkpoint, device)
     model_classes = list(model.classes)
     names = list(classes) if classes is not None else model_classes

@@ -190,7 +190,7 @@ def load_neutral_texture(spec, size: int, neutral_vertices=None, faces=None, lay
 
 
 def _signal_for(model, expression, intensity, progression, frames):
-    from ..generate import expression_signal, parse_expression, progression_curve
+    from ..generation import expression_signal, parse_expression, progression_curve
 
     weights = parse_expression(expression, model.classes)
     prog = progression_curve(progression, frames)
