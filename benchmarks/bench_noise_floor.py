@@ -7,11 +7,16 @@ with and without the noise (identical otherwise: the noise is drawn last), prepa
 
     animateme data synth --out data/synth_clean --noise-mm 0
     animateme data prepare data/synth_clean --out data/prepared_clean.npz
-    python benchmarks/bench_noise_floor.py --data data/prepared.npz --clean data/prepared_clean.npz
+    python benchmarks/bench_noise_floor.py --data data/prepared.npz --clean data/prepared_clean.npz \
+        --raw data/synth --raw-clean data/synth_clean
 
 It prints, over the held-out animations (mm, the report's specificity):
 
-- the noise floor: noise-free vs captured held-out animation;
+- the noise floor: noise-free vs captured held-out animation. With ``--raw/--raw-clean`` the
+  noise-free capture is cut and resampled at the *captured* animation's own apex, frame times
+  and neutral hold (what a method that knew the motion exactly would produce: the floor is then
+  the registration noise alone); without them each is prepared on its own, so the floor also
+  holds the differences in apex cut and frame selection that the noise causes;
 - the per-frame floor at the first, middle and last frame;
 - for reference, the spread between subjects: another test subject's noise-free deformations of
   the same expression against this subject's captured ones (what copying a different performer's
@@ -31,12 +36,46 @@ def spec_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.norm(a - b, axis=-1).mean(-1) * 1e3
 
 
+def same_cut_floor(noisy: PreparedDataset, raw_dir: str, clean_dir: str) -> None:
+    """Floor with the noise-free capture cut at the captured one's apex / times / hold."""
+    from animateme.data.align import align_sequence
+    from animateme.data.coma import read_dataset
+    from animateme.data.prepare import prepare_sequence, resample_at
+
+    cfg = noisy.config
+    raw, raw_c = read_dataset(raw_dir), read_dataset(clean_dir)
+    seqs = {(q.subject, q.expression): q.frames for q in raw.sequences}
+    seqs_c = {(q.subject, q.expression): q.frames for q in raw_c.sequences}
+    vals, curves = [], []
+    for a in noisy.test_indices:
+        key = (noisy.subjects[noisy.subject[a]], noisy.classes[noisy.label[a]])
+        ps = prepare_sequence(seqs[key], cfg, name="/".join(key))
+        xc = np.asarray(seqs_c[key], dtype=np.float64)
+        if cfg.align:
+            xc = align_sequence(xc, iterations=cfg.align_iterations, static_fraction=cfg.static_fraction).aligned
+        sub = np.asarray(xc[: ps.apex_frame + 1], dtype=np.float64)
+        dc = resample_at(sub, ps.times) - sub[: ps.hold].mean(0)
+        dc[0] = 0.0
+        pf = spec_mm(dc, ps.deformations)
+        vals.append(pf.mean())
+        curves.append(pf)
+    curves = np.stack(curves)
+    k = curves.shape[1]
+    print(f"noise floor, same cut (noise-free at the captured animation's apex, frame times and hold): "
+          f"{np.mean(vals):.3f} ± {np.std(vals):.3f} mm (frame {k // 2} {curves[:, k // 2].mean():.3f}, "
+          f"frame {k - 1} {curves[:, -1].mean():.3f}; {len(vals)} held-out animations)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, help="prepared dataset of the captured (noisy) data")
     ap.add_argument("--clean", required=True, help="the same dataset prepared from noise-free captures")
+    ap.add_argument("--raw", help="the captured CoMA-layout folder (for the same-cut floor)")
+    ap.add_argument("--raw-clean", help="the noise-free CoMA-layout folder")
     args = ap.parse_args(argv)
     noisy, clean = PreparedDataset.load(args.data), PreparedDataset.load(args.clean)
+    if args.raw and args.raw_clean:
+        same_cut_floor(noisy, args.raw, args.raw_clean)
     key = lambda ds, a: (ds.subjects[ds.subject[a]], ds.classes[ds.label[a]])  # noqa: E731
     cidx = {key(clean, a): a for a in range(len(clean.label))}
     floors, curves, missing = [], [], 0

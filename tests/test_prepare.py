@@ -194,7 +194,8 @@ def test_resampling_exact_on_linear_sequence():
     field = mouth_field(base)
     for length in (9, 90):
         lin = profile_sequence(base, field, np.linspace(0, 1, length))
-        ps = prepare_sequence(lin, PrepareConfig(frames=40, align=False, smoothing="none"))
+        ps = prepare_sequence(lin, PrepareConfig(frames=40, align=False, smoothing="none", resample="linear",
+                                                 neutral_hold=0.0))
         expected = np.linspace(0, 1, 40)[:, None, None] * field[None]
         np.testing.assert_allclose(ps.deformations, expected, atol=3e-7)
         np.testing.assert_allclose(ps.progression, np.linspace(0, 1, 40), atol=1e-6)
@@ -249,13 +250,16 @@ def test_extremeness_max_one_per_class():
     raw, amps = make_raw(n_subjects=4)
     ds = prepare_dataset(raw, PrepareConfig(frames=10, **SMALL))
     for c, name in enumerate(ds.classes):
-        m = ds.label == c
+        m = (ds.label == c) & ~ds.is_test      # normalised over the training animations
         e = ds.extremeness[m]
         assert e.max() == 1.0 and (e == 1.0).sum() == 1 and np.all(e[e < 1] > 0)
         # the most extreme is the one synthesised with the largest amplitude, ratios match
         a = np.array([amps[(ds.subjects[s], name)] for s in ds.subject[m]])
         assert np.argmax(e) == np.argmax(a)
         np.testing.assert_allclose(e, a / a.max(), rtol=2e-3)
+        mt = (ds.label == c) & ds.is_test
+        at = np.array([amps[(ds.subjects[s], name)] for s in ds.subject[mt]])
+        np.testing.assert_allclose(ds.extremeness[mt], np.minimum(at / a.max(), 1.0), rtol=2e-3)
     sig = ds.expression_signal("global")
     loc = ds.expression_signal("local")
     assert sig.shape == loc.shape == (12, 10, 3) and sig.dtype == np.float32
@@ -373,3 +377,53 @@ def test_config_validation():
     cfg = PrepareConfig(test_subjects="A, B")
     assert cfg.test_subjects == ["A", "B"]
     assert PrepareConfig.from_dict(cfg.to_dict()) == cfg
+
+
+
+def test_distinct_frame_selection_follows_the_motion():
+    """The paper's selection: a long neutral hold and a held apex collapse; the motion keeps its frames."""
+    from animateme.data.prepare import distinct_times
+
+    base, _ = cap_mesh(8)
+    field = mouth_field(base)
+    # 30 frames of neutral hold then 30 of onset up to the apex (prepare cuts at the apex)
+    prof = np.concatenate([np.zeros(30), np.linspace(0, 1, 31)[1:]])
+    seq = profile_sequence(base, field, prof)
+    t = distinct_times(seq, 40)
+    assert t.shape == (40,) and t[0] == 0 and t[-1] == 59 and np.all(np.diff(t) > 0)
+    assert set(range(30, 60)) <= set(t.astype(int).tolist())   # every moving frame is kept
+    assert np.sum(t < 30) == 10                                # the hold gave up 20 of its 30
+    # shorter than K: frames are inserted where consecutive frames differ most (the jump)
+    short = profile_sequence(base, field, np.array([0, 0, 0, 0.1, 0.9, 1.0, 1.0]))
+    ts = distinct_times(short, 12)
+    assert ts.shape == (12,) and ts[0] == 0 and ts[-1] == 6 and np.all(np.diff(ts) > 0)
+    assert np.sum((ts > 3) & (ts < 4)) >= 3     # most new frames between 0.1 and 0.9
+    # exactly K frames: unchanged
+    np.testing.assert_array_equal(distinct_times(seq[:40], 40), np.arange(40.0))
+
+
+def test_neutral_is_the_mean_of_the_hold():
+    base, _ = cap_mesh(8)
+    field = mouth_field(base)
+    prof = np.concatenate([np.zeros(12), np.linspace(0, 1, 41)[1:]])
+    clean = profile_sequence(base, field, prof)
+    rng = np.random.default_rng(0)
+    noisy = clean + rng.normal(0, 1e-4, clean.shape)
+    cfg = dict(frames=40, align=False)
+    hold = prepare_sequence(noisy, PrepareConfig(**cfg))
+    first = prepare_sequence(noisy, PrepareConfig(neutral_hold=0.0, **cfg))
+    assert 8 <= hold.hold <= 13 and first.hold == 1
+    err_hold = np.linalg.norm(hold.neutral - clean[0], axis=-1).mean()
+    err_first = np.linalg.norm(first.neutral - clean[0], axis=-1).mean()
+    assert err_hold < 0.45 * err_first        # ~1/sqrt(12) of the single-frame noise
+    assert np.all(hold.deformations[0] == 0)
+
+
+def test_extremeness_is_normalised_over_training_animations_only():
+    mag = np.array([2.0, 4.0, 1.0, 3.0, 8.0])
+    lab = np.array([0, 0, 1, 1, 0])
+    train = np.array([True, True, True, True, False])   # the held-out animation 4 is the largest
+    ext = class_extremeness(mag, lab, reference=train)
+    np.testing.assert_allclose(ext, [0.5, 1.0, 1 / 3, 1.0, 1.0])   # held-out capped at 1
+    # without a reference every animation counts (the held-out maximum would rescale training)
+    np.testing.assert_allclose(class_extremeness(mag, lab), [0.25, 0.5, 1 / 3, 1.0, 1.0])

@@ -23,7 +23,7 @@ def tpl():
 @pytest.fixture(scope="module")
 def apexes(tpl):
     """Apex displacement [N,3] (m) of every expression for subject 0 (no noise/head motion)."""
-    ident = S.sample_identities(1, seed=0)[0]
+    ident = S.sample_identities(1, seed=0, variation="easy")[0]
     out = {}
     for e in EXPRESSIONS:
         x, info = S.synthesize_sequence(ident, e, template=tpl, head_motion=False, noise_mm=0.0,
@@ -115,9 +115,9 @@ def test_template_rejects_bad_sizes():
 
 
 def test_identities_differ_and_are_deterministic(tpl):
-    a = S.sample_identities(4, seed=3)
-    b = S.sample_identities(6, seed=3)
-    c = S.sample_identities(4, seed=4)
+    a = S.sample_identities(4, seed=3, variation="easy")
+    b = S.sample_identities(6, seed=3, variation="easy")
+    c = S.sample_identities(4, seed=4, variation="easy")
     names = [i.name for i in a]
     assert len(set(names)) == 4 and all(n.startswith("Synth_00") for n in names)
     assert names == [i.name for i in b[:4]]  # prefix-stable
@@ -132,7 +132,7 @@ def test_identities_differ_and_are_deterministic(tpl):
             assert 1.0 < d.mean() < 12.0 and d.max() < 25.0
     assert np.linalg.norm(na - nc, axis=2).mean() * 1e3 > 1.0
     # widths stay in a realistic range over many identities
-    many = S.sample_identities(120, seed=0)
+    many = S.sample_identities(120, seed=0, variation="easy")
     widths = [np.ptp(S.identity_neutral(tpl, i)[:, 0]) for i in many[::10]]
     assert 0.12 < min(widths) and max(widths) < 0.17
     assert len({i.name for i in many}) == 120
@@ -147,7 +147,7 @@ def test_builtin_neutral_is_deterministic_and_held_out():
     np.testing.assert_array_equal(f1, f2)
     assert np.linalg.norm(v1 - v3, axis=1).mean() > 5e-4
     tpl = S.make_face_template(N_SMALL)
-    for ident in S.sample_identities(12, seed=0):
+    for ident in S.sample_identities(12, seed=0, variation="easy"):
         assert np.linalg.norm(S.identity_neutral(tpl, ident) - v1, axis=1).mean() > 5e-4
 
 
@@ -216,7 +216,7 @@ def test_deformation_is_not_linear_in_intensity(tpl):
 
 
 def test_subject_style_changes_amplitude(tpl):
-    ids = S.sample_identities(12, seed=0)
+    ids = S.sample_identities(12, seed=0, variation="easy")
     ext = [i.style.extremeness for i in ids]
     assert 0.6 <= min(ext) and max(ext) <= 1.0 and max(ext) - min(ext) > 0.15
     asym = [i.style.asymmetry for i in ids]
@@ -225,7 +225,7 @@ def test_subject_style_changes_amplitude(tpl):
 
 # ----------------------------------------------------------------------------- sequences
 def test_sequence_shape_neutral_onset_apex_release(tpl):
-    ident = S.sample_identities(2, seed=0)[1]
+    ident = S.sample_identities(2, seed=0, variation="easy")[1]
     lengths = []
     for e in EXPRESSIONS:
         x, info = S.synthesize_sequence(ident, e, template=tpl, head_motion=False, noise_mm=0.0)
@@ -252,7 +252,7 @@ def test_intensity_profile_fixed_length_and_extremeness():
 
 
 def test_sequence_noise_and_head_motion(tpl):
-    ident = S.sample_identities(1, seed=0)[0]
+    ident = S.sample_identities(1, seed=0, variation="easy")[0]
     x0, _ = S.synthesize_sequence(ident, "eyebrow", template=tpl, head_motion=False, noise_mm=0.0)
     xn, _ = S.synthesize_sequence(ident, "eyebrow", template=tpl, head_motion=False, noise_mm=0.15)
     noise = (xn - x0) * 1e3
@@ -276,7 +276,7 @@ def test_sequence_noise_and_head_motion(tpl):
 
 
 def test_sequence_is_deterministic(tpl):
-    ident = S.sample_identities(1, seed=5)[0]
+    ident = S.sample_identities(1, seed=5, variation="easy")[0]
     a, ia = S.synthesize_sequence(ident, "mouth_up", template=tpl, seed=5)
     b, ib = S.synthesize_sequence(ident, "mouth_up", template=tpl, seed=5)
     c, _ = S.synthesize_sequence(ident, "mouth_up", template=tpl, seed=6)
@@ -289,7 +289,7 @@ def test_sequence_is_deterministic(tpl):
 
 def test_expressions_are_classifiable_across_subjects(tpl):
     """Nearest-centroid on apex displacements: trained on 6 subjects, tested on 4 others."""
-    ids = S.sample_identities(10, seed=1)
+    ids = S.sample_identities(10, seed=1, variation="easy")
     feats, labels, subj = [], [], []
     for ident in ids:
         for k, e in enumerate(EXPRESSIONS):
@@ -321,7 +321,9 @@ def test_synthesize_dataset_layout_and_meta(tmp_path):
     assert m["seed"] == 0 and m["config"]["vertices"] == N_SMALL and m["files"] == 48
     assert len(m["landmarks"]) == 68 and len(m["sequences"]) == 4
     for s in m["sequences"]:
-        assert 1 <= s["apex_frame"] <= s["frames"] == 12 and 0.55 <= s["extremeness"] <= 1.0
+        assert 1 <= s["apex_frame"] <= s["frames"] == 12 and 0.35 <= s["extremeness"] <= 1.0
+        assert "lean" in s and "secondary" in s   # the varied default records what it mixed in
+    assert m["config"]["variation"] == "varied" and m["version"] == 2
     # rewriting with fewer frames leaves no stale frames behind
     S.synthesize_dataset(root, subjects=2, seed=0, vertices=N_SMALL, expressions=["mouth_open"], frames=9)
     assert len(list((root / subs[0] / "mouth_open").iterdir())) == 9
@@ -335,3 +337,85 @@ def test_synthesize_dataset_rejects_bad_config(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(AnimateMeError, match="file"):
         S.synthesize_dataset(tmp_path / "file", subjects=1, vertices=N_SMALL)
+
+
+# ----------------------------------------------------------------------------- varied performances
+def _apex_spread(tpl, variation, expression="high_smile", n=6):
+    """Spread of the subjects' apex deformations around their mean, relative to the mean's size."""
+    ids = S.sample_identities(n, seed=0, variation=variation)
+    apex = []
+    for ident in ids:
+        x, info = S.synthesize_sequence(ident, expression, template=tpl, head_motion=False, noise_mm=0.0)
+        apex.append(x[info["apex_frame"]] - x[0])
+    apex = np.stack(apex)
+    mean = apex.mean(0)
+    spread = np.linalg.norm(apex - mean, axis=-1).mean()
+    return spread / np.linalg.norm(mean, axis=-1).mean(), apex
+
+
+def test_varied_performances_differ_more_between_subjects_than_easy(tpl):
+    for e in ("high_smile", "eyebrow", "mouth_open"):
+        easy, _ = _apex_spread(tpl, "easy", e)
+        varied, _ = _apex_spread(tpl, "varied", e)
+        assert varied > 1.8 * easy, (e, easy, varied)
+        assert varied < 1.5, (e, varied)   # still the same expression, not noise
+
+
+def test_varied_keeps_the_mouth_physical(tpl):
+    ids = S.sample_identities(4, seed=0)
+    for ident in ids:
+        for e in ("mouth_up", "lips_back", "mouth_open"):
+            x, _ = S.synthesize_sequence(ident, e, template=tpl, head_motion=False, noise_mm=0.0)
+            gap = x[:, tpl.slit_upper, 1] - x[:, tpl.slit_lower, 1]
+            assert gap.min() >= -1e-7, (ident.name, e)       # the lips never cross
+            assert np.isfinite(x).all()
+    # mouth_open still opens the mouth, by centimetres at most
+    x, info = S.synthesize_sequence(ids[0], "mouth_open", template=tpl, head_motion=False, noise_mm=0.0)
+    gap = x[info["apex_frame"], tpl.slit_upper, 1] - x[info["apex_frame"], tpl.slit_lower, 1]
+    assert 0.004 < gap.max() < 0.04
+
+
+def test_varied_identities_keep_names_and_differ_from_easy(tpl):
+    easy = S.sample_identities(5, seed=0, variation="easy")
+    varied = S.sample_identities(5, seed=0)
+    assert [i.name for i in easy] == [i.name for i in varied]
+    assert all(i.variation is None for i in easy) and all(i.variation is not None for i in varied)
+    # shapes spread wider than the easy set's (held-out faces are not near-copies)
+    ne = np.stack([S.identity_neutral(tpl, i) for i in easy])
+    nv = np.stack([S.identity_neutral(tpl, i) for i in varied])
+    se = np.linalg.norm(ne - ne.mean(0), axis=-1).mean()
+    sv = np.linalg.norm(nv - nv.mean(0), axis=-1).mean()
+    assert 1.25 < sv / se < 1.6
+    with pytest.raises(AnimateMeError, match="variation"):
+        S.sample_identities(2, seed=0, variation="wild")
+
+
+def test_varied_leaning_and_secondary_movements():
+    from animateme.data.synthetic_styles import NEIGHBOURS, performance_spec, random_variation
+    from animateme.data.synthetic_expressions import EXPRESSION_AUS
+
+    rng = np.random.default_rng(0)
+    var = random_variation(rng)
+    leans = 0
+    for i in range(400):
+        spec, info = performance_spec("high_smile", var, {}, np.random.default_rng(i))
+        assert set(EXPRESSION_AUS["high_smile"]) <= set(spec)
+        assert 1 <= len(info["secondary"]) <= 3 and all(a in spec for a in info["secondary"])
+        if info["lean"] is not None:
+            leans += 1
+            assert info["lean"] in NEIGHBOURS["high_smile"] and 0.2 <= info["lean_weight"] <= 0.5
+    assert 0.22 < leans / 400 < 0.38
+
+
+def test_normal_rotations_are_rotations_and_identity_on_the_template(tpl):
+    from animateme.data.synthetic_face import FaceShape, evaluate_surface
+    from animateme.data.synthetic_styles import normal_rotations
+
+    ref = evaluate_surface(tpl.uv, FaceShape())
+    r0 = normal_rotations(tpl, ref, ref)
+    np.testing.assert_allclose(r0, np.broadcast_to(np.eye(3), r0.shape), atol=1e-9)
+    other = S.identity_neutral(tpl, S.sample_identities(1, seed=0)[0])
+    r = normal_rotations(tpl, ref, other)
+    np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), r.shape), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-6)
+    np.testing.assert_array_equal(r[tpl.slit_lower], r[tpl.slit_upper])

@@ -244,3 +244,31 @@ def test_thread_tuner_picks_the_faster_count():
             seq.append(n)
             tuner.record(i, times[n])
         assert seq[:3] == [1, 1, 2] and tuner.best == fast and seq[3:11] == [fast] * 8
+
+
+def test_identity_swap_draws_other_training_neutrals():
+    import torch
+
+    from animateme.train import swap_identities
+
+    train_idx = torch.arange(10, 20)
+    anim = train_idx[torch.randint(0, 10, (4000,), generator=torch.Generator().manual_seed(1))]
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    assert swap_identities(anim, train_idx, 0.0, g) is anim
+    assert torch.equal(g.get_state(), state)            # p = 0 consumes no randomness
+    for p in (0.5, 1.0):
+        out = swap_identities(anim, train_idx, p, torch.Generator().manual_seed(0))
+        assert ((out >= 10) & (out < 20)).all()         # only training animations
+        changed = (out != anim).float().mean().item()
+        assert abs(changed - p * 0.9) < 0.04, (p, changed)   # a draw of its own index keeps it (1/10)
+
+
+def test_identity_swap_is_validated():
+    import pytest
+
+    from animateme.errors import AnimateMeError
+    from animateme.train import TrainConfig
+
+    with pytest.raises(AnimateMeError, match="identity_swap"):
+        TrainConfig(identity_swap=1.5).validate()

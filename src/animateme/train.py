@@ -58,7 +58,10 @@ class TrainConfig:
     steps: optimisation steps; batch_size: frames per step (global, split across ranks);
     lr -> lr_final: cosine (or exponential) decay over ``steps`` after ``warmup_steps`` linear warm-up;
     ema_decay: EMA of weights, with warm-up decay_t = min(ema_decay, (1+t)/(10+t));
-    grad_clip: max global gradient norm (0 = off); scaling: expression-signal scaling
+    grad_clip: max global gradient norm (0 = off); identity_swap: probability that a training
+    frame's deformation is paired with another training animation's neutral (all animations share
+    the topology), which decouples identity and motion so the model cannot key a subject's
+    performance style to its face; scaling: expression-signal scaling
     ("global" = onehot*progression*extremeness, "local" = without extremeness);
     normalisation: "global" (one scalar RMS) | "per_vertex" deformation normalisation;
     frame_sampling: "progression" | "uniform" (see module doc); eval_every: held-out denoising loss
@@ -77,6 +80,7 @@ class TrainConfig:
     ema_decay: float = 0.999
     grad_clip: float = 1.0
     weight_decay: float = 0.0
+    identity_swap: float = 0.0
     scaling: str = "global"
     normalisation: str = "global"
     frame_sampling: str = "progression"
@@ -106,6 +110,8 @@ class TrainConfig:
             bad("lr_schedule", "cosine|exponential|constant", self.lr_schedule)
         if not 0 <= self.ema_decay < 1:
             bad("ema_decay", "in [0, 1)", self.ema_decay)
+        if not 0.0 <= float(self.identity_swap) <= 1.0:
+            bad("identity_swap", "a probability in [0, 1]", self.identity_swap)
         if self.scaling not in ("global", "local"):
             bad("scaling", "global|local", self.scaling)
         if self.normalisation not in ("global", "per_vertex"):
@@ -237,6 +243,19 @@ class FrameSampler:
 # --------------------------------------------------------------------------------------------
 # Distributed helpers
 # --------------------------------------------------------------------------------------------
+def swap_identities(anim: torch.Tensor, train_idx: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tensor:
+    """Whose neutral each drawn frame is conditioned on: ``anim`` [B] (its own) or, with
+    probability ``p``, a random training animation's (``train_idx`` [A_train]). All animations
+    share the topology, so a deformation can be applied to another subject's face; this keeps the
+    model from keying a performance style to the face it was captured on. p = 0 draws nothing
+    from ``gen`` (runs without the augmentation stay bit-identical)."""
+    if p <= 0:
+        return anim
+    b = anim.shape[0]
+    other = train_idx[torch.randint(0, len(train_idx), (b,), generator=gen)]
+    return torch.where(torch.rand(b, generator=gen) < p, other, anim)
+
+
 @dataclass
 class _Dist:
     world: int = 1
@@ -538,6 +557,7 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
     norm_dev = norm.to(device)
     neutral_n = norm_dev.normalise_neutral(torch.from_numpy(np.asarray(data.neutral, dtype=np.float32)).to(device))
     sampler = FrameSampler(train_idx, np.asarray(data.progression), cfg.frame_sampling, cfg.progression_floor)
+    train_idx_t = torch.from_numpy(train_idx)
     schedule = DiffusionSchedule(cfg.model.diffusion_steps, cfg.model.beta_start, cfg.model.beta_end)
     alpha_bar = schedule.alpha_bar.to(device=device, dtype=torch.float32)
 
@@ -670,12 +690,13 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
             a, k = sampler.draw(local_batch, gen)
             t = torch.randint(0, schedule.num_steps, (local_batch,), generator=gen)
             noise = torch.randn(local_batch, n_vert, 3, generator=gen)
+            a_neu = swap_identities(a, train_idx_t, cfg.identity_swap, gen)
             a_d, k_d, t_d = a.to(device), k.to(device), t.to(device)
             noise = noise.to(device)
             x0 = norm_dev.normalise(deformations[a_d, k_d])
             ab = alpha_bar[t_d].view(-1, 1, 1)
             x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-            eps = net(x_t, t_d, signal[a_d, k_d], neutral_n[a_d])
+            eps = net(x_t, t_d, signal[a_d, k_d], neutral_n[a_neu.to(device)])
             loss = F.mse_loss(eps, noise)
             opt.zero_grad(set_to_none=True)
             loss.backward()

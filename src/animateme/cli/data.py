@@ -24,6 +24,9 @@ def synth(
     frames: Optional[int] = typer.Option(None, "--frames", help="Fixed frames per sequence "
                                                                 "(default: 60-140, varying)."),
     noise_mm: float = typer.Option(0.1, "--noise-mm", help="Vertex noise (mm, std)."),
+    variation: str = typer.Option("varied", "--variation",
+                                  help="Performance variation: 'varied' (default; every subject performs each "
+                                       "expression their own way) or 'easy' (the first rounds' near-uniform set)."),
 ) -> None:
     """Write a synthetic CoMA-like dataset: <out>/<subject>/<expression>/<expression>.NNNNNN.ply."""
     from rich.console import Console
@@ -41,7 +44,7 @@ def synth(
 
         meta = synthesize_dataset(out, subjects=subjects, seed=seed, vertices=vertices,
                                   head_motion=head_motion, expressions=exprs, frames=frames,
-                                  noise_mm=noise_mm, progress=progress)
+                                  noise_mm=noise_mm, progress=progress, variation=variation)
     console.print(f"wrote {meta['files']} frames of {len(meta['sequences'])} sequences "
                   f"({len(meta['subjects'])} subjects x {len(meta['expressions'])} expressions, "
                   f"{meta['vertices']} vertices) to {out} in {meta['time_s']:.1f} s")

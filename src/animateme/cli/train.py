@@ -31,6 +31,10 @@ def register(app: typer.Typer) -> None:
         threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (0 = all cores)."),
         time_embedding: Optional[str] = typer.Option(None, "--time-embedding", help="luo|sinusoidal|learned."),
         identity_encoder: Optional[bool] = typer.Option(None, "--identity-encoder/--no-identity-encoder"),
+        identity_swap: Optional[float] = typer.Option(
+            None, "--identity-swap", help="Probability of pairing a training frame's deformation with another "
+                                          "training subject's neutral (decouples identity and motion)."),
+        weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Adam weight decay."),
         export: Optional[Path] = typer.Option(None, "--export", help="Also write a shipped model here at the end."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
@@ -40,7 +44,7 @@ def register(app: typer.Typer) -> None:
         over = dict(steps=steps, batch_size=batch_size, lr=lr, lr_final=lr_final, device=device,
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
-                    threads=threads)
+                    threads=threads, identity_swap=identity_swap, weight_decay=weight_decay)
         model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder).items()
                  if v is not None}
         if model:

@@ -26,8 +26,9 @@ Per sequence (frames [T,N,3], metres):
 5. **Progression** p: the smoothed magnitude on 0..apex, made monotone with a cumulative max,
    then p = (c - c_0) / (c_apex - c_0), so p_0 = 0, p_apex = 1; interpolated at the same s_k.
 6. **Extremeness** (the paper's "global" scaling): the raw magnitude of the apex frame divided
-   by the largest apex magnitude among *all* animations (train and test) of the same expression,
-   so the most extreme animation of each class has extremeness exactly 1.
+   by the largest apex magnitude among the *training* animations of the same expression, so the
+   most extreme training animation of each class has extremeness exactly 1 (held-out ones are
+   capped at 1; nothing about them leaks into the training signal).
 7. **Subject-wise split**: ``test_subjects`` by name, or a seeded random ``test_fraction`` of the
    subjects (0.25 -> 3 of 12, like the paper's 9/3 split).
 
@@ -35,7 +36,9 @@ The template (spirals, down/up-sampling hierarchy) is built from the **mean neut
 animations** (each neutral first rigidly aligned, unweighted Kabsch, to the first train neutral)
 with the dataset's faces, ``hierarchy_factors`` and ``spiral_length``.
 
-Deformations are d_i = x_i - x_0 in the neutral's frame (so ``deformations[:, 0] == 0``).
+Deformations are d_i = x_i - x_0 in the neutral's frame (so ``deformations[:, 0] == 0``); x_0, the
+neutral, is the mean of the sequence's leading neutral-hold frames (progression below
+``neutral_hold``), which averages out registration noise.
 """
 from __future__ import annotations
 
@@ -76,6 +79,12 @@ class PrepareConfig:
       on_degenerate ("skip" | "error").
     hierarchy_factors / spiral_length / spiral_dilation: passed to ``Template.build``.
     units: units of the source files (the reader converts them to metres; recorded here).
+    neutral_hold: the neutral is the mean of the leading frames whose progression is below this
+      fraction (the neutral hold a capture starts with; at most half the frames up to the apex),
+      which averages out registration noise; 0 = frame 0 alone.
+    resample: "distinct" (the paper's: keep the most distinct frames of a longer sequence,
+      interpolate where frames differ most in a shorter one; :func:`distinct_times`) or
+      "linear" (K frames evenly spaced in time).
     """
 
     frames: int = 40
@@ -98,6 +107,8 @@ class PrepareConfig:
     spiral_length: int = 9
     spiral_dilation: int = 1
     units: str = "m"
+    neutral_hold: float = 0.05
+    resample: str = "distinct"
 
     def __post_init__(self) -> None:
         self.hierarchy_factors = tuple(int(f) for f in self.hierarchy_factors)
@@ -138,6 +149,10 @@ class PrepareConfig:
             bad("spiral_length", "an integer >= 1")
         if any(f < 1 for f in self.hierarchy_factors):
             bad("hierarchy_factors", "factors >= 1")
+        if self.resample not in ("distinct", "linear"):
+            bad("resample", "'distinct' or 'linear'")
+        if not (0.0 <= float(self.neutral_hold) < 1.0):
+            bad("neutral_hold", "a fraction in [0, 1)")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -232,6 +247,54 @@ def resample_times(length: int, frames: int) -> np.ndarray:
     return np.linspace(0.0, float(length - 1), int(frames))
 
 
+def _frame_distance(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(np.asarray(a, np.float64) - np.asarray(b, np.float64), axis=-1).mean())
+
+
+def distinct_times(frames: np.ndarray, k: int) -> np.ndarray:
+    """The paper's frame selection (supplementary): times float64 [k] into ``frames`` [L,N,3]
+    (first 0, last L-1, increasing).
+
+    Longer than k: repeatedly drop the interior frame that differs least from a consecutive
+    kept frame (mean vertex distance), so near-duplicate frames (a neutral hold, a held apex)
+    go first and the kept frames follow the motion. Shorter than k: repeatedly insert a frame
+    halfway between the two consecutive frames that differ most (linearly interpolated there).
+    """
+    x = np.asarray(frames)
+    length = x.shape[0]
+    k = int(k)
+    if length == 1:
+        return np.zeros(k)
+    if length >= k:
+        kept = list(range(length))
+        gap = [_frame_distance(x[kept[j]], x[kept[j + 1]]) for j in range(length - 1)]  # gap[j]: j -> j+1
+        while len(kept) > k:
+            score = [min(gap[j - 1], gap[j]) for j in range(1, len(kept) - 1)]
+            j = 1 + int(np.argmin(score))
+            del kept[j]
+            merged = _frame_distance(x[kept[j - 1]], x[kept[j]])
+            gap[j - 1:j + 1] = [merged]
+        return np.asarray(kept, dtype=np.float64)
+    times = [float(t) for t in range(length)]
+    gap = [_frame_distance(x[j], x[j + 1]) for j in range(length - 1)]
+    while len(times) < k:
+        j = int(np.argmax(gap))
+        t = 0.5 * (times[j] + times[j + 1])
+        times.insert(j + 1, t)
+        gap[j:j + 1] = [0.5 * gap[j], 0.5 * gap[j]]
+    return np.asarray(times, dtype=np.float64)
+
+
+def resample_at(values: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """``values`` [L, ...] linearly interpolated at fractional frame ``times`` [k] -> float64 [k, ...]."""
+    v = np.asarray(values, dtype=np.float64)
+    t = np.clip(np.asarray(times, dtype=np.float64), 0.0, v.shape[0] - 1)
+    i0 = np.floor(t).astype(np.int64)
+    i1 = np.minimum(i0 + 1, v.shape[0] - 1)
+    w = (t - i0).reshape((-1,) + (1,) * (v.ndim - 1))
+    return v[i0] * (1.0 - w) + v[i1] * w
+
+
 def resample_linear(values: np.ndarray, frames: int) -> np.ndarray:
     """Linearly resample ``values`` [L, ...] in time to [frames, ...] (float64).
 
@@ -261,20 +324,26 @@ def progression_curve(smoothed: np.ndarray, apex: int) -> np.ndarray:
     return p
 
 
-def class_extremeness(apex_magnitude: np.ndarray, label: np.ndarray) -> np.ndarray:
-    """Apex magnitude [A] divided by the maximum over animations with the same ``label`` [A].
+def class_extremeness(apex_magnitude: np.ndarray, label: np.ndarray,
+                      reference: np.ndarray | None = None) -> np.ndarray:
+    """Apex magnitude [A] divided by the maximum over the ``reference`` animations (bool [A];
+    default all) with the same ``label`` [A], at most 1.
 
-    The max is taken over every animation given (the prepared set uses train *and* test), so the
-    most extreme animation of each class gets exactly 1. float32 [A].
+    The prepared set passes its *training* animations as the reference (nothing about the
+    held-out ones leaks into the signal); the most extreme training animation of each class gets
+    exactly 1 and a held-out animation beyond it is capped at 1. A class with no reference
+    animation falls back to all of its animations. float32 [A].
     """
     mag = np.asarray(apex_magnitude, dtype=np.float64)
     lab = np.asarray(label)
+    ref = np.ones(mag.shape, bool) if reference is None else np.asarray(reference, bool)
     out = np.zeros(mag.shape, dtype=np.float64)
     for c in np.unique(lab):
         m = lab == c
-        top = mag[m].max()
-        out[m] = mag[m] / top if top > 0 else 1.0
-        out[m & (mag == top)] = 1.0
+        r = m & ref if (m & ref).any() else m
+        top = mag[r].max()
+        out[m] = np.minimum(mag[m] / top, 1.0) if top > 0 else 1.0
+        out[r & (mag == top)] = 1.0
     return out.astype(np.float32)
 
 
@@ -321,6 +390,8 @@ class PreparedSequence:
     translation_m: np.ndarray    # float64 [apex+1]
     correction_m: np.ndarray     # float64 [apex+1]
     align_iterations: int = 0    # weighted refits the alignment used
+    times: np.ndarray | None = None  # float64 [K] source frame times of the K frames
+    hold: int = 1                # leading source frames averaged into the neutral
 
 
 class DegenerateSequence(ValueError):
@@ -362,15 +433,25 @@ def prepare_sequence(frames: np.ndarray, config: PrepareConfig, name: str = "seq
         raise DegenerateSequence(f"{name}: barely moves (apex magnitude "
                                  f"{mag[apex] * 1e3:.4g} mm)")
     sub = aligned[: apex + 1]
-    res = resample_linear(sub, config.frames)                         # [K,N,3] float64
-    neutral = res[0]
+    if config.resample == "distinct":
+        times = distinct_times(sub, config.frames)
+    else:
+        times = resample_times(apex + 1, config.frames)
+    res = resample_at(sub, times)                                      # [K,N,3] float64
+    pc = progression_curve(smoothed, apex)
+    hold = 1
+    if config.neutral_hold > 0:
+        above = np.nonzero(pc >= float(config.neutral_hold))[0]
+        hold = int(min(above[0] if above.size else 1, max(1, (apex + 1) // 2)))
+        hold = max(hold, 1)
+    neutral = np.asarray(sub[:hold], dtype=np.float64).mean(0)
     deformations = (res - neutral).astype(np.float32)
     deformations[0] = 0.0
-    prog = resample_linear(progression_curve(smoothed, apex), config.frames)
+    prog = resample_at(pc, times)
     prog = np.clip(np.maximum.accumulate(prog), 0.0, 1.0)
     prog[0], prog[-1] = 0.0, 1.0
     return PreparedSequence(
-        neutral=np.asarray(aligned[0], dtype=np.float32),
+        neutral=neutral.astype(np.float32),
         deformations=deformations,
         progression=prog.astype(np.float32),
         apex_frame=apex,
@@ -380,6 +461,8 @@ def prepare_sequence(frames: np.ndarray, config: PrepareConfig, name: str = "seq
         translation_m=np.asarray(trans[: apex + 1]),
         correction_m=np.asarray(corr[: apex + 1]),
         align_iterations=used,
+        times=times,
+        hold=hold,
     )
 
 
@@ -413,7 +496,7 @@ class PreparedDataset:
     ``subject`` int64 [A] indexes ``subjects``.
     neutral float32 [A,N,3]; deformations float32 [A,K,N,3] (d_k = x_k - x_0);
     progression float32 [A,K] in [0,1] (p_0 = 0, apex 1); extremeness float32 [A] (max 1 per
-    class, over train+test); is_test bool [A]; config: :class:`PrepareConfig`; stats: dict.
+    class, over the training animations); is_test bool [A]; config: :class:`PrepareConfig`; stats: dict.
     apex_frame int64 [A] / source_frames int64 [A]: apex index and length of the source sequence;
     apex_magnitude float32 [A]: mean vertex displacement of the apex frame (metres).
     """
@@ -744,7 +827,7 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     subject = np.array([subjects.index(str(s.subject)) for s, _ in kept], dtype=np.int64)
     is_test = np.array([str(s.subject) in test_set for s, _ in kept], dtype=bool)
     apex_mag = np.array([ps.apex_magnitude for _, ps in kept], dtype=np.float64)
-    extremeness = class_extremeness(apex_mag, label)
+    extremeness = class_extremeness(apex_mag, label, reference=~is_test)
     train_idx = np.flatnonzero(~is_test)
     if train_idx.size == 0:
         raise AnimateMeError("test_subjects: expected at least one training animation, found none")

@@ -33,6 +33,15 @@ from .synthetic_expressions import (
 )
 from .synthetic_expressions import synthesize_sequence as _synthesize_sequence
 from .synthetic_face import FaceShape, FaceTemplate, evaluate_surface, make_face_template, random_shape
+from .synthetic_styles import (
+    VARIATIONS,
+    SubjectVariation,
+    anatomy_gains,
+    normal_rotations,
+    random_variation,
+    warped_fields,
+    widen_shape,
+)
 
 __all__ = [
     "EXPRESSIONS", "FaceShape", "FaceTemplate", "ExpressionStyle", "Identity", "make_face_template",
@@ -41,7 +50,7 @@ __all__ = [
 ]
 
 FORMAT_NAME = "animateme.synthetic"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 2: the "varied" performance variation (config.variation)
 _STREAM_DATASET = 0   # identities of synthesize_dataset
 _STREAM_HELDOUT = 7   # identities of builtin_neutral (never in a generated dataset)
 
@@ -54,6 +63,7 @@ class Identity:
     index: int
     shape: FaceShape
     style: ExpressionStyle
+    variation: SubjectVariation | None = None   # None = the "easy" dataset
 
     @property
     def scale(self) -> float:
@@ -61,8 +71,11 @@ class Identity:
         return 0.5 * (self.shape.width + self.shape.height)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "index": self.index, "shape": self.shape.to_dict(),
-                "style": self.style.to_dict()}
+        d = {"name": self.name, "index": self.index, "shape": self.shape.to_dict(),
+             "style": self.style.to_dict()}
+        if self.variation is not None:
+            d["variation"] = self.variation.to_dict()
+        return d
 
 
 @dataclass
@@ -78,6 +91,7 @@ class SynthConfig:
     frames: int | None = None
     rot_deg: float = 1.0
     trans_mm: float = 3.0
+    variation: str = "varied"
 
     def validate(self) -> None:
         def bad(name, expected):
@@ -93,6 +107,8 @@ class SynthConfig:
         if unknown or not self.expressions:
             raise AnimateMeError(f"expressions: expected names from {', '.join(EXPRESSIONS)}, "
                                  f"found {', '.join(map(str, unknown)) or 'none'}")
+        if self.variation not in VARIATIONS:
+            bad("variation", " or ".join(VARIATIONS))
         if not (0.0 <= float(self.noise_mm) <= 5.0):
             bad("noise_mm", "a number in [0, 5]")
         if self.frames is not None and not (isinstance(self.frames, (int, np.integer)) and 8 <= self.frames <= 2000):
@@ -102,25 +118,47 @@ class SynthConfig:
         return {"subjects": int(self.subjects), "seed": int(self.seed), "vertices": int(self.vertices),
                 "head_motion": bool(self.head_motion), "expressions": list(self.expressions),
                 "noise_mm": float(self.noise_mm), "frames": self.frames,
-                "rot_deg": float(self.rot_deg), "trans_mm": float(self.trans_mm)}
+                "rot_deg": float(self.rot_deg), "trans_mm": float(self.trans_mm),
+                "variation": self.variation}
 
 
 # ----------------------------------------------------------------------------- identities
-def _identity(seed: int, stream: int, i: int) -> Identity:
+def _identity(seed: int, stream: int, i: int, variation: str = "varied") -> Identity:
     rng = np.random.default_rng([int(seed), int(stream), int(i)])
     letters = "".join(rng.choice(list(string.ascii_uppercase), 2))
     shape = random_shape(rng)
     style = random_style(rng)
     prefix = "Synth" if stream == _STREAM_DATASET else "Heldout"
-    return Identity(name=f"{prefix}_{i:03d}_{letters}", index=int(i), shape=shape, style=style)
+    var = None
+    if variation == "varied":   # its own stream: the easy identities stay bit-for-bit the same
+        vrng = np.random.default_rng([int(seed), int(stream), int(i), 2])
+        shape = widen_shape(shape)
+        style.extremeness = float(vrng.uniform(0.35, 1.0))
+        var = random_variation(vrng)
+    elif variation != "easy":
+        raise AnimateMeError(f"variation: expected {' or '.join(VARIATIONS)}, found {variation!r}")
+    return Identity(name=f"{prefix}_{i:03d}_{letters}", index=int(i), shape=shape, style=style, variation=var)
 
 
-def sample_identities(n: int, seed: int = 0) -> list[Identity]:
-    """``n`` subjects from ``seed``; subject i is the same whatever ``n`` (prefix-stable)."""
+def sample_identities(n: int, seed: int = 0, variation: str = "varied") -> list[Identity]:
+    """``n`` subjects from ``seed``; subject i is the same whatever ``n`` (prefix-stable).
+    ``variation``: "varied" (default) or "easy" (see :mod:`.synthetic_styles`)."""
     n = int(n)
     if n < 1:
         raise AnimateMeError(f"subjects: expected an integer >= 1, found {n}")
-    return [_identity(seed, _STREAM_DATASET, i) for i in range(n)]
+    return [_identity(seed, _STREAM_DATASET, i, variation) for i in range(n)]
+
+
+def _varied_context(template: FaceTemplate, identity: Identity, neutral: np.ndarray) -> dict | None:
+    """What the "varied" performances of ``identity`` need (None for an easy identity)."""
+    if identity.variation is None:
+        return None
+    model = _model(template)
+    fields = warped_fields(template, identity.variation.warp)
+    ref = evaluate_surface(template.uv, FaceShape())
+    return {"variation": identity.variation, "anatomy": anatomy_gains(identity.shape),
+            "stack": np.stack([fields[k] for k in model.names]),
+            "rotations": normal_rotations(template, ref, neutral)}
 
 
 def identity_neutral(template: FaceTemplate, identity: Identity) -> np.ndarray:
@@ -159,7 +197,7 @@ def synthesize_sequence(identity: Identity, expression: str, *, template: FaceTe
     return _synthesize_sequence(_model(template), neutral, expression, identity.style, rng,
                                 scale=identity.scale, extremeness=extremeness, n_frames=frames,
                                 head_motion_on=head_motion, noise_mm=noise_mm, rot_deg=rot_deg,
-                                trans_mm=trans_mm)
+                                trans_mm=trans_mm, varied=_varied_context(template, identity, neutral))
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -167,7 +205,8 @@ def synthesize_dataset(out_dir: str | os.PathLike, subjects: int = 12, seed: int
                        vertices: int = 5000, head_motion: bool = True,
                        expressions: Sequence[str] | None = None, noise_mm: float = 0.1,
                        frames: int | None = None, rot_deg: float = 1.0, trans_mm: float = 3.0,
-                       progress: Callable[[int, int, str], None] | None = None) -> dict:
+                       progress: Callable[[int, int, str], None] | None = None,
+                       variation: str = "varied") -> dict:
     """Write a synthetic CoMA-layout dataset.
 
     Layout: ``<out_dir>/<subject>/<expression>/<expression>.<frame:06d>.ply`` (binary PLY,
@@ -183,7 +222,8 @@ def synthesize_dataset(out_dir: str | os.PathLike, subjects: int = 12, seed: int
     """
     cfg = SynthConfig(subjects=subjects, seed=seed, vertices=vertices, head_motion=head_motion,
                       expressions=tuple(expressions) if expressions is not None else tuple(EXPRESSIONS),
-                      noise_mm=noise_mm, frames=frames, rot_deg=rot_deg, trans_mm=trans_mm)
+                      noise_mm=noise_mm, frames=frames, rot_deg=rot_deg, trans_mm=trans_mm,
+                      variation=variation)
     cfg.validate()
     t0 = time.perf_counter()
     out = Path(out_dir)
@@ -197,19 +237,20 @@ def synthesize_dataset(out_dir: str | os.PathLike, subjects: int = 12, seed: int
     model = _model(tpl)
     from ..mesh.io import write_mesh
 
-    ids = sample_identities(cfg.subjects, cfg.seed)
+    ids = sample_identities(cfg.subjects, cfg.seed, cfg.variation)
     seq_meta = []
     total = len(ids) * len(cfg.expressions)
     done = 0
     n_files = 0
     for ident in ids:
         neutral = identity_neutral(tpl, ident)
+        varied = _varied_context(tpl, ident, neutral)
         for expr in cfg.expressions:
             rng = np.random.default_rng([int(cfg.seed), 1, int(ident.index), EXPRESSIONS.index(expr)])
             x, info = _synthesize_sequence(model, neutral, expr, ident.style, rng, scale=ident.scale,
                                            n_frames=cfg.frames, head_motion_on=cfg.head_motion,
                                            noise_mm=cfg.noise_mm, rot_deg=cfg.rot_deg,
-                                           trans_mm=cfg.trans_mm)
+                                           trans_mm=cfg.trans_mm, varied=varied)
             final = out / ident.name / expr
             tmp = out / ident.name / f".{expr}.partial"
             if tmp.exists():
@@ -229,6 +270,9 @@ def synthesize_dataset(out_dir: str | os.PathLike, subjects: int = 12, seed: int
             for key in ("head_rotation_deg_max", "head_translation_mm_max"):
                 if key in info:
                     meta[key] = round(float(info[key]), 4)
+            for key in ("lean", "lean_weight", "secondary"):
+                if key in info:
+                    meta[key] = info[key]
             seq_meta.append(meta)
             done += 1
             if progress:
@@ -248,7 +292,8 @@ def synthesize_dataset(out_dir: str | os.PathLike, subjects: int = 12, seed: int
     return meta
 
 
-def builtin_neutral(subject: int = 0, seed: int = 0, vertices: int = 5000) -> tuple[np.ndarray, np.ndarray]:
+def builtin_neutral(subject: int = 0, seed: int = 0, vertices: int = 5000,
+                    variation: str = "varied") -> tuple[np.ndarray, np.ndarray]:
     """A neutral synthetic face from a held-out identity stream (never part of a dataset made
     by :func:`synthesize_dataset`). Deterministic.
 
@@ -257,5 +302,5 @@ def builtin_neutral(subject: int = 0, seed: int = 0, vertices: int = 5000) -> tu
     if int(subject) < 0:
         raise AnimateMeError(f"subject: expected an integer >= 0, found {subject}")
     tpl = make_face_template(vertices)
-    ident = _identity(seed, _STREAM_HELDOUT, int(subject))
+    ident = _identity(seed, _STREAM_HELDOUT, int(subject), variation)
     return identity_neutral(tpl, ident), tpl.faces.copy()

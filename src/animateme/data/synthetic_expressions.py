@@ -334,13 +334,20 @@ class ExpressionModel:
         return y * (sd / max(y.std(), 1e-12))
 
     def deform(self, neutral: np.ndarray, expression: str, s: np.ndarray, style: ExpressionStyle,
-               scale: float = 1.0, lags: dict | None = None) -> np.ndarray:
+               scale: float = 1.0, lags: dict | None = None, aus: dict | None = None,
+               stack: np.ndarray | None = None, rotations: np.ndarray | None = None,
+               asymmetry: float | None = None) -> np.ndarray:
         """Frames float64 [T,N,3]: ``neutral`` [N,3] deformed by ``expression`` at intensities
-        ``s`` [T] (before head motion and noise)."""
-        aus = EXPRESSION_AUS[expression]
+        ``s`` [T] (before head motion and noise).
+
+        The "varied" dataset passes its own AU recipe ``aus`` ({AU: (gain, curve, k)}), the
+        subject's AU fields ``stack`` [A,N,3], per-vertex ``rotations`` [N,3,3] (template normal ->
+        subject normal) and ``asymmetry`` (see :mod:`.synthetic_styles`)."""
+        aus = EXPRESSION_AUS[expression] if aus is None else aus
+        stack = self.stack if stack is None else stack
         lags = lags or {}
         X = self.tpl.coords[:, 0]
-        asym = 1.0 + style.asymmetry * np.tanh(X / 0.02)
+        asym = 1.0 + (style.asymmetry if asymmetry is None else asymmetry) * np.tanh(X / 0.02)
         acts = np.zeros((len(s), len(self.names)))
         jaw_deg = np.zeros(len(s))
         for name, (gain, kind, k) in aus.items():
@@ -349,9 +356,11 @@ class ExpressionModel:
                 jaw_deg = g * _curve(_lagged(s, style.jaw_lag + lags.get("jaw", 0.0)), kind, k)
                 continue
             acts[:, self.names.index(name)] = g * _curve(_lagged(s, lags.get(name, 0.0)), kind, k)
-        n = self.stack.shape[1]
-        disp = (acts @ self.stack.reshape(len(self.names), n * 3)).reshape(len(s), n, 3)
+        n = stack.shape[1]
+        disp = (acts @ stack.reshape(len(self.names), n * 3)).reshape(len(s), n, 3)
         disp *= (scale * asym)[None, :, None]
+        if rotations is not None:
+            disp = np.einsum("nij,tnj->tni", rotations, disp)
         x = neutral[None].astype(np.float64) + disp
         # jaw: rotation about the hinge axis (x), lower lip and chin follow
         if np.any(jaw_deg):
@@ -378,8 +387,12 @@ def synthesize_sequence(model: ExpressionModel, neutral: np.ndarray, expression:
                         style: ExpressionStyle, rng: np.random.Generator, *, scale: float = 1.0,
                         extremeness: float | None = None, n_frames: int | None = None,
                         head_motion_on: bool = True, noise_mm: float = 0.1,
-                        rot_deg: float = 1.0, trans_mm: float = 3.0) -> tuple[np.ndarray, dict]:
+                        rot_deg: float = 1.0, trans_mm: float = 3.0,
+                        varied: dict | None = None) -> tuple[np.ndarray, dict]:
     """One capture-like sequence of ``expression`` for a subject.
+
+    ``varied`` (the "varied" dataset; None = "easy"): {"variation": SubjectVariation,
+    "anatomy": AU gains, "stack": the subject's AU fields [A,N,3], "rotations": [N,3,3]}.
 
     Args:
         model: the template's :class:`ExpressionModel`; neutral: the subject's neutral [N,3] (m);
@@ -394,12 +407,27 @@ def synthesize_sequence(model: ExpressionModel, neutral: np.ndarray, expression:
         from ..errors import AnimateMeError
 
         raise AnimateMeError(f"expression: expected one of {', '.join(EXPRESSIONS)}, found {expression!r}")
-    if extremeness is None:
-        extremeness = float(np.clip(style.extremeness * rng.uniform(0.92, 1.08), 0.55, 1.0))
-    s, info = intensity_profile(rng, extremeness, style.speed, n_frames)
-    aus = EXPRESSION_AUS[expression]
-    lags = {k: float(rng.uniform(-1.5, 1.5)) for k in aus}
-    x = model.deform(neutral, expression, s, style, scale=scale, lags=lags)
+    if varied is None:
+        if extremeness is None:
+            extremeness = float(np.clip(style.extremeness * rng.uniform(0.92, 1.08), 0.55, 1.0))
+        s, info = intensity_profile(rng, extremeness, style.speed, n_frames)
+        aus = EXPRESSION_AUS[expression]
+        lags = {k: float(rng.uniform(-1.5, 1.5)) for k in aus}
+        x = model.deform(neutral, expression, s, style, scale=scale, lags=lags)
+    else:
+        from .synthetic_styles import performance_spec
+
+        var = varied["variation"]
+        if extremeness is None:
+            extremeness = float(np.clip(style.extremeness * rng.uniform(0.8, 1.2), 0.35, 1.0))
+        speed = style.speed * float(np.exp(rng.uniform(-0.25, 0.25)))
+        s, info = intensity_profile(rng, extremeness, speed, n_frames)
+        aus, extra = performance_spec(expression, var, varied["anatomy"], rng)
+        lags = {k: float(rng.uniform(-6.0, 6.0)) for k in aus}
+        asym = float(np.clip(var.asymmetry + rng.uniform(-0.1, 0.1), -0.45, 0.45))
+        x = model.deform(neutral, expression, s, style, scale=scale, lags=lags, aus=aus,
+                         stack=varied["stack"], rotations=varied["rotations"], asymmetry=asym)
+        info.update(extra)
     T = x.shape[0]
     if head_motion_on:
         R, tr = head_motion(rng, T, rot_deg, trans_mm)

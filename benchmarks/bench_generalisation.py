@@ -1,0 +1,168 @@
+"""Benchmark: does a model generalise to unseen faces better than a per-class average? (issue #13)
+
+On the held-out subjects of a prepared dataset, and on the same number of *training* subjects,
+compare a checkpoint with per-class mean interpolation, using only what a user has:
+
+- **Ours (training-mean signal)**: per class the training animations' mean progression curve and
+  mean extremeness (nothing from the held-out animation), ``--samples`` takes at temperature 1,
+  the specificity of their mean, and one take at temperature 0;
+- **Ours (own signal)**: the held-out animation's own progression and extremeness (Ours-Varying);
+- **mean interpolation**: the per-class mean training deformation curve;
+- **diversity** (mean pairwise distance between the takes) against the ground truth's spread
+  around its class mean (the mean interpolation's error on the same animations).
+
+Every number is the report's specificity (mean vertex distance over frames and vertices, mm)
+with a bootstrap 95% interval over animations; ratios to mean interpolation are paired (same
+animations, the interval from the same resamples).
+
+    python benchmarks/bench_generalisation.py --data data/prepared.npz --ckpt runs/x/checkpoint.pt \\
+        [--samples 4] [--steps 25] [--max-items 36] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+
+from animateme.data.prepare import PreparedDataset, expression_signal
+from animateme.evaluate.metrics import diversity
+from animateme.generation import load_checkpoint, sample_deformations
+
+
+def spec_mm(gen: np.ndarray, gt: np.ndarray) -> float:
+    """Mean vertex distance (mm) of [K,N,3] or [S,K,N,3] (mean over samples) to ``gt`` [K,N,3]."""
+    return float(np.linalg.norm(gen - gt, axis=-1).mean() * 1e3)
+
+
+def bootstrap(values, n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    v = np.asarray(values, dtype=np.float64)
+    idx = np.random.default_rng(seed).integers(0, len(v), size=(n, len(v)))
+    m = v[idx].mean(1)
+    return float(v.mean()), float(np.percentile(m, 2.5)), float(np.percentile(m, 97.5))
+
+
+def ratio_ci(num, den, n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    a, b = np.asarray(num, float), np.asarray(den, float)
+    idx = np.random.default_rng(seed).integers(0, len(a), size=(n, len(a)))
+    r = a[idx].mean(1) / b[idx].mean(1)
+    return float(a.mean() / b.mean()), float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))
+
+
+def training_mean_signals(ds: PreparedDataset, scaling: str = "global") -> np.ndarray:
+    """Per class the training animations' mean progression [K] times their mean extremeness
+    (global scaling): float32 [C,K,M]."""
+    tr = ds.train_indices
+    c = ds.num_classes
+    out = np.zeros((c, ds.num_frames, c), np.float32)
+    for k in range(c):
+        idx = tr[ds.label[tr] == k]
+        if idx.size == 0:
+            continue
+        prog = ds.progression[idx].mean(0)
+        ext = float(ds.extremeness[idx].mean()) if scaling == "global" else 1.0
+        out[k] = expression_signal([k], prog[None], [ext], c, "global")[0]
+    return out
+
+
+def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
+    tr = ds.train_indices
+    subj = sorted({int(ds.subject[a]) for a in tr})[:n_subjects]
+    return np.asarray([a for a in tr if int(ds.subject[a]) in subj], dtype=np.int64)
+
+
+def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, scaling) -> dict:
+    own = ds.expression_signal(scaling)
+    rows = {k: [] for k in ("mean", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div", "gt_spread")}
+    for j, a in enumerate(items):
+        a = int(a)
+        gt = ds.deformations[a]
+        lab = int(ds.label[a])
+        rows["mean"].append(spec_mm(means[lab], gt))
+        rows["gt_spread"].append(spec_mm(means[lab], gt))
+        neu = ds.neutral[a]
+        kw = dict(sampler="ddim", steps=steps, seed=seed + a, branch_step=None)
+        x = sample_deformations(model, neu, tm_signal[lab], samples=samples, **kw)
+        rows["tm_t1"].append(float(np.mean([spec_mm(s, gt) for s in x])))
+        rows["tm_mean"].append(spec_mm(x.mean(0), gt))
+        rows["div"].append(diversity(x))
+        x0 = sample_deformations(model, neu, tm_signal[lab], samples=1, temperature=0.0, **kw)
+        rows["tm_t0"].append(spec_mm(x0[0], gt))
+        xo = sample_deformations(model, neu, own[a], samples=samples, **kw)
+        rows["own_t1"].append(float(np.mean([spec_mm(s, gt) for s in xo])))
+        rows["own_mean"].append(spec_mm(xo.mean(0), gt))
+    return rows
+
+
+def summarise(rows: dict) -> dict:
+    out = {k: bootstrap(v) for k, v in rows.items()}
+    for k in ("tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean"):
+        out[f"{k}/mean"] = ratio_ci(rows[k], rows["mean"])
+    out["div/gt_spread"] = ratio_ci(rows["div"], rows["gt_spread"])
+    out["n"] = len(rows["mean"])
+    return out
+
+
+LABELS = {"mean": "per-class mean interpolation", "tm_t1": "Ours (training-mean signal), τ = 1",
+          "tm_mean": "Ours (training-mean signal), mean of the takes", "tm_t0": "Ours (training-mean signal), τ = 0",
+          "own_t1": "Ours (own signal = Ours-Varying), τ = 1", "own_mean": "Ours (own signal), mean of the takes",
+          "div": "diversity (mean pairwise distance of the takes)",
+          "gt_spread": "ground truth's spread around its class mean"}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--samples", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--max-items", type=int, default=None, help="at most this many animations per split")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    ds = PreparedDataset.load(args.data)
+    model = load_checkpoint(args.ckpt)
+    scaling = getattr(model, "train_config", {}).get("scaling", "global") if isinstance(
+        getattr(model, "train_config", None), dict) else "global"
+    tr = ds.train_indices
+    means = np.stack([ds.deformations[tr[ds.label[tr] == c]].mean(0) for c in range(ds.num_classes)])
+    tm = training_mean_signals(ds, scaling)
+    n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
+    splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj)}
+    result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"ddim-{args.steps}, t_s = T"}
+    for name, items in splits.items():
+        if args.max_items:
+            step = max(1, len(items) // args.max_items)
+            items = items[::step][: args.max_items]
+        rows = evaluate_items(model, ds, items, means, tm, args.samples, args.steps, args.seed, scaling)
+        result[name] = {"summary": summarise(rows), "rows": rows}
+        s = result[name]["summary"]
+        print(f"\n{name} ({s['n']} animations; mm, bootstrap 95% interval; ratio to mean interpolation, paired)")
+        for k, label in LABELS.items():
+            m, lo, hi = s[k]
+            r = s.get(f"{k}/mean")
+            rtxt = f"   ×{r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]" if r else ""
+            print(f"  {label:52s} {m:.3f} [{lo:.3f}, {hi:.3f}]{rtxt}")
+        r = s["div/gt_spread"]
+        print(f"  {'diversity / ground-truth spread':52s} {r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]")
+    h, t = result["held-out subjects"]["summary"], result["training subjects"]["summary"]
+    gap = h["tm_t0"][0] / t["tm_t0"][0]
+    gap_mean = h["mean"][0] / t["mean"][0]
+    result["gap"] = {"ours_t0": gap, "mean_interp": gap_mean}
+    print(f"\nheld-out / training-subject specificity: Ours (training-mean, τ = 0) {gap:.3f}; mean interpolation {gap_mean:.3f}")
+    print(f"time {time.perf_counter() - t0:.0f} s")
+    if args.json:
+        from animateme.utils import write_json_atomic
+
+        write_json_atomic(args.json, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
