@@ -22,7 +22,7 @@ import torch
 
 from .diffusion.samplers import SAMPLERS, SamplerStats, sample
 from .errors import AnimateMeError
-from .utils import staged_dir
+from .utils import dumps_json, staged_dir
 
 PROGRESSIONS = ("linear", "ease-in-out")
 SHIPPED_MODEL = "animateme_synthetic.pt"
@@ -81,13 +81,24 @@ def parse_expression(spec: str | Mapping[str, float], classes: Sequence[str]) ->
     if isinstance(spec, str):
         items: dict[str, float] = {}
         for part in [p.strip() for p in spec.split(",") if p.strip()]:
-            name, _, w = part.partition("=")
+            name, eq, w = part.partition("=")
+            name = name.strip()
+            if eq and not w.strip():
+                raise AnimateMeError(f"expression: expected a weight after {name!r}= (e.g. {name}=0.5), found nothing")
             try:
-                items[name.strip()] = float(w) if w else 1.0
+                val = float(w) if eq else 1.0
             except ValueError:
                 raise AnimateMeError(f"expression: weight of {name!r} must be a number, found {w!r}") from None
+            if name in items:
+                raise AnimateMeError(f"expression: expected each class once, found {name!r} twice")
+            items[name] = val
     else:
-        items = {str(k): float(v) for k, v in dict(spec).items()}
+        items = {}
+        for k, v in dict(spec).items():
+            try:
+                items[str(k)] = float(v)
+            except (TypeError, ValueError):
+                raise AnimateMeError(f"expression: weight of {str(k)!r} must be a number, found {v!r}") from None
     if not items:
         raise AnimateMeError(f"expression: expected one of {', '.join(classes)}, found nothing")
     weights = np.zeros(len(classes), np.float32)
@@ -97,6 +108,9 @@ def parse_expression(spec: str | Mapping[str, float], classes: Sequence[str]) ->
         if not (0.0 <= w <= 1.0) or not np.isfinite(w):
             raise AnimateMeError(f"expression: weight of {name!r} must be in [0, 1], found {w}")
         weights[classes.index(name)] = w
+    if not weights.any():
+        raise AnimateMeError(f"expression: expected at least one weight above 0, found all zero ({spec}); "
+                             "for no expression use --intensity 0")
     return weights
 
 
@@ -137,26 +151,123 @@ def expression_signal(weights: np.ndarray, progression: np.ndarray, intensity: f
     return (progression[:, None] * weights[None, :] * float(intensity)).astype(np.float32)
 
 
-def check_neutral(vertices: np.ndarray, faces: np.ndarray | None, template, source: str) -> np.ndarray:
-    """Validate a neutral mesh against the model's template; returns float32 [N, 3]."""
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+# A neutral's size (RMS distance of its vertices from their centroid) against the template's: the
+# built-in identities span about 0.85-1.2x, real faces of the same topology somewhat more. Outside
+# [1/3, 3] the mesh is almost surely in other units (x1000: millimetres, x100: centimetres).
+SIZE_RATIO_RANGE = (1.0 / 3.0, 3.0)
+# A neutral rotated against the template by more than this is rigidly aligned for sampling (the
+# model only saw neutrals in the template's orientation) and the result rotated back. The built-in
+# identities differ from the template by 0.2-2.4 deg of best-fit rotation (their own shape), so
+# below 5 deg the neutral is used as given.
+ALIGN_MIN_DEG = 5.0
+
+
+def mesh_size(v: np.ndarray) -> float:
+    """RMS distance of the vertices from their centroid (the mesh's scale, units of ``v``)."""
+    v = np.asarray(v, np.float64)
+    return float(np.sqrt(((v - v.mean(0)) ** 2).sum(1).mean()))
+
+
+def check_units(v: np.ndarray, template, source: str, units: str = "m") -> None:
+    """Refuse a neutral whose size does not fit the template's, naming the likely unit."""
+    ref = mesh_size(template.vertices)
+    size = mesh_size(v)
+    if ref <= 0:
+        return
+    r = size / ref
+    lo, hi = SIZE_RATIO_RANGE
+    if lo <= r <= hi:
+        return
+    given = f" (read as {units}, --units {units})" if units != "m" else ""
+    # the unit that brings the size closest to the template's (file values x UNITS[name] = metres)
+    raw = size / UNITS[units]
+    best = min(UNITS, key=lambda n: abs(np.log(max(UNITS[n] * raw, 1e-30) / ref)))
+    names = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
+    hint = ""
+    if best != units and lo <= UNITS[best] * raw / ref <= hi:
+        hint = f"; it looks like {names[best]}: pass --units {best}"
+    raise AnimateMeError(f"{source}: expected a face of about the model template's size ({ref * 1000:.0f} mm RMS "
+                         f"radius), found {r:.3g}x that{given}{hint}")
+
+
+def rigid_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rotation R [3,3] and translation t [3] with ``src @ R.T + t`` ~ ``dst`` (least squares,
+    Kabsch, no scaling) and the rotation angle in degrees."""
+    a = np.asarray(src, np.float64)
+    b = np.asarray(dst, np.float64)
+    ca, cb = a.mean(0), b.mean(0)
+    H = (a - ca).T @ (b - cb)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    t = cb - ca @ R.T
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return R, t, angle
+
+
+def _canonical_faces(f: np.ndarray) -> np.ndarray:
+    """Each triangle's corners rotated so the smallest index comes first (orientation kept), sorted."""
+    f = np.asarray(f, np.int64)
+    r = np.argmin(f, axis=1)
+    idx = (r[:, None] + np.arange(3)[None, :]) % 3
+    c = np.take_along_axis(f, idx, axis=1)
+    return c[np.lexsort(c.T[::-1])]
+
+
+def check_faces(faces: np.ndarray, template, source: str) -> None:
+    """Accept the template's triangles in any order and with rotated corners (the same surface);
+    otherwise say how many differ."""
+    f = np.asarray(faces, np.int64)
+    tf = np.asarray(template.faces, np.int64)
+    if f.shape == tf.shape and np.array_equal(f, tf):
+        return
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise AnimateMeError(f"{source}: expected triangle faces [F, 3], found shape {tuple(f.shape)}")
+    a, b = _canonical_faces(f), _canonical_faces(tf)
+    if a.shape == b.shape and np.array_equal(a, b):
+        return
+    flipped = _canonical_faces(f[:, ::-1])
+    if flipped.shape == b.shape and np.array_equal(flipped, b):
+        return  # every triangle reversed: same surface, other winding (we write the template's)
+    ta = {tuple(x) for x in a.tolist()}
+    tb = {tuple(x) for x in b.tolist()}
+    raise AnimateMeError(f"{source}: expected the model template's {tf.shape[0]} triangles, found {f.shape[0]} of "
+                         f"which {len(ta - tb)} are not the template's (another mesh topology; "
+                         "re-export with the template's vertex order and faces)")
+
+
+def check_neutral(vertices: np.ndarray, faces: np.ndarray | None, template, source: str,
+                  units: str = "m") -> np.ndarray:
+    """Validate a neutral mesh against the model's template; returns float32 [N, 3] in metres.
+
+    ``units``: the units of ``vertices`` (m, cm, mm). A neutral whose size does not fit the
+    template's is refused with the likely unit named."""
+    if units not in UNITS:
+        raise AnimateMeError(f"--units: expected one of {', '.join(UNITS)}, found {units!r}")
     v = np.asarray(vertices)
     n = template.vertices.shape[0]
     if v.ndim != 2 or v.shape[1] != 3:
         raise AnimateMeError(f"{source}: expected vertices [N, 3], found shape {tuple(v.shape)}")
     if v.shape[0] != n:
-        raise AnimateMeError(f"{source}: expected {n} vertices (the model's topology), found {v.shape[0]}")
+        hint = ""
+        if v.shape[0] < n:
+            hint = (f" ({n - v.shape[0]} fewer: the tool that saved it may have merged duplicate vertices, "
+                    "e.g. trimesh's default process=True; save it keeping every vertex in order)")
+        raise AnimateMeError(f"{source}: expected {n} vertices (the model's topology), found {v.shape[0]}{hint}")
     if not np.all(np.isfinite(v)):
         raise AnimateMeError(f"{source}: vertex coordinates contain NaN or infinity")
     if faces is not None:
-        f = np.asarray(faces, np.int64)
-        if f.shape != template.faces.shape or not np.array_equal(f, template.faces):
-            raise AnimateMeError(f"{source}: faces differ from the model's template ({f.shape[0]} vs {template.faces.shape[0]} faces)")
-    return v.astype(np.float32)
+        check_faces(faces, template, source)
+    check_units(v, template, source, units)
+    return (np.asarray(v, np.float64) * UNITS[units]).astype(np.float32)
 
 
-def load_neutral(neutral, template, *, subject: str | None = None, data=None, builtin_seed: int = 0):
+def load_neutral(neutral, template, *, subject: str | None = None, data=None, builtin_seed: int = 0,
+                 units: str = "m"):
     """Resolve the neutral mesh: a path (PLY/OBJ), an array [N,3], ``subject`` of a prepared
-    dataset, or None for a built-in synthetic subject (``builtin_seed`` picks which)."""
+    dataset, or None for a built-in synthetic subject (``builtin_seed`` picks which). ``units``:
+    those of a given path or array (m, cm, mm); the result is in metres."""
     if subject is not None:
         from .data.prepare import PreparedDataset
 
@@ -180,8 +291,8 @@ def load_neutral(neutral, template, *, subject: str | None = None, data=None, bu
         from .mesh.io import read_mesh
 
         v, f = read_mesh(neutral)
-        return check_neutral(v, f, template, str(neutral)), str(neutral)
-    return check_neutral(neutral, None, template, "neutral"), "array"
+        return check_neutral(v, f, template, str(neutral), units), str(neutral)
+    return check_neutral(neutral, None, template, "neutral", units), "array"
 
 
 def load_checkpoint(checkpoint=None, device=None):
@@ -199,7 +310,10 @@ def load_checkpoint(checkpoint=None, device=None):
 
 def check_temperature(temperature: float, flag: str = "temperature") -> float:
     """A sampling temperature in [0, 2] as float, else a one-line user error naming ``flag``."""
-    t = float(temperature)
+    try:
+        t = float(temperature)
+    except (TypeError, ValueError):
+        raise AnimateMeError(f"{flag}: expected a value in [0, 2], found {temperature!r}") from None
     if not 0.0 <= t <= 2.0:
         raise AnimateMeError(f"{flag}: expected a value in [0, 2], found {temperature:g}")
     return t
@@ -242,6 +356,9 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     if steps is not None and not 1 <= steps <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
     temperature = check_temperature(temperature)
+    from .utils import check_number
+
+    eta = check_number(eta, "eta", 0.0, 1.0)
     with torch.inference_mode():
         def eps_fn(x, t, c):
             return model.eps(x, t, c["signal"], c["neutral"])
@@ -261,7 +378,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
              device: str | None = None, out: str | os.PathLike | None = None,
              formats: Sequence[str] = ("ply", "npz", "glb", "mp4", "gif"), render_size: int = 256,
              fps: int = 25, texture: bool = False, texture_checkpoint=None, neutral_texture=None,
-             texture_branch_step: int | None = None) -> GenerationResult:
+             texture_branch_step: int | None = None, units: str = "m", overwrite: bool = False) -> GenerationResult:
     """Animate a neutral face performing an expression.
 
     Args:
@@ -289,16 +406,36 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             an int: the procedural texture of the neutral mesh with that skin seed (None = 0).
         texture_branch_step: t_s of the texture sampling (default
             :data:`animateme.texture.generate.TEXTURE_BRANCH_STEP`, 800 of T = 1000).
+        units: units of a given neutral path or array (m, cm, mm); it is converted to metres and
+            every output is in metres. A neutral whose size does not fit the model's template is
+            refused, naming the likely unit.
+        overwrite: ``out`` may hold files (of an earlier run): it is replaced whole by this run's
+            outputs. Without it a non-empty ``out`` is refused before any work.
+
+    A neutral rotated against the model's template (by more than :data:`ALIGN_MIN_DEG`) is rigidly
+    aligned to it for sampling and the deformations rotated back, so the animation sits on the
+    given neutral (``metadata["alignment"]`` gives the rotation).
     """
-    if not isinstance(frames, (int, np.integer)) or not 2 <= frames <= 1000:
+    from .utils import check_number, check_output_dir, resolve_device
+
+    if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or not 2 <= frames <= 1000:
         raise AnimateMeError(f"frames: expected an integer in 2..1000, found {frames}")
-    if not (0.0 <= float(intensity) <= 1.0):
-        raise AnimateMeError(f"intensity: expected a value in [0, 1], found {intensity}")
-    if samples < 1:
-        raise AnimateMeError(f"samples: expected >= 1, found {samples}")
+    intensity = check_number(intensity, "intensity", 0.0, 1.0)
+    samples = check_number(samples, "samples", 1, 10000, integer=True)
+    seed = check_number(seed, "seed", 0, 2 ** 63 - 1, integer=True)
+    eta = check_number(eta, "eta", 0.0, 1.0)
+    check_temperature(temperature)
+    render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
+    fps = check_number(fps, "fps", 1, 240, integer=True)
+    if units not in UNITS:
+        raise AnimateMeError(f"--units: expected one of {', '.join(UNITS)}, found {units!r}")
     bad = set(formats) - {"ply", "obj", "npz", "glb", "mp4", "gif"}
     if bad:
         raise AnimateMeError(f"formats: unknown {', '.join(sorted(bad))}")
+    if out is not None:  # before any long work
+        check_output_dir(out, overwrite=overwrite)
+    if not hasattr(checkpoint, "model"):
+        resolve_device(device)
     model = load_checkpoint(checkpoint, device)
     branch_step = resolve_branch_step(model, branch_step)
     if expression is None:
@@ -306,14 +443,24 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     weights = parse_expression(expression, model.classes)
     prog = progression_curve(progression, frames)
     neu, neutral_source = load_neutral(neutral, model.template, subject=subject, data=data,
-                                       builtin_seed=builtin_seed)
+                                       builtin_seed=builtin_seed, units=units)
     signal = expression_signal(weights, prog, intensity)
     tex = _prepare_texture(texture_checkpoint, neutral_texture, neu, model, device) if texture else None
+    R, _, angle = rigid_fit(neu, model.template.vertices)
+    aligned = angle > ALIGN_MIN_DEG
+    neu_model = (neu.astype(np.float64) @ R.T).astype(np.float32) if aligned else neu
     stats = SamplerStats()
     t0 = time.perf_counter()
-    d = sample_deformations(model, neu, signal, samples=samples, seed=seed, sampler=sampler, steps=steps,
+    d = sample_deformations(model, neu_model, signal, samples=samples, seed=seed, sampler=sampler, steps=steps,
                             branch_step=branch_step, eta=eta, temperature=temperature, stats=stats)
     elapsed = time.perf_counter() - t0
+    if not np.all(np.isfinite(d)):
+        where = checkpoint if isinstance(checkpoint, (str, os.PathLike)) else (
+            SHIPPED_MODEL if checkpoint is None else getattr(checkpoint, "path", "") or "model")
+        raise AnimateMeError(f"{where}: expected a model that samples finite deformations, found NaN or infinity "
+                             f"in its output (are its weights NaN? retrain or use another checkpoint)")
+    if aligned:  # back into the given neutral's orientation: d_user = d_model R
+        d = (d.astype(np.float64) @ R).astype(np.float32)
     anims = (neu[None, None] + d).astype(np.float32)
     metadata = {
         "expression": {c: float(w) for c, w in zip(model.classes, weights) if w > 0},
@@ -326,6 +473,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         (SHIPPED_MODEL if checkpoint is None else "object"),
         "classes": list(model.classes), "units": "metres",
+        **({"input_units": units} if units != "m" else {}),
+        "alignment": {"rotation_deg": round(angle, 3), "aligned": bool(aligned)},
         "sampling_seconds": round(elapsed, 3), **stats.to_dict(),
     }
     res = GenerationResult(anims, d, neu, np.asarray(model.template.faces, np.int64), signal, metadata)
@@ -341,14 +490,17 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             "checkpoint", "texture_size", "sampler", "steps", "branch_step", "neutral_texture",
             "sampling_seconds", "network_calls") if k in res.texture.metadata}
     if out is not None:
-        res.files = write_outputs(res, out, formats=formats, render_size=render_size, fps=fps)
-        if res.texture is not None:
-            from .texture.generate import write_textured_outputs
+        from .utils import output_dir
 
-            tf = [f for f, g in (("obj", "ply"), ("obj", "obj"), ("glb", "glb"), ("mp4", "mp4")) if g in formats]
-            written = write_textured_outputs(res.texture, out, layout=tex[0].layout, formats=tuple(dict.fromkeys(tf)),
-                                             render_size=render_size, fps=fps)
-            res.files.update({f"textured_{k}": v for k, v in written.items()})
+        with output_dir(out, overwrite=overwrite) as stage:  # the folder ends up holding exactly this run's outputs
+            res.files = write_outputs(res, stage, formats=formats, render_size=render_size, fps=fps)
+            if res.texture is not None:
+                from .texture.generate import write_textured_outputs
+
+                tf = [f for f, g in (("obj", "ply"), ("obj", "obj"), ("glb", "glb"), ("mp4", "mp4")) if g in formats]
+                written = write_textured_outputs(res.texture, stage, layout=tex[0].layout,
+                                                 formats=tuple(dict.fromkeys(tf)), render_size=render_size, fps=fps)
+                res.files.update({f"textured_{k}": v for k, v in written.items()})
     return res
 
 
@@ -397,8 +549,8 @@ def write_outputs(res: GenerationResult, out: str | os.PathLike, *,
 
             save_npz_atomic(stage / "animation.npz", animations=res.animations, deformations=res.deformations,
                             neutral=res.neutral, faces=res.faces, signal=res.signal,
-                            metadata=np.array(json.dumps(res.metadata)))
-            (stage / "metadata.json").write_text(json.dumps(res.metadata, indent=2) + "\n")
+                            metadata=np.array(dumps_json(res.metadata)))
+            (stage / "metadata.json").write_text(dumps_json(res.metadata, indent=2) + "\n")
             files["npz"] = ["animation.npz"]
             files["metadata"] = ["metadata.json"]
         if "glb" in formats:

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -15,21 +17,84 @@ import numpy as np
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
 
-    The temporary file keeps the final suffix (numpy/imageio pick formats by suffix).
+    The temporary file keeps the final suffix (numpy/imageio pick formats by suffix) and carries
+    this process's id (``.<stem>.<pid>.<random>.tmp<suffix>``), so temporaries left by a killed
+    process are removed by the next write to the same folder (:func:`remove_stale_temps`). An OS
+    error (no permission, disk full, a file where a folder should be) becomes one
+    :class:`AnimateMeError` naming ``path``; nothing is left behind.
     """
+    from .errors import AnimateMeError
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
+    if path.is_dir():
+        raise AnimateMeError(f"{path}: expected a file path to write, found a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.{os.getpid()}.", suffix=f".tmp{path.suffix}",
+                                   dir=path.parent)
+        os.close(fd)
+    except OSError as exc:
+        raise AnimateMeError(f"{path}: cannot write ({os_reason(exc)})") from None
     tmp_path = Path(tmp)
     try:
-        yield tmp_path
-        # mkstemp makes 0600 files; give the result the usual permissions (0666 less the umask).
-        os.chmod(tmp_path, 0o666 & ~_umask())
-        os.replace(tmp_path, path)
+        try:
+            yield tmp_path
+            # mkstemp makes 0600 files; give the result the usual permissions (0666 less the umask).
+            os.chmod(tmp_path, 0o666 & ~_umask())
+            os.replace(tmp_path, path)
+        except OSError as exc:
+            raise AnimateMeError(f"{path}: cannot write ({os_reason(exc)})") from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def os_reason(exc: OSError) -> str:
+    """The reason of an OS error without the file name (the caller names the user's path)."""
+    return exc.strerror or type(exc).__name__
+
+
+_TEMP_RE = re.compile(r"^\.(?:.+)\.(\d+)\.[^.]+\.tmp(?:\.[^.]*)?$")
+_STAGE_RE = re.compile(r"^\..+\.(?:staging|old)-(\d+)-[^.]+$")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists (on this machine)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+    """Remove the temporaries of :func:`atomic_path` and :func:`output_dir` in ``folder`` whose
+    process no longer runs (left by a SIGKILL or a power cut). Returns what was removed."""
+    import shutil
+
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for e in entries:
+        m = _TEMP_RE.match(e.name) or _STAGE_RE.match(e.name)
+        if not m or pid_alive(int(m.group(1))):
+            continue
+        try:
+            if e.is_dir() and not e.is_symlink():
+                shutil.rmtree(e)
+            else:
+                e.unlink()
+            removed.append(e)
+        except OSError:
+            pass
+    return removed
 
 
 def _umask() -> int:
@@ -48,7 +113,28 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    """Strict JSON (no NaN/Infinity, which JSON does not have: they are written as null)."""
+    write_text_atomic(path, dumps_json(obj, indent=2) + "\n")
+
+
+def dumps_json(obj: Any, **kw) -> str:
+    """``json.dumps`` that always writes strict JSON: NaN and infinities become null (JSON has no
+    such numbers; Python's default writes ``NaN``, which other readers reject)."""
+    return json.dumps(_finite_json(obj), allow_nan=False, default=_json_default, **kw)
+
+
+def _finite_json(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, np.floating):
+        return float(o) if np.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite_json(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_json(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _finite_json(o.tolist())
+    return o
 
 
 def _json_default(o: Any) -> Any:
@@ -70,44 +156,238 @@ def save_npz_atomic(path: str | os.PathLike, **arrays: Any) -> None:
             np.savez(fh, **arrays)
 
 
-def resolve_device(device: str | None = None):
-    """'cuda' when present, else 'cpu'; an explicit ``device`` string overrides."""
+def available_devices() -> list[str]:
+    """The torch devices this machine has: 'cpu', then 'cuda:0'.. (and 'mps' on Apple silicon)."""
     import torch
 
+    devs = ["cpu"]
+    if torch.cuda.is_available():
+        devs += [f"cuda:{i}" for i in range(torch.cuda.device_count())]
+    mps = getattr(torch.backends, "mps", None)
+    if mps is not None and mps.is_available():
+        devs.append("mps")
+    return devs
+
+
+def resolve_device(device: str | None = None, flag: str = "--device"):
+    """'cuda' when present, else 'cpu'; an explicit ``device`` string overrides. A device string
+    torch does not know, or one this machine does not have, is a one-line AnimateMeError that
+    lists the available devices."""
+    import torch
+
+    from .errors import AnimateMeError
+
+    if isinstance(device, torch.device):
+        device = str(device)
     if device in (None, "", "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    avail = available_devices()
+    try:
+        dev = torch.device(str(device))
+    except (RuntimeError, ValueError, TypeError):
+        raise AnimateMeError(f"{flag}: expected a device such as {', '.join(avail)}, found {device!r}") from None
+    ok = (dev.type == "cpu"
+          or (dev.type == "cuda" and torch.cuda.is_available()
+              and (dev.index is None or dev.index < torch.cuda.device_count()))
+          or (dev.type == "mps" and "mps" in avail))
+    if not ok:
+        raise AnimateMeError(f"{flag}: expected an available device ({', '.join(avail)}), found {device!r}"
+                             + (" (no CUDA GPU is visible)" if dev.type == "cuda" and not torch.cuda.is_available()
+                                else ""))
+    return dev
+
+
+def check_number(value, flag: str, lo=None, hi=None, *, integer: bool = False, lo_open: bool = False):
+    """``value`` as a finite number within [lo, hi] (``lo_open``: > lo), else a one-line
+    AnimateMeError naming ``flag``. Returns it (int when ``integer``)."""
+    from .errors import AnimateMeError
+
+    rng = ("" if lo is None and hi is None else
+           f" in {'(' if lo_open else '['}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}]")
+    what = ("an integer" if integer else "a finite number") + rng
+    if isinstance(value, bool):
+        raise AnimateMeError(f"{flag}: expected {what}, found {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise AnimateMeError(f"{flag}: expected {what}, found {value!r}") from None
+    if not math.isfinite(v) or (integer and v != int(v)):
+        raise AnimateMeError(f"{flag}: expected {what}, found {value!r}")
+    if (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
+        raise AnimateMeError(f"{flag}: expected {what}, found {value:g}" if not integer else
+                             f"{flag}: expected {what}, found {int(v)}")
+    return int(v) if integer else v
+
+
+def check_output_location(path: str | os.PathLike, flag: str, *, folder: bool = True) -> Path:
+    """Before any long work: ``path`` can be written as a folder (``folder``) or a file. Walks up to
+    the nearest existing ancestor, which must be a writable folder (a probe file is created and
+    removed there: permission bits alone mislead under root or ACLs). Returns the path."""
+    from .errors import AnimateMeError
+
+    p = Path(path)
+    if p.exists():
+        if folder and not p.is_dir():
+            raise AnimateMeError(f"{flag} {p}: expected a folder, found a file")
+        if not folder and p.is_dir():
+            raise AnimateMeError(f"{flag} {p}: expected a file path, found a folder")
+    anc = p if (p.exists() and p.is_dir()) else p.parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise AnimateMeError(f"{flag} {p}: expected a folder path, found that {anc} is a file")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".probe.{os.getpid()}.", suffix=".tmp", dir=anc)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise AnimateMeError(f"{flag} {p}: cannot write in {anc} ({os_reason(exc)})") from None
+    return p
 
 
 @contextlib.contextmanager
 def staged_dir(out: str | os.PathLike) -> Iterator[Path]:
     """Yield a hidden staging folder inside ``out``; on success move everything in it into ``out``
-    (replacing same-named entries). On failure nothing of it reaches ``out``."""
+    (replacing same-named entries). On failure nothing of it reaches ``out``; an OS error becomes
+    one AnimateMeError naming ``out``."""
     import shutil
 
+    from .errors import AnimateMeError
+
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out))
     try:
-        yield stage
-        for item in stage.iterdir():
-            dest = out / item.name
-            if dest.is_dir():
-                shutil.rmtree(dest)
-            elif dest.exists():
-                dest.unlink()
-            os.replace(item, dest)
+        out.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out))
+    except OSError as exc:
+        raise AnimateMeError(f"{out}: cannot write the outputs ({os_reason(exc)})") from None
+    try:
+        try:
+            yield stage
+            for item in stage.iterdir():
+                dest = out / item.name
+                if dest.is_dir():
+                    shutil.rmtree(dest)
+                elif dest.exists():
+                    dest.unlink()
+                os.replace(item, dest)
+        except OSError as exc:
+            raise AnimateMeError(f"{out}: cannot write the outputs ({os_reason(exc)})") from None
+        except AnimateMeError as exc:  # name the user's folder, not the staging one
+            raise AnimateMeError(str(exc).replace(str(stage), str(out))) from None
     finally:
         shutil.rmtree(stage, ignore_errors=True)
 
 
-def save_torch_atomic(path: str | os.PathLike, payload: dict) -> Path:
-    """``torch.save`` a dict of tensors / numbers / JSON strings atomically (temp file + rename)."""
+def check_output_dir(out: str | os.PathLike, *, overwrite: bool = False, flag: str = "--out") -> Path:
+    """Before any long work: ``out`` is a folder we may fill with :func:`output_dir`: writable, and
+    absent or empty unless ``overwrite`` (then it is replaced whole, never merged: a folder after a
+    run holds exactly that run's outputs). Refuses to replace the working directory, one of its
+    parents or the home folder."""
+    from .errors import AnimateMeError
+
+    out = check_output_location(out, flag, folder=True)
+    if out.is_dir():
+        entries = [e for e in out.iterdir()]
+        if entries and not overwrite:
+            raise AnimateMeError(f"{flag} {out}: expected a new or empty folder, found {len(entries)} entries "
+                                 "(pass --overwrite to replace it with this run's outputs, or choose another folder)")
+        if entries:
+            r = out.resolve()
+            cwd, home = Path.cwd().resolve(), Path.home().resolve()
+            if r == home or cwd == r or r in cwd.parents or r == Path(r.anchor):
+                raise AnimateMeError(f"{flag} {out}: expected an output folder, found the working, home or root "
+                                     "folder (--overwrite replaces the folder whole); choose a new folder")
+    return out
+
+
+@contextlib.contextmanager
+def output_dir(out: str | os.PathLike, *, overwrite: bool = False, flag: str = "--out") -> Iterator[Path]:
+    """Yield a fresh staging folder beside ``out`` (``.<name>.staging-<pid>-<random>``); when the
+    block succeeds it becomes ``out`` (an existing ``out`` is swapped out by two renames and then
+    deleted, so ``out`` is always either the old folder or the whole new one). On failure the
+    staging folder is removed and ``out`` is untouched; OS errors become one AnimateMeError naming
+    ``out``. Staging folders of killed runs are removed first."""
+    import shutil
+
+    from .errors import AnimateMeError
+
+    out = check_output_dir(out, overwrite=overwrite, flag=flag)
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(parent)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-{os.getpid()}-", dir=parent))
+    except OSError as exc:
+        raise AnimateMeError(f"{out}: cannot write the outputs ({os_reason(exc)})") from None
+    old = None
+    try:
+        try:
+            yield stage
+            os.chmod(stage, 0o777 & ~_umask())
+            if out.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-{os.getpid()}-", dir=parent))
+                os.replace(out, old / "out")
+            os.replace(stage, out)
+        except OSError as exc:
+            if old is not None and (old / "out").exists() and not out.exists():
+                os.replace(old / "out", out)  # put the previous outputs back
+            raise AnimateMeError(f"{out}: cannot write the outputs ({os_reason(exc)})") from None
+        except AnimateMeError as exc:
+            raise AnimateMeError(str(exc).replace(str(stage), str(out))) from None
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def weights_digest(payload: Any) -> str:
+    """SHA-256 of everything in a checkpoint dict except its ``"digest"`` entry: every tensor's
+    key path, dtype, shape and bytes, and every other value's repr, in sorted key order."""
+    import hashlib
+
     import torch
 
+    h = hashlib.sha256()
+
+    def walk(o, key):
+        if isinstance(o, torch.Tensor):
+            t = o.detach().cpu().contiguous()
+            h.update(f"T{key}|{t.dtype}|{tuple(t.shape)}|".encode())
+            if t.numel():
+                h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(o, dict):
+            ks = [k for k in o if not (key == "" and k == "digest")]
+            h.update(f"D{key}|{len(ks)}|".encode())
+            for k in sorted(ks, key=lambda k: (type(k).__name__, str(k))):
+                walk(o[k], f"{key}/{k}")
+        elif isinstance(o, (list, tuple)):
+            h.update(f"L{key}|{len(o)}|".encode())
+            for i, v in enumerate(o):
+                walk(v, f"{key}[{i}]")
+        else:
+            h.update(f"V{key}|{o!r}|".encode())
+
+    walk(payload, "")
+    return "sha256:" + h.hexdigest()
+
+
+def save_torch_atomic(path: str | os.PathLike, payload: dict) -> Path:
+    """``torch.save`` a dict of tensors / numbers / JSON strings atomically (temp file + rename),
+    with ``payload["digest"]`` = :func:`weights_digest` (verified by :func:`load_torch_safe`)."""
+    import torch
+
+    from .errors import AnimateMeError
+
     path = Path(path)
+    payload = dict(payload)
+    payload["digest"] = weights_digest(payload)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        try:
+            torch.save(payload, tmp)
+        except RuntimeError as exc:  # torch's zip writer reports a full disk as a RuntimeError
+            msg = str(exc).strip().splitlines()[-1][-120:] if str(exc).strip() else type(exc).__name__
+            raise AnimateMeError(f"{path}: cannot write ({msg})") from None
     return path
 
 
@@ -135,6 +415,10 @@ def load_torch_safe(path: str | os.PathLike, what: str, formats=None, map_locati
         raise AnimateMeError(f"{path}: expected {what} (format {' or '.join(map(repr, formats))}), found {found!r}")
     if not isinstance(d, dict):
         raise AnimateMeError(f"{path}: expected {what}, found a {type(d).__name__}")
+    if "digest" in d:  # files written before digests were added have none and load as before
+        if d["digest"] != weights_digest(d):
+            raise AnimateMeError(f"{path}: expected {what} whose contents match its stored digest, found "
+                                 "different bytes (the file is corrupted: copy or download it again)")
     return d
 
 

@@ -32,6 +32,13 @@ def main(argv: list[str] | None = None) -> None:
     except AnimateMeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except OSError as exc:  # a path the checks did not foresee: still one line naming it
+        where = exc.filename if exc.filename is not None else "output"
+        print(f"error: {where}: {exc.strerror or exc}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("error: interrupted (Ctrl-C); outputs of this run were not written", file=sys.stderr)
+        sys.exit(130)
 
 
 @app.callback()
