@@ -25,18 +25,34 @@ DEMO_TEXTURED_STEPS = 25
 def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_EXPRESSIONS, samples: int = 2,
              frames: int = 40, sampler: str = DEMO_SAMPLER, steps: int | None = DEMO_STEPS, seed: int = 0,
              checkpoint=None, device: str | None = None, render_size: int = 224, texture: bool = True,
-             texture_checkpoint=None, log: Callable[[str], None] = print) -> dict:
+             texture_checkpoint=None, log: Callable[[str], None] = print, overwrite: bool = False) -> dict:
     """Generate the demo animations under ``out``; returns a summary dict (paths, timings).
 
     ``texture``: add one textured animation (:data:`DEMO_TEXTURED`, one sample, DDIM with at most
     :data:`DEMO_TEXTURED_STEPS` steps for geometry and texture) with the texture
     model ``texture_checkpoint`` (default: the shipped one). With a custom geometry ``checkpoint``
-    whose topology the texture model does not share it is skipped (the summary says why)."""
-    from .export.html import write_index
+    whose topology the texture model does not share it is skipped (the summary says why); an
+    explicit ``texture_checkpoint`` that cannot be used is an error. ``out`` must be new or empty
+    unless ``overwrite`` (then it is replaced whole once the demo has finished)."""
+    from .utils import check_output_dir, output_dir
 
-    out = Path(out)
+    final = Path(out)
+    check_output_dir(final, overwrite=overwrite)
     t0 = time.perf_counter()
     model = load_checkpoint(checkpoint, device)
+    with output_dir(final, overwrite=overwrite) as stage:
+        summary = _run_demo(stage, final, model, expressions, samples, frames, sampler, steps, seed, checkpoint,
+                            render_size, texture, texture_checkpoint, log)
+    summary["index"] = str(final / Path(summary["index"]).name)
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    return summary
+
+
+def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampler, steps, seed, checkpoint,
+              render_size, texture, texture_checkpoint, log) -> dict:
+    from .export.html import write_index
+
+    t0 = time.perf_counter()
     entries, rows = [], []
     for i, expr in enumerate(expressions):
         subject = i % 2
@@ -46,12 +62,12 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
                        out=out / expr, render_size=render_size)
         dt = time.perf_counter() - t1
         rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
-                     "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(out / expr)})
+                     "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / expr)})
         entries.append({"title": f"{expr} (built-in subject {subject}, {samples} samples)",
                         "video": f"{expr}/preview.mp4", "gif": f"{expr}/preview.gif", "glb": f"{expr}/animation.glb",
                         "details": f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
                                    f"sampled in {res.metadata['sampling_seconds']:.1f} s"})
-        log(f"  {expr:<14} {dt:6.1f} s  -> {out / expr}")
+        log(f"  {expr:<14} {dt:6.1f} s  -> {final / expr}")
     skipped = None
     if texture:
         from .errors import AnimateMeError
@@ -66,15 +82,15 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
                            out=out / name, render_size=render_size, formats=("ply", "glb", "mp4"),
                            texture=True, texture_checkpoint=texture_checkpoint, neutral_texture=skin)
         except AnimateMeError as exc:
-            if checkpoint is None and texture_checkpoint is None:
-                raise                                   # the shipped models must work together
+            if texture_checkpoint is not None or checkpoint is None:
+                raise          # an explicit texture model must work; the shipped models must work together
             skipped = str(exc)
             log(f"  textured demo skipped: {exc}")
         else:
             dt = time.perf_counter() - t1
             tm = res.metadata["texture"]
             rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
-                         "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(out / name),
+                         "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / name),
                          "texture_sampling_seconds": tm["sampling_seconds"], "textured": True})
             entries.append({"title": f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
                             "video": f"{name}/preview_textured.mp4", "glb": f"{name}/animation_textured.glb",
@@ -82,8 +98,8 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
                                        f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
                                        f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s; "
                                        f"textured OBJ+MTL+PNG per frame in {name}/textured/"})
-            log(f"  {name:<14} {dt:6.1f} s  -> {out / name}")
+            log(f"  {name:<14} {dt:6.1f} s  -> {final / name}")
     index = write_index(out, entries, title="animateme demo: the shipped model on unseen synthetic faces")
     total = time.perf_counter() - t0
-    return {"out": str(out), "index": str(index), "rows": rows, "seconds": round(total, 1),
+    return {"out": str(final), "index": str(index), "rows": rows, "seconds": round(total, 1),
             "sampler": sampler, "steps": steps, "texture_skipped": skipped}

@@ -22,6 +22,7 @@ import json
 import math
 import os
 import random
+import sys
 import signal as _signal
 import time
 from dataclasses import dataclass, field, fields
@@ -96,6 +97,11 @@ class TrainConfig:
         def bad(name, exp, found):
             raise AnimateMeError(f"train config {name}: expected {exp}, found {found!r}")
 
+        from .utils import check_field_types
+
+        check_field_types(self, "train config")
+        check_field_types(self.model, "train config model")
+
         if self.steps < 1:
             bad("steps", ">= 1", self.steps)
         if self.batch_size < 1:
@@ -114,6 +120,14 @@ class TrainConfig:
             bad("frame_sampling", "progression|uniform", self.frame_sampling)
         if self.checkpoint_every < 0 or self.log_every < 1:
             bad("checkpoint_every/log_every", ">= 0 / >= 1", (self.checkpoint_every, self.log_every))
+        if self.threads < 0:
+            bad("threads", ">= 0 (0 = all cores)", self.threads)
+        if self.warmup_steps < 0 or self.eval_every < 0 or self.eval_frames < 1 or self.num_workers < 0:
+            bad("warmup_steps/eval_every/eval_frames/num_workers", ">= 0 / >= 0 / >= 1 / >= 0",
+                (self.warmup_steps, self.eval_every, self.eval_frames, self.num_workers))
+        if not 0 <= self.grad_clip or not 0 <= self.weight_decay or not 0 <= self.progression_floor:
+            bad("grad_clip/weight_decay/progression_floor", ">= 0", (self.grad_clip, self.weight_decay,
+                                                                  self.progression_floor))
         if self.model.time_embedding not in ("luo", "sinusoidal", "learned"):
             bad("model.time_embedding", "luo|sinusoidal|learned", self.model.time_embedding)
 
@@ -146,9 +160,10 @@ class TrainConfig:
         d = read_toml(p, table="train")  # a [train] table is allowed too
         try:
             cfg = cls.from_dict(d)
+            cfg.validate()
         except AnimateMeError as exc:
             raise AnimateMeError(f"{p}: {exc}") from exc
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:
             raise AnimateMeError(f"{p}: expected TrainConfig fields, found {exc}") from exc
         return cfg.replace(**(overrides or {}))
 
@@ -499,8 +514,13 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
            di: _Dist) -> Path:
     import torch.distributed as dist
 
+    from .utils import check_output_location, remove_stale_temps
+
+    device = resolve_device(cfg.device)  # before any long work: a bad --device is one line
+    check_output_location(out, "--out", folder=True)
+    if out.is_dir():
+        remove_stale_temps(out)  # temporaries of a checkpoint write killed by SIGKILL
     data = _load_data(data)
-    device = resolve_device(cfg.device)
     if device.type == "cuda" and di.world > 1:
         device = torch.device("cuda", di.local_rank)
     threads = cfg.threads or max(1, (os.cpu_count() or 1) // max(1, di.local_world))
@@ -528,6 +548,7 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
         if th is not None and ck.get("template_hash") not in (None, th):
             raise AnimateMeError(f"{ckpt_path}: expected a run on a template with topology {th}, "
                                  f"found {ck.get('template_hash')}")
+        _check_resume_data(ckpt_path, ck, data)
     defs_np = np.asarray(data.deformations, dtype=np.float32)
     if ck is not None:  # keep the run's normalisation
         norm = Normalisation.from_tensors(ck)
@@ -556,9 +577,13 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
         if old.get("model") != cfg.model.to_dict():
             raise AnimateMeError(f"{ckpt_path}: expected the same model config to resume, found "
                                  f"{json.dumps(old.get('model'), sort_keys=True)}")
-        model.load_state_dict(ck["model"])
-        ema.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["optimizer"])
+        try:
+            model.load_state_dict(ck["model"])
+            ema.load_state_dict(ck["ema"])
+            opt.load_state_dict(ck["optimizer"])
+        except (RuntimeError, KeyError, ValueError) as exc:
+            raise AnimateMeError(f"{ckpt_path}: expected weights that fit the model built from the data's "
+                                 f"template, found others ({str(exc).strip().splitlines()[0][:120]})") from None
         step = int(ck["step"])
         rng = ck["rng"]
         ranks = rng.get("ranks", [rng])
@@ -616,16 +641,26 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
         p = payload()  # every rank takes part (all_gather of RNG states)
         if di.main:
             save_checkpoint(ckpt_path, p)
+            saved_step["step"] = step
             if cfg.keep_checkpoints:
                 save_checkpoint(out / f"checkpoint_{step}.pt", p)
 
     stop = {"flag": False}
     old_handlers = {}
 
+    saved_step = {"step": step if ck is None and step else None}
+
     def _handler(signum, frame):  # noqa: ARG001
         if stop["flag"] and signum == _signal.SIGINT:
+            last = saved_step["step"]
+            print(f"second Ctrl-C: stopping at once without saving; {ckpt_path} "
+                  + (f"holds step {last}" if last is not None else "was not written by this run")
+                  + " (continue with --resume)", file=sys.stderr, flush=True)
             raise KeyboardInterrupt
         stop["flag"] = True
+        if di.main:
+            print("stopping after this step and saving the checkpoint (Ctrl-C again to stop at once without "
+                  "saving)", file=sys.stderr, flush=True)
 
     import threading
 
@@ -737,6 +772,32 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
             print(f"interrupted: saved {ckpt_path} at step {step}; continue with --resume", flush=True)
         raise TrainingInterrupted(ckpt_path, step)
     return ckpt_path
+
+
+def _check_resume_data(ckpt_path: Path, ck: dict, data) -> None:
+    """``train --resume`` continues only on the dataset the run was trained on (same classes, frame
+    count and network hierarchy): one line naming the first difference."""
+    old = json.loads(ck.get("classes", "[]"))
+    new = list(data.classes)
+    if old != new:
+        if sorted(old) == sorted(new):
+            diff = "the same names in another order"
+        else:
+            diff = ", ".join(x for x in (
+                f"missing {', '.join(c for c in old if c not in new)}" if any(c not in new for c in old) else "",
+                f"new {', '.join(c for c in new if c not in old)}" if any(c not in old for c in new) else "") if x)
+        raise AnimateMeError(f"{ckpt_path}: expected the run's expression classes ({', '.join(old)}) in --data, "
+                             f"found {diff}; resume only on the dataset the run was trained on, or train into a new --out")
+    info = json.loads(ck.get("data_info", "{}") or "{}")
+    nv = int(data.deformations.shape[2])
+    if info.get("num_vertices") not in (None, nv):
+        raise AnimateMeError(f"{ckpt_path}: expected data with {info['num_vertices']} vertices (the run's), found {nv}")
+    hier = Hierarchy.from_template(data.template).to_arrays(prefix="graph/")
+    for k, v in hier.items():
+        if k in ck and tuple(np.asarray(v).shape) != tuple(ck[k].shape):
+            raise AnimateMeError(f"{ckpt_path}: expected data prepared like the run's (network hierarchy {k} of "
+                                 f"shape {tuple(ck[k].shape)}), found shape {tuple(np.asarray(v).shape)}; "
+                                 "resume only on the dataset the run was trained on")
 
 
 def eval_ema(model, ema: EMA, schedule, norm, deformations, signal, neutral_n, anim, n_frames) -> float:

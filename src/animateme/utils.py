@@ -448,3 +448,38 @@ def from_known_fields(cls, d: dict):
 
     known = {f.name for f in fields(cls)}
     return cls(**{k: v for k, v in d.items() if k in known})
+
+
+def check_field_types(obj, where: str) -> None:
+    """Each scalar field of a config dataclass has its declared type (int, float, str, bool, or
+    ``X | None``), and numbers are finite: ``steps = "many"`` or ``lr = nan`` in a TOML file is one
+    AnimateMeError naming ``where.field`` instead of a traceback later. Ints are accepted for floats;
+    tuple/list/other fields are left to the dataclass's own checks."""
+    import dataclasses
+    import typing
+
+    from .errors import AnimateMeError
+
+    try:
+        hints = typing.get_type_hints(type(obj))
+    except Exception:  # noqa: BLE001 - unresolvable annotations: nothing to check against
+        return
+    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+    for f in dataclasses.fields(obj):
+        h = hints.get(f.name)
+        v = getattr(obj, f.name)
+        args = typing.get_args(h)
+        optional = type(None) in args
+        base = [a for a in args if a is not type(None)] if args else [h]
+        if len(base) != 1 or base[0] not in names:
+            continue
+        t = base[0]
+        if v is None and optional:
+            continue
+        ok = (isinstance(v, bool) if t is bool else
+              isinstance(v, int) and not isinstance(v, bool) if t is int else
+              isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) if t is float else
+              isinstance(v, str))
+        if not ok:
+            raise AnimateMeError(f"{where}.{f.name}: expected {names[t]}{' or none' if optional else ''}, "
+                                 f"found {v!r}")

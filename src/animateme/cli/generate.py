@@ -59,6 +59,10 @@ def register(app: typer.Typer) -> None:
                                                        help="Neutral UV texture image (PNG/JPEG) instead of --skin."),
         texture_branch_step: Optional[int] = typer.Option(None, "--texture-branch-step",
                                                           help="Texture branch step t_s (default 800)."),
+        units: str = typer.Option("m", "--units", help="Units of the neutral mesh: m | cm | mm (outputs are "
+                                  "in metres)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder whole "
+                                       "(default: refuse it, so no stale files of an earlier run remain)."),
     ) -> None:
         """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif
         (and with --texture the textured OBJ/GLB/MP4)."""
@@ -77,8 +81,13 @@ def register(app: typer.Typer) -> None:
                        texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),
                        texture_checkpoint=str(texture_ckpt) if texture_ckpt else None,
                        neutral_texture=str(neutral_texture) if neutral_texture else skin,
-                       texture_branch_step=texture_branch_step)
+                       texture_branch_step=texture_branch_step, units=units, overwrite=overwrite)
         m = res.metadata
+        if units != "m":
+            typer.echo(f"neutral read in {units}; outputs are in metres")
+        if m["alignment"]["aligned"]:
+            typer.echo(f"neutral rotated {m['alignment']['rotation_deg']:.1f} deg against the model's template: "
+                       "aligned for sampling, the animation rotated back onto it")
         typer.echo(f"{samples} animation(s) of {frames} frames, {m['sampler']} sampler, "
                    f"{m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
         echo_files(res.files)
@@ -94,6 +103,7 @@ def register(app: typer.Typer) -> None:
         texture: bool = typer.Option(True, "--texture/--no-texture", help="Add the textured animation."),
         texture_ckpt: Optional[Path] = typer.Option(None, "--texture-ckpt",
                                                     help="Texture model (default: the shipped texture model)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder whole."),
     ) -> None:
         """Generate a handful of expressions on built-in synthetic faces with the shipped model
         (and one textured animation with the shipped texture model)."""
@@ -103,5 +113,5 @@ def register(app: typer.Typer) -> None:
                    f"sampler with consistent noise, {samples} samples per expression")
         summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
                            checkpoint=str(ckpt) if ckpt else None, device=device, texture=texture,
-                           texture_checkpoint=str(texture_ckpt) if texture_ckpt else None)
+                           texture_checkpoint=str(texture_ckpt) if texture_ckpt else None, overwrite=overwrite)
         typer.echo(f"done in {summary['seconds']:.1f} s. Open {summary['index']} to see the previews.")

@@ -57,6 +57,10 @@ def register(app: typer.Typer) -> None:
         """Train the texture model: the autoencoder on all textures, then the LDM one frame at a time."""
         from ..texture.train import TextureTrainConfig, train_texture
 
+        from ..utils import check_number
+
+        if threads is not None:
+            check_number(threads, "--threads", 0, 4096, integer=True)
         if threads:
             import torch
 
@@ -116,6 +120,7 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(256, "--render-size", help="Preview video size."),
         no_video: bool = typer.Option(False, "--no-video"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder whole."),
     ) -> None:
         """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
         import numpy as np
@@ -124,18 +129,31 @@ def register(app: typer.Typer) -> None:
         from ..texture.generate import generate_textured
 
         formats = ["obj", "glb", "png"] + ([] if no_video else ["mp4"])
+        from ..utils import check_output_dir, resolve_device
+
+        resolve_device(device)
+        check_output_dir(out, overwrite=overwrite)
         if animation is not None:
+            import json
+            import zipfile
+
             if not animation.is_file():
                 raise AnimateMeError(f"{animation}: expected an animation.npz, found no such file")
-            with np.load(animation, allow_pickle=False) as z:
-                if "animations" not in z or "faces" not in z:
-                    raise AnimateMeError(f"{animation}: expected arrays 'animations' and 'faces', found "
-                                         f"{', '.join(z.files)}")
-                anims, faces = z["animations"], z["faces"]
-                sig = z["signal"] if "signal" in z else None
-                import json
-
-                meta = json.loads(str(z["metadata"])) if "metadata" in z else {}
+            try:
+                with np.load(animation, allow_pickle=False) as z:
+                    if "animations" not in z or "faces" not in z:
+                        raise AnimateMeError(f"{animation}: expected arrays 'animations' and 'faces', found "
+                                             f"{', '.join(z.files)}")
+                    anims, faces = z["animations"], z["faces"]
+                    sig = z["signal"] if "signal" in z else None
+                    meta = json.loads(str(z["metadata"])) if "metadata" in z else {}
+            except AnimateMeError:
+                raise
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+                raise AnimateMeError(f"{animation}: expected an animation.npz of `animateme generate`, found "
+                                     f"unreadable data ({type(exc).__name__}: {str(exc)[:80]})") from None
+            if not isinstance(meta, dict):
+                raise AnimateMeError(f"{animation}: expected its 'metadata' to be a JSON object, found {type(meta).__name__}")
             from types import SimpleNamespace
 
             geo = SimpleNamespace(animations=anims, faces=faces, signal=sig, metadata=meta)
@@ -149,7 +167,7 @@ def register(app: typer.Typer) -> None:
         res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
                                 steps=steps,
                                 branch_step=branch_step, seed=seed, device=device, out=out, formats=formats,
-                                render_size=size)
+                                render_size=size, overwrite=overwrite)
         m = res.metadata
         typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
                    f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")

@@ -63,7 +63,10 @@ def register(app: typer.Typer) -> None:
         import os
 
         from ..train import TrainingInterrupted
+        from ..utils import check_output_location
 
+        if export is not None:  # before training, not after it
+            check_output_location(export, "--export", folder=False)
         try:
             ckpt = train(data, out, cfg, resume=resume, progress=not quiet)
         except TrainingInterrupted:
@@ -84,6 +87,8 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Write a shipped model (EMA weights, config, normalisation, template) from a checkpoint."""
         from ..checkpoint import export_model
+        from ..utils import check_output_location
 
+        check_output_location(out, "OUT", folder=False)
         p = export_model(checkpoint, out)
         typer.echo(f"{p} ({p.stat().st_size / 1e6:.1f} MB)")

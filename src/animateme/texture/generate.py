@@ -217,7 +217,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
                       steps: int | None = None, branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0,
                       device: str | None = None, out: str | os.PathLike | None = None,
                       formats: Sequence[str] = ("obj", "glb", "mp4"), render_size: int = 256,
-                      fps: int = 25, mouth_fill: bool = True) -> TexturedResult:
+                      fps: int = 25, mouth_fill: bool = True, overwrite: bool = False) -> TexturedResult:
     """Textures for a geometry animation, and textured outputs.
 
     Args:
@@ -234,11 +234,20 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
         out: write outputs there: ``obj`` (per frame textured OBJ+MTL+PNG), ``glb`` (textured
             animated flipbook), ``mp4`` / ``gif`` (textured preview), ``png`` (the textures).
         mouth_fill: close the mouth slit with the textured mouth-interior fill in the outputs.
+        overwrite: ``out`` may be non-empty: it is replaced whole (else a non-empty ``out`` is refused).
     """
+    from ..utils import check_number, check_output_dir
+
     t_start = time.perf_counter()
     bad = set(formats) - set(FORMATS)
     if bad:
         raise AnimateMeError(f"formats: expected some of {', '.join(FORMATS)}, found {', '.join(sorted(bad))}")
+    eta = check_number(eta, "eta", 0.0, 1.0)
+    seed = check_number(seed, "seed", 0, 2 ** 63 - 1, integer=True)
+    render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
+    fps = check_number(fps, "fps", 1, 240, integer=True)
+    if out is not None:
+        check_output_dir(out, overwrite=overwrite)
     model = _load_model(checkpoint, device)
     layout = model.layout
     meta_geo: dict = {}
@@ -290,8 +299,11 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     }
     res = TexturedResult(textures, anims, faces, layout.uv.copy(), signal, metadata)
     if out is not None:
-        res.files = write_textured_outputs(res, out, layout=layout, formats=formats, render_size=render_size,
-                                           fps=fps, mouth_fill=mouth_fill)
+        from ..utils import output_dir
+
+        with output_dir(out, overwrite=overwrite) as stage:
+            res.files = write_textured_outputs(res, stage, layout=layout, formats=formats, render_size=render_size,
+                                               fps=fps, mouth_fill=mouth_fill)
     res.metadata["total_seconds"] = round(time.perf_counter() - t_start, 3)
     return res
 
@@ -358,6 +370,8 @@ def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", 
                 if ext in formats:
                     write_video(stage / f"preview_textured.{ext}", video, fps=fps if ext == "mp4" else min(fps, 20))
                     files[ext] = [f"preview_textured.{ext}"]
-        (stage / "texture_metadata.json").write_text(json.dumps(res.metadata, indent=2, default=str) + "\n")
+        from ..utils import dumps_json
+
+        (stage / "texture_metadata.json").write_text(dumps_json(res.metadata, indent=2) + "\n")
         files["metadata"] = ["texture_metadata.json"]
     return files

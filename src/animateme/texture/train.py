@@ -86,6 +86,9 @@ class TextureTrainConfig:
         def bad(name, expected):
             raise AnimateMeError(f"TextureTrainConfig.{name}: expected {expected}, found {getattr(self, name)!r}")
 
+        from ..utils import check_field_types
+
+        check_field_types(self, "TextureTrainConfig")
         s = int(self.size)
         if s < 8 or s & (s - 1):
             bad("size", "a power of two >= 8 (128 default, 256 an option)")
