@@ -64,8 +64,10 @@ def test_units_are_converted_to_metres(tmp_path, face):
     write_dataset(root, [RawSequence("s", "e", frames)], face[1], units="mm")
     ds_mm = read_dataset(root, units="mm", cache=False)
     np.testing.assert_allclose(ds_mm.sequences[0].frames, frames, rtol=1e-6, atol=1e-9)
-    ds_m = read_dataset(root, units="m", cache=False)
-    np.testing.assert_allclose(ds_m.sequences[0].frames, frames * 1000, rtol=1e-6)
+    # millimetre files read as metres (the default --units m): a 255 m "face" is refused, naming the unit
+    with pytest.raises(AnimateMeError, match=r"e\.000001\.ply: expected face meshes .* found 255 m with --units m; "
+                                             r"it looks like millimetres: pass --units mm"):
+        read_dataset(root, units="m", cache=False)
     with pytest.raises(AnimateMeError, match="units"):
         read_dataset(root, units="inch")
 

@@ -311,7 +311,7 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys):
         main(["baseline", "train", "vae", "--data", str(tmp_path / "x.npz"), "--out", str(tmp_path / "o")])
     assert e.value.code == 2 and "expected one of lstm, mo3dgan, mean" in capsys.readouterr().err
     for flag, value, needle in (("--temperature", "2.5", "--temperature"), ("--extra-temperatures", "0.5,x", "--extra-temperatures"),
-                                ("--extra-temperatures", "-1", "--temperature")):
+                                ("--extra-temperatures", "-1", "--extra-temperatures")):
         with pytest.raises(SystemExit) as e:
             main(["evaluate", "--data", str(tmp_path / "missing.npz"), flag, value])
         err = capsys.readouterr().err.strip()

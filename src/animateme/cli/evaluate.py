@@ -44,31 +44,55 @@ def _progress_bars():
 
 
 def _landmarks_arg(text: Optional[str]):
+    """--landmarks: a .npy / .txt / .json file or a comma list of vertex indices -> int64 [L]."""
     if text is None:
         return None
     import numpy as np
 
+    expected = "a file (.npy, .txt, a JSON object with a 'landmarks' list) or a comma list of vertex indices"
     p = Path(text)
     if p.exists():
-        if p.suffix == ".json":  # e.g. the synthetic dataset's meta.json
-            import json
+        if not p.is_file():
+            raise AnimateMeError(f"--landmarks {p}: expected {expected}, found a folder")
+        try:
+            if p.suffix == ".json":  # e.g. the synthetic dataset's meta.json
+                import json
 
-            obj = json.loads(p.read_text())
-            if not isinstance(obj, dict) or "landmarks" not in obj:
-                raise AnimateMeError(f"{p}: expected a JSON object with a 'landmarks' list, found none")
-            return np.asarray(obj["landmarks"], dtype=np.int64).reshape(-1)
-        if p.suffix == ".npy":
-            return np.load(p, allow_pickle=False).astype(np.int64).reshape(-1)
-        return np.array([int(t) for t in p.read_text().replace(",", " ").split()], dtype=np.int64)
-    try:
-        return np.array([int(t) for t in text.split(",") if t.strip()], dtype=np.int64)
-    except ValueError:
-        raise AnimateMeError(f"--landmarks: expected a file (.npy/.txt) or comma list of vertex indices, found {text!r}") from None
+                obj = json.loads(p.read_text("utf-8"))
+                if not isinstance(obj, dict) or "landmarks" not in obj:
+                    raise AnimateMeError(f"{p}: expected a JSON object with a 'landmarks' list, found none")
+                values = np.asarray(obj["landmarks"])
+            elif p.suffix == ".npy":
+                values = np.load(p, allow_pickle=False)
+            else:
+                tokens = p.read_text("utf-8").replace(",", " ").split()
+                values = np.array([int(t) for t in tokens], dtype=np.int64)
+        except AnimateMeError:
+            raise
+        except (ValueError, TypeError, OSError, UnicodeDecodeError, EOFError) as exc:
+            raise AnimateMeError(f"{p}: expected landmark vertex indices ({expected}), found unreadable data "
+                                 f"({type(exc).__name__}: {str(exc).splitlines()[0][:80] if str(exc) else ''})") from None
+        source = str(p)
+    else:
+        try:
+            values = np.array([int(t) for t in text.split(",") if t.strip()], dtype=np.int64)
+        except ValueError:
+            raise AnimateMeError(f"--landmarks: expected {expected}, found {text!r}") from None
+        source = "--landmarks"
+    values = np.asarray(values)
+    if values.dtype.kind not in "iu" and not (values.dtype.kind == "f" and np.all(np.isfinite(values))
+                                             and np.all(values == np.round(values))):
+        raise AnimateMeError(f"{source}: expected integer vertex indices, found values of type {values.dtype}")
+    values = values.astype(np.int64).reshape(-1)
+    if values.size == 0 or values.min() < 0:
+        raise AnimateMeError(f"{source}: expected at least one vertex index >= 0, found "
+                             f"{'none' if values.size == 0 else values.min()}")
+    return values
 
 
 def _set_threads(threads: int) -> None:
-    if threads < 0:
-        raise AnimateMeError(f"--threads: expected >= 0, found {threads}")
+    if threads < 0 or threads > 4096:
+        raise AnimateMeError(f"--threads: expected 0..4096 (0 = torch's default), found {threads}")
     if threads:
         import torch
 
@@ -104,12 +128,16 @@ def register(app: typer.Typer) -> None:
             raise AnimateMeError(f"baseline kind: expected one of {', '.join(KINDS)}, found {kind!r}")
         if steps is not None and steps < 0:
             raise AnimateMeError(f"--steps: expected >= 0, found {steps}")
-        ds = load_eval_data(data)
+        from ..utils import check_output_location, resolve_device
+
+        resolve_device(device)
+        check_output_location(out, "--out", folder=True)
         kwargs = {}
         if landmarks is not None:
             if kind != "mo3dgan":
                 raise AnimateMeError(f"--landmarks: expected only with mo3dgan, found with {kind}")
             kwargs["landmarks"] = _landmarks_arg(landmarks)
+        ds = load_eval_data(data)
         with _progress_bars() as progress:
             path = train_baseline(kind, ds, out, steps=steps, seed=seed, device=device,
                                   progress=lambda st, i, t: progress(f"{kind}/{st}", i, t), **kwargs)
@@ -176,14 +204,22 @@ def register(app: typer.Typer) -> None:
         from ..generation import check_temperature
 
         for tau in [temperature, *taus]:  # before the (slow) classifier and generation
-            check_temperature(tau, "--temperature")
+            check_temperature(tau, "--temperature" if tau == temperature else "--extra-temperatures")
+        lm = _landmarks_arg(landmarks)
+        if classifier_steps < 0 or pca_dim < 1:
+            raise AnimateMeError("--classifier-steps / --pca-dim: expected >= 0 / >= 1, found "
+                                 f"{classifier_steps} / {pca_dim}")
+        if baseline_steps is not None and baseline_steps < 0:
+            raise AnimateMeError(f"--baseline-steps: expected >= 0, found {baseline_steps}")
+        if texture_steps < 1:
+            raise AnimateMeError(f"--texture-steps: expected >= 1, found {texture_steps}")
         ds = load_eval_data(data)
         with _progress_bars() as progress:
             res = evaluate(ds, out, ckpt=ckpt, local_ckpt=local_ckpt, methods=methods, baseline_ckpts=baseline_ckpt,
                            samples=samples, sampler=sampler, steps=steps, seed=seed, classifier=classifier,
                            classifier_config=ClassifierConfig(pca_dim=pca_dim, steps=classifier_steps, seed=seed),
                            train_baselines=train_baselines, baseline_steps=baseline_steps, max_items=max_items,
-                           device=device, landmarks=_landmarks_arg(landmarks), progress=progress,
+                           device=device, landmarks=lm, progress=progress,
                            texture_ckpt=texture_ckpt, texture_data=texture_data, texture_samples=texture_samples,
                            texture_sampler=texture_sampler, texture_steps=texture_steps,
                            temperature=temperature, extra_temperatures=taus, branch_step=branch_step)

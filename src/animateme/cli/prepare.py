@@ -53,6 +53,12 @@ def register_data(data_app: typer.Typer) -> None:
             test_fraction=0.25 if test_fraction is None else test_fraction, seed=seed,
             units=units, spiral_length=spiral_length, smoothing_sigma=smoothing_sigma,
             on_degenerate=on_degenerate)
+        from ..utils import check_number, check_output_location
+
+        check_output_location(out, "--out", folder=False)
+        check_number(smoothing_sigma, "--smoothing-sigma", 0.0, 1000.0)
+        if test_fraction is not None:
+            check_number(test_fraction, "--test-fraction", 0.0, 1.0)
         console = Console()
         t0 = time.perf_counter()
         raw = read_dataset(data_root, units=units)
@@ -91,3 +97,5 @@ def register_data(data_app: typer.Typer) -> None:
         console.print(table)
         for s in st["skipped"]:
             console.print(f"[yellow]warning:[/yellow] skipped {s['reason']}", highlight=False)
+        for g in st.get("frame_gaps", []):
+            console.print(f"[yellow]warning:[/yellow] {g['reason']}", highlight=False)

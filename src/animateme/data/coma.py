@@ -27,6 +27,9 @@ from ..errors import AnimateMeError
 from ..utils import save_npz_atomic
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+# Plausible size of a face / head scan in metres (bounding-box diagonal of a frame); outside it the
+# files are almost surely in other units than --units says.
+FACE_DIAGONAL_RANGE_M = (0.05, 1.5)
 CACHE_NAME = ".animateme_coma_cache.npz"
 CACHE_VERSION = 1
 _NUM = re.compile(r"(\d+)")
@@ -45,6 +48,14 @@ class RawSequence:
     @property
     def n_frames(self) -> int:
         return int(self.frames.shape[0])
+
+    @property
+    def frame_numbers(self) -> np.ndarray | None:
+        """The frame numbers of the source files (int64 [T]), when read from disk."""
+        if not self.frame_paths:
+            return None
+        nums = [_frame_number(Path(p).name) for p in self.frame_paths]
+        return None if any(n is None for n in nums) else np.asarray(nums, np.int64)
 
 
 @dataclass
@@ -185,6 +196,26 @@ def _load_cache(path: Path, key: str):
 
 
 # ----------------------------------------------------------------------------- reading
+def check_face_size(first_frames: np.ndarray, first_path: str, units: str, root) -> None:
+    """Refuse a dataset whose meshes (in metres, after ``units``) are far from a face's size,
+    naming the likely unit and the flag ``--units``. ``first_frames`` [S,N,3]: each sequence's first."""
+    ff = np.asarray(first_frames, np.float64)
+    if ff.size == 0:
+        return
+    diag = np.linalg.norm(ff.max(axis=1) - ff.min(axis=1), axis=-1)
+    lo, hi = FACE_DIAGONAL_RANGE_M
+    d = float(np.median(diag))
+    if lo <= d <= hi:
+        return
+    raw = d / UNITS[units]  # the files' own numbers
+    fits = [u for u in UNITS if lo <= raw * UNITS[u] <= hi]
+    names = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
+    hint = f"; it looks like {names[fits[0]]}: pass --units {fits[0]}" if fits and fits[0] != units else ""
+    raise AnimateMeError(f"{Path(root) / first_path}: expected face meshes about {lo:g}-{hi:g} m across, found "
+                         f"{d:.3g} m with --units {units}{hint}")
+
+
+
 def read_dataset(root: str | os.PathLike, units: str = "m", cache: bool = True,
                  progress=None) -> RawDataset:
     """Read a CoMA-layout dataset (see the module doc) into metres.
@@ -268,6 +299,7 @@ def read_dataset(root: str | os.PathLike, units: str = "m", cache: bool = True,
         frames = (frames * np.float32(factor)).astype(np.float32)
     offsets = data["offsets"]
     paths = [str(p) for p in data["paths"]]
+    check_face_size(frames[offsets[:-1]], paths[0] if paths else str(root), units, root)
     seqs = []
     for i, (subj, expr) in enumerate(zip(data["seq_subject"].tolist(), data["seq_expression"].tolist())):
         a, b = int(offsets[i]), int(offsets[i + 1])

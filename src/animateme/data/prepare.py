@@ -227,6 +227,39 @@ def _refine_radius(config: "PrepareConfig") -> int:
     return 0
 
 
+def frame_gaps(numbers: np.ndarray) -> tuple[int, int, int] | None:
+    """The first gap in a sequence's frame numbers (sorted int [T]) as (before, after, missing),
+    or None. The step is the sequence's most common one (a capture that saved every 2nd frame has
+    no gap)."""
+    n = np.asarray(numbers, np.int64)
+    if n.size < 3:
+        return None
+    d = np.diff(n)
+    vals, counts = np.unique(d, return_counts=True)
+    step = int(vals[np.argmax(counts)])
+    if step <= 0:
+        return None
+    j = np.flatnonzero(d > step)
+    if j.size == 0:
+        return None
+    i = int(j[0])
+    return int(n[i]), int(n[i + 1]), int(d[i] // step - 1 + (1 if d[i] % step else 0))
+
+
+def fill_frame_gaps(frames: np.ndarray, numbers: np.ndarray) -> np.ndarray:
+    """Frames [T,N,3] at frame numbers ``numbers`` -> frames on the uniform grid of the most common
+    step from the first to the last number, linearly interpolated across gaps (float32)."""
+    n = np.asarray(numbers, np.float64)
+    d = np.diff(n)
+    vals, counts = np.unique(d, return_counts=True)
+    step = float(vals[np.argmax(counts)])
+    grid = np.arange(n[0], n[-1] + 0.5 * step, step)
+    j = np.clip(np.searchsorted(n, grid, side="right") - 1, 0, len(n) - 2)
+    w = ((grid - n[j]) / (n[j + 1] - n[j])).reshape(-1, 1, 1)
+    f = np.asarray(frames, np.float64)
+    return (f[j] * (1.0 - w) + f[j + 1] * w).astype(np.float32)
+
+
 def resample_times(length: int, frames: int) -> np.ndarray:
     """Sample times s_k = k (length-1)/(frames-1), k = 0..frames-1 (float64 [frames])."""
     return np.linspace(0.0, float(length - 1), int(frames))
@@ -705,6 +738,7 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     prog = np.empty((total, k), dtype=np.float32)
     kept: list[tuple[Any, PreparedSequence]] = []
     skipped: list[dict] = []
+    gaps: list[dict] = []
     rot_all, trans_all, corr_all = [], [], []
     for i, seq in enumerate(seqs):
         name = f"{seq.subject}/{seq.expression}"
@@ -712,6 +746,18 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
         if frames.ndim != 3 or frames.shape[1:] != (n_vertices, 3):
             raise AnimateMeError(f"{name}: expected frames [T,{n_vertices},3], found "
                                  f"{frames.shape}")
+        nums = getattr(seq, "frame_numbers", None)
+        if nums is not None and len(nums) == frames.shape[0]:
+            gap = frame_gaps(nums)
+            if gap is not None:
+                msg = (f"{name}: frame numbers jump from {gap[0]} to {gap[1]} ({gap[2]} frame(s) missing); "
+                       "the frame numbers are used as time (frames interpolated across the gap)")
+                if config.on_degenerate == "error":
+                    raise AnimateMeError(msg + "; --on-degenerate error refuses it")
+                warnings.warn(msg, UserWarning, stacklevel=2)
+                gaps.append({"sequence": name, "from": int(gap[0]), "to": int(gap[1]), "missing": int(gap[2]),
+                             "reason": msg})
+                frames = fill_frame_gaps(frames, nums)
         try:
             ps = prepare_sequence(frames, config, name=name)
         except DegenerateSequence as exc:
@@ -771,6 +817,7 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
         "sequences_in": total,
         "animations": a,
         "skipped": skipped,
+        "frame_gaps": gaps,
         "frames": k,
         "vertices": n_vertices,
         "classes": classes,

@@ -83,13 +83,22 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     Returns the results dict.
     """
     t_start = time.perf_counter()
+    from ..utils import check_output_location, resolve_device
+
+    resolve_device(device)
+    check_output_location(out, "--out", folder=True)
     data = as_eval_data(data)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     keys = parse_methods(methods)
     bck = parse_baseline_ckpts(baseline_ckpts)
     if samples < 1:
         raise AnimateMeError(f"--samples: expected >= 1, found {samples}")
+    if max_items is not None and max_items < 1:
+        raise AnimateMeError(f"--max-items: expected >= 1, found {max_items}")
+    unused = sorted(set(bck) - set(keys))
+    if unused:
+        raise AnimateMeError(f"--baseline-ckpt {unused[0]}: expected a method listed in --methods, found it "
+                             f"missing from {', '.join(keys)}")
     tex_model = None
     if texture_ckpt is not None or texture_data is not None:
         # checked before the (long) geometry evaluation so bad texture inputs fail fast
@@ -100,7 +109,6 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
         if texture_samples < 1:
             raise AnimateMeError(f"--texture-samples: expected >= 1, found {texture_samples}")
         from ..texture.ldm import load_texture_model
-        from ..utils import resolve_device
 
         tex_model = load_texture_model(None if str(texture_ckpt) == "shipped" else texture_ckpt,
                                        device=resolve_device(device))
@@ -108,29 +116,20 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
             raise AnimateMeError(f"{texture_data}: expected a CoMA-layout dataset folder with textures, "
                                  "found no such folder")
 
-    # 1. classifier
+    # 1. every given input (checkpoints, baselines, a saved classifier) is opened and checked
+    # before the slow parts (classifier training, baseline training, sampling)
+    from .baselines import fit_mean, load_baseline, train_baseline
+
+    clf = None
     if classifier is not None and not hasattr(classifier, "predict"):
         clf = load_classifier(classifier)
         clf_src = str(classifier)
     elif classifier is not None:
         clf, clf_src = classifier, "given"
-    else:
-        cfg = classifier_config or ClassifierConfig(seed=seed)
-        clf = train_classifier(data.deformations, data.label, data.train_indices, data.classes, cfg, device=device,
-                               progress=(lambda i, t: progress("classifier", i, t)) if progress else None)
-        clf_src = "trained"
-    if clf.num_vertices != data.num_vertices or list(clf.classes) != list(data.classes):
-        raise AnimateMeError(f"classifier: expected {data.num_vertices} vertices and classes {data.classes}, "
-                             f"found {clf.num_vertices} and {list(clf.classes)}")
-    save_classifier(clf, out / "classifier.pt")
-    clf.cpu()
-    tr_pred, _ = clf.predict(data.deformations[data.train_indices])
-    clf_info = dict(asdict(clf.config), path="classifier.pt", source=clf_src,
-                    pca_dim=int(clf.pca_components.shape[0]),
-                    train_accuracy=float((tr_pred == data.label[data.train_indices]).mean() * 100))
-
-    # 2. methods
-    built: list[Method] = []
+    if clf is not None and (clf.num_vertices != data.num_vertices or list(clf.classes) != list(data.classes)):
+        raise AnimateMeError(f"{clf_src if clf_src != 'given' else 'classifier'}: expected {data.num_vertices} vertices "
+                             f"and classes {data.classes}, found {clf.num_vertices} and {list(clf.classes)}")
+    slots: list = []  # per method key: a list of built Methods, or the key of a baseline to train later
     skipped: list[dict] = []
     for key in keys:
         name = METHOD_NAMES[key]
@@ -141,36 +140,57 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
                        else "no --ckpt given")
                 skipped.append({"key": key, "name": name, "reason": why})
                 continue
-            built.append(ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device,
-                                     temperature=temperature, branch_step=branch_step))
+            ms = [ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device,
+                              temperature=temperature, branch_step=branch_step)]
             if key == "ours-varying":
-                built.extend(ours_method(path, f"ours-varying@{tau:g}", data.classes, sampler=sampler, steps=steps,
-                                         device=device, temperature=tau, branch_step=branch_step)
-                             for tau in map(float, extra_temperatures) if tau != float(temperature))
+                ms.extend(ours_method(path, f"ours-varying@{tau:g}", data.classes, sampler=sampler, steps=steps,
+                                      device=device, temperature=tau, branch_step=branch_step)
+                          for tau in map(float, extra_temperatures) if tau != float(temperature))
+            slots.append(ms)
             continue
-        from .baselines import load_baseline, train_baseline, fit_mean
-
         if key in bck:
             b = load_baseline(bck[key], device=device)
             if b.kind != key:
                 raise AnimateMeError(f"--baseline-ckpt {key}: expected a {key} checkpoint, found kind {b.kind!r}")
             _check_baseline(b, data, bck[key])
+            slots.append([from_baseline(b, key)])
         elif key == "mean":
-            b = fit_mean(data)
+            slots.append([from_baseline(fit_mean(data), key)])
         elif train_baselines:
+            slots.append(key)
+        else:
+            skipped.append({"key": key, "name": name,
+                            "reason": f"no --baseline-ckpt {key}=PATH given (train one with `animateme baseline train {key}`)"})
+
+    # 2. classifier
+    out.mkdir(parents=True, exist_ok=True)
+    if clf is None:
+        cfg = classifier_config or ClassifierConfig(seed=seed)
+        clf = train_classifier(data.deformations, data.label, data.train_indices, data.classes, cfg, device=device,
+                               progress=(lambda i, t: progress("classifier", i, t)) if progress else None)
+        clf_src = "trained"
+    save_classifier(clf, out / "classifier.pt")
+    clf.cpu()
+    tr_pred, _ = clf.predict(data.deformations[data.train_indices])
+    clf_info = dict(asdict(clf.config), path="classifier.pt", source=clf_src,
+                    pca_dim=int(clf.pca_components.shape[0]),
+                    train_accuracy=float((tr_pred == data.label[data.train_indices]).mean() * 100))
+
+    # 3. baselines to train, in --methods order
+    built: list[Method] = []
+    for slot in slots:
+        if isinstance(slot, str):
+            key = slot
             kw = {"landmarks": landmarks} if key == "mo3dgan" and landmarks is not None else {}
             p = train_baseline(key, data, out / "baselines" / key, steps=baseline_steps, seed=seed, device=device,
                                progress=(lambda st, i, t, _k=key: progress(f"train {_k}/{st}", i, t)) if progress else None,
                                **kw)
-            b = load_baseline(p, device=device)
+            built.append(from_baseline(load_baseline(p, device=device), key))
         else:
-            skipped.append({"key": key, "name": name,
-                            "reason": f"no --baseline-ckpt {key}=PATH given (train one with `animateme baseline train {key}`)"})
-            continue
-        built.append(from_baseline(b, key))
+            built.extend(slot)
     built.extend(extra_methods)
 
-    # 3. protocol + report
+    # 4. protocol + report
     results, arrays = run_evaluation(data, built, clf, samples=samples, seed=seed, progress=progress,
                                      max_items=max_items)
     results["skipped"] = skipped
