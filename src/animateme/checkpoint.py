@@ -241,6 +241,11 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
         if missing or unexpected:
             raise AnimateMeError(f"{path}: expected weights matching the stored config, found "
                                  f"missing {list(missing)[:3]} unexpected {list(unexpected)[:3]}")
+        bad = [k for k, v in state.items() if torch.is_tensor(v) and v.is_floating_point()
+               and not bool(torch.isfinite(v).all())]
+        if bad:
+            raise AnimateMeError(f"{path}: expected finite weights, found NaN or infinity in {len(bad)} tensor(s) "
+                                 f"(e.g. {bad[0]}; the training diverged: retrain with a lower --lr)")
         norm = Normalisation.from_tensors(d)
         classes = json.loads(d["classes"])
         train_cfg = json.loads(d.get("train_config", "{}"))

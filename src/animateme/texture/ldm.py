@@ -224,8 +224,15 @@ def load_autoencoder(path, device=None) -> tuple[TextureAutoencoder, UVLayout | 
     d = _load(path)
     if d.get("format") not in (AE_FORMAT, FORMAT):
         raise AnimateMeError(f"{path}: expected format {AE_FORMAT} or {FORMAT}, found {d.get('format')!r}")
-    ae = TextureAutoencoder(AEConfig.from_dict(json.loads(d["ae_config"])))
-    ae.load_state_dict(d["ae"])
+    try:
+        ae = TextureAutoencoder(AEConfig.from_dict(json.loads(d["ae_config"])))
+        ae.load_state_dict(_float32(d["ae"]))
+    except KeyError as exc:
+        raise AnimateMeError(f"{path}: expected field {exc.args[0]!r} in the autoencoder checkpoint, found none") from None
+    except (RuntimeError, ValueError, TypeError, AttributeError) as exc:
+        msg = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise AnimateMeError(f"{path}: expected an autoencoder whose weights match its stored config, found "
+                             f"a broken checkpoint ({msg})") from None
     ae.eval()
     if device is not None:
         ae.to(device)

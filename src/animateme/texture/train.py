@@ -420,9 +420,21 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     config.validate()
     if stage not in STAGES:
         raise AnimateMeError(f"stage: expected one of {', '.join(STAGES)}, found {stage!r}")
+    from ..utils import check_output_location
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(config.device)
+    check_output_location(out, "--out", folder=True)
+    ae_path = out / "autoencoder.pt"
+    pre_ae = None
+    if stage == "ldm" or (stage == "all" and resume and ae_path.is_file()):
+        if not ae_path.is_file():
+            raise AnimateMeError(f"{ae_path}: expected the autoencoder of `--stage ae` (or --stage all), found no such file")
+        pre_ae, _ = load_autoencoder(ae_path, device=device)  # a broken file fails before the data is read
+        if pre_ae.config.size != config.size:
+            raise AnimateMeError(f"{ae_path}: expected an autoencoder for {config.size}px textures, found "
+                                 f"{pre_ae.config.size}px")
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     td = texture_data or load_texture_data(data, config, texture_root=texture_root)
     t_data = time.perf_counter() - t0
@@ -430,7 +442,6 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     summary = {"format": "animateme.texture_train", "config": config.to_dict(), "data": td.stats,
                "device": str(device), "data_s": round(t_data, 2), "log": []}
     logp = out / "train_log.json"
-    ae_path = out / "autoencoder.pt"
     reuse_ae = stage == "ldm" or (stage == "all" and resume and ae_path.is_file())
     if logp.exists() and reuse_ae:
         try:
@@ -454,10 +465,7 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
         summary["autoencoder"] = str(ae_path)
         write_json_atomic(logp, summary)          # the autoencoder's log survives an interrupted LDM
     else:
-        ae, _ = load_autoencoder(ae_path, device=device)
-        if ae.config.size != config.size:
-            raise AnimateMeError(f"{ae_path}: expected an autoencoder for {config.size}px textures, found "
-                                 f"{ae.config.size}px")
+        ae = pre_ae
     if stage in ("all", "ldm"):
         t2 = time.perf_counter()
         A, K = td.textures.shape[:2]
