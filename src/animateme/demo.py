@@ -40,6 +40,11 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
     check_output_dir(final, overwrite=overwrite)
     t0 = time.perf_counter()
     model = load_checkpoint(checkpoint, device)
+    if texture and texture_checkpoint is not None and isinstance(texture_checkpoint, (str, Path)):
+        from .texture.ldm import load_texture_model
+
+        # an explicit texture model is opened before the geometry animations (a bad one fails at once)
+        texture_checkpoint = load_texture_model(texture_checkpoint, device=model.device)
     with output_dir(final, overwrite=overwrite) as stage:
         summary = _run_demo(stage, final, model, expressions, samples, frames, sampler, steps, seed, checkpoint,
                             render_size, texture, texture_checkpoint, log)

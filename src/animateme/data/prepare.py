@@ -51,6 +51,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..utils import dumps_json
+
 from ..errors import AnimateMeError
 from ..utils import from_known_fields, save_npz_atomic, write_json_atomic
 from .align import align_sequence, weighted_kabsch
@@ -549,8 +551,8 @@ class PreparedDataset:
         arrays.update(
             format=np.array(FORMAT_NAME),
             format_version=np.array(FORMAT_VERSION, dtype=np.int64),
-            config_json=np.array(json.dumps(self.config.to_dict())),
-            stats_json=np.array(json.dumps(self.stats, default=_json_default)),
+            config_json=np.array(dumps_json(self.config.to_dict())),
+            stats_json=np.array(dumps_json(self.stats)),
             neutral=np.ascontiguousarray(self.neutral, dtype=np.float32),
             deformations=np.ascontiguousarray(self.deformations, dtype=np.float32),
             progression=np.asarray(self.progression, dtype=np.float32),

@@ -34,6 +34,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ..utils import dumps_json
 import torch
 from torch import nn
 
@@ -207,7 +209,7 @@ def save_autoencoder(path, ae: TextureAutoencoder, layout: UVLayout | None = Non
     """Stage-1 checkpoint: the autoencoder (+ layout)."""
 
     obj = {"format": AE_FORMAT, "version": VERSION, "ae_config": json.dumps(ae.config.to_dict()),
-           "ae": _state(ae), "metadata": json.dumps(metadata or {}, default=_json_default)}
+           "ae": _state(ae), "metadata": dumps_json(metadata or {})}
     if layout is not None:
         obj.update(layout.to_torch())
         obj["uv_method"] = layout.method
@@ -247,10 +249,10 @@ def save_texture_checkpoint(path, ae: TextureAutoencoder, denoiser: TextureDenoi
 
     obj = {"format": FORMAT, "version": VERSION,
            "ae_config": json.dumps(ae.config.to_dict()), "ldm_config": json.dumps(denoiser.config.to_dict()),
-           "train_config": json.dumps(train_config or {}, default=_json_default),
+           "train_config": dumps_json(train_config or {}),
            "schedule": json.dumps(schedule.to_dict()), "classes": json.dumps(list(classes)),
            "ae": _state(ae), "ldm": _state(denoiser), "uv_method": layout.method,
-           "metadata": json.dumps(metadata or {}, default=_json_default)}
+           "metadata": dumps_json(metadata or {})}
     obj.update(layout.to_torch())
     path = Path(path)
     save_torch_atomic(path, obj)
@@ -313,7 +315,7 @@ def export_texture_model(ckpt, path, half: bool = True) -> Path:
     meta = json.loads(d.get("metadata", "{}"))
     meta["exported_from"] = Path(ckpt).name
     meta["weights_dtype"] = "float16" if half else "float32"
-    out["metadata"] = json.dumps(meta, default=_json_default)
+    out["metadata"] = dumps_json(meta)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_torch_atomic(path, out)

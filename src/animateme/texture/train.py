@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import AnimateMeError
-from ..utils import from_known_fields
+from ..utils import dumps_json, from_known_fields
 
 __all__ = ["TextureTrainConfig", "TextureData", "load_texture_data", "train_texture", "train_denoiser"]
 
@@ -296,7 +296,7 @@ def _save_ldm_state(path, step, den, ema, opt, rng, log, cfg) -> None:
         "model": {k: v.detach().cpu().clone() for k, v in den.state_dict().items()},
         "ema": {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()},
         "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
-        "numpy_rng": json.dumps(rng.bit_generator.state), "log": json.dumps(log)})
+        "numpy_rng": json.dumps(rng.bit_generator.state), "log": dumps_json(log)})
 
 
 def _load_ldm_state(path, cfg) -> dict:
