@@ -84,7 +84,7 @@ def parse_expression(spec: str | Mapping[str, float], classes: Sequence[str]) ->
             name, eq, w = part.partition("=")
             name = name.strip()
             if eq and not w.strip():
-                raise AnimateMeError(f"expression: expected a weight after {name!r}= (e.g. {name}=0.5), found nothing")
+                raise AnimateMeError(f"expression: expected a weight after '{name}=' (e.g. {name}=0.5), found nothing")
             try:
                 val = float(w) if eq else 1.0
             except ValueError:
@@ -172,16 +172,15 @@ def mesh_size(v: np.ndarray) -> float:
 def check_units(v: np.ndarray, template, source: str, units: str = "m") -> None:
     """Refuse a neutral whose size does not fit the template's, naming the likely unit."""
     ref = mesh_size(template.vertices)
-    size = mesh_size(v)
     if ref <= 0:
         return
-    r = size / ref
+    raw = mesh_size(v)  # in the file's own units
+    r = raw * UNITS[units] / ref
     lo, hi = SIZE_RATIO_RANGE
     if lo <= r <= hi:
         return
     given = f" (read as {units}, --units {units})" if units != "m" else ""
     # the unit that brings the size closest to the template's (file values x UNITS[name] = metres)
-    raw = size / UNITS[units]
     best = min(UNITS, key=lambda n: abs(np.log(max(UNITS[n] * raw, 1e-30) / ref)))
     names = {"m": "metres", "cm": "centimetres", "mm": "millimetres"}
     hint = ""
