@@ -19,7 +19,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/animateme demo --out demo_out
+	$(BIN)/animateme demo --out demo_out --overwrite
 
 test: $(STAMP)
 	$(BIN)/python -m pytest tests

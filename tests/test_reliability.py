@@ -480,9 +480,16 @@ def test_prepare_frame_gaps_use_frame_numbers_as_time(tmp_path, capsys):
     i = full.names.index(name)
     # filled on the frame-number time axis, the prepared animation matches the full capture's
     # (closer than the frames concatenated across the gap, which moved the apex)
+    from animateme.data.prepare import prepare_sequence
+
+    raw = read_dataset(root, cache=False)
+    seq = next(q for q in raw.sequences if f"{q.subject}/{q.expression}" == name)
+    naive = prepare_sequence(seq.frames, cfg, name)  # the frames as if consecutive
     scale = np.abs(full.deformations[i]).max()
     err_gap = np.abs(gap.deformations[i] - full.deformations[i]).max()
-    assert abs(int(gap.apex_frame[i]) - int(full.apex_frame[i])) <= 1 and err_gap < 0.15 * scale
+    err_naive = np.abs(naive.deformations - full.deformations[i]).max()
+    assert gap.apex_frame[i] == full.apex_frame[i] == 12 and naive.apex_frame == 7  # measured: 12, 12, 7
+    assert err_gap < 0.2 * scale and err_naive > 2.5 * err_gap  # measured: 0.145 vs 0.503 of the apex
     code, out, err = run(["data", "prepare", root, "--out", tmp_path / "p.npz", "--frames", "12",
                           "--on-degenerate", "error"], capsys)
     assert_one_line(code, err, name, "frame numbers jump from 7 to 13", "--on-degenerate error")
