@@ -229,10 +229,11 @@ def check_faces(faces: np.ndarray, template, source: str) -> None:
     flipped = _canonical_faces(f[:, ::-1])
     if flipped.shape == b.shape and np.array_equal(flipped, b):
         return  # every triangle reversed: same surface, other winding (we write the template's)
-    ta = {tuple(x) for x in a.tolist()}
-    tb = {tuple(x) for x in b.tolist()}
+    from collections import Counter
+
+    extra = Counter(map(tuple, a.tolist())) - Counter(map(tuple, b.tolist()))
     raise AnimateMeError(f"{source}: expected the model template's {tf.shape[0]} triangles, found {f.shape[0]} of "
-                         f"which {len(ta - tb)} are not the template's (another mesh topology; "
+                         f"which {sum(extra.values())} are not the template's (another mesh topology; "
                          "re-export with the template's vertex order and faces)")
 
 
@@ -421,7 +422,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         raise AnimateMeError(f"frames: expected an integer in 2..1000, found {frames}")
     intensity = check_number(intensity, "intensity", 0.0, 1.0)
     samples = check_number(samples, "samples", 1, 10000, integer=True)
-    seed = check_number(seed, "seed", 0, 2 ** 63 - 1, integer=True)
+    seed = check_number(seed, "seed", 0, None, integer=True)
     eta = check_number(eta, "eta", 0.0, 1.0)
     check_temperature(temperature)
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)

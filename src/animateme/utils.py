@@ -202,20 +202,26 @@ def check_number(value, flag: str, lo=None, hi=None, *, integer: bool = False, l
     AnimateMeError naming ``flag``. Returns it (int when ``integer``)."""
     from .errors import AnimateMeError
 
-    rng = ("" if lo is None and hi is None else
-           f" in {'(' if lo_open else '['}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}]")
+    if lo is None and hi is None:
+        rng = ""
+    elif hi is None:
+        rng = f" {'>' if lo_open else '>='} {lo:g}"
+    else:
+        rng = f" in {'(' if lo_open else '['}{'-inf' if lo is None else f'{lo:g}'}, {hi:g}]"
     what = ("an integer" if integer else "a finite number") + rng
     if isinstance(value, bool):
         raise AnimateMeError(f"{flag}: expected {what}, found {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise AnimateMeError(f"{flag}: expected {what}, found {value!r}") from None
-    if not math.isfinite(v) or (integer and v != int(v)):
-        raise AnimateMeError(f"{flag}: expected {what}, found {value!r}")
+    if integer and isinstance(value, (int, np.integer)):
+        v = int(value)
+    else:
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise AnimateMeError(f"{flag}: expected {what}, found {value!r}") from None
+        if not math.isfinite(v) or (integer and v != int(v)):
+            raise AnimateMeError(f"{flag}: expected {what}, found {value!r}")
     if (lo is not None and (v <= lo if lo_open else v < lo)) or (hi is not None and v > hi):
-        raise AnimateMeError(f"{flag}: expected {what}, found {value:g}" if not integer else
-                             f"{flag}: expected {what}, found {int(v)}")
+        raise AnimateMeError(f"{flag}: expected {what}, found {int(v) if integer else f'{v:g}'}")
     return int(v) if integer else v
 
 
@@ -289,7 +295,8 @@ def check_output_dir(out: str | os.PathLike, *, overwrite: bool = False, flag: s
     if out.is_dir():
         entries = [e for e in out.iterdir()]
         if entries and not overwrite:
-            raise AnimateMeError(f"{flag} {out}: expected a new or empty folder, found {len(entries)} entries "
+            raise AnimateMeError(f"{flag} {out}: expected a new or empty folder, found {len(entries)} "
+                                 f"{'entry' if len(entries) == 1 else 'entries'} "
                                  "(pass --overwrite to replace it with this run's outputs, or choose another folder)")
         if entries:
             r = out.resolve()
@@ -404,10 +411,30 @@ def load_torch_safe(path: str | os.PathLike, what: str, formats=None, map_locati
     path = Path(path)
     if not path.is_file():
         raise AnimateMeError(f"{path}: expected {what}, found no such file")
+    import zipfile
+
+    try:
+        if not zipfile.is_zipfile(path):  # torch.save writes a zip archive (old versions: a pickle)
+            with open(path, "rb") as fh:
+                head = fh.read(4)
+            if head.startswith(b"PK"):
+                raise AnimateMeError(f"{path}: expected {what} (torch.save, weights_only), found unreadable data "
+                                     "(a truncated or damaged zip archive)")
+            if not head.startswith(b"\x80"):
+                raise AnimateMeError(f"{path}: expected {what} (torch.save, weights_only), found unreadable data "
+                                     f"(not a torch.save file: {len(head) and 'starts with ' + repr(head) or 'empty'})")
+    except OSError as exc:
+        raise AnimateMeError(f"{path}: expected {what}, found an unreadable file ({os_reason(exc)})") from None
     try:
         d = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch/pickle raise many kinds for foreign data
-        msg = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        text = str(exc).strip()
+        if "Weights only load failed" in text:
+            msg = "it holds Python objects other than tensors and plain values, which are never unpickled"
+        elif "zip archive" in text or "central directory" in text or "failed finding" in text:
+            msg = "not a complete torch.save zip archive: truncated or another kind of file"
+        else:
+            msg = text.splitlines()[0][:120] if text else type(exc).__name__
         raise AnimateMeError(f"{path}: expected {what} (torch.save, weights_only), "
                              f"found unreadable data ({msg})") from None
     if formats is not None and (not isinstance(d, dict) or d.get("format") not in tuple(formats)):

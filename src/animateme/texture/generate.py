@@ -243,7 +243,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     if bad:
         raise AnimateMeError(f"formats: expected some of {', '.join(FORMATS)}, found {', '.join(sorted(bad))}")
     eta = check_number(eta, "eta", 0.0, 1.0)
-    seed = check_number(seed, "seed", 0, 2 ** 63 - 1, integer=True)
+    seed = check_number(seed, "seed", 0, None, integer=True)
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
     fps = check_number(fps, "fps", 1, 240, integer=True)
     if out is not None:
