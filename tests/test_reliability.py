@@ -433,6 +433,9 @@ def test_landmarks_and_side_inputs_table(env, tmp_path, capsys):
     ae_run = tmp_path / "tex_run"
     ae_run.mkdir()
     (ae_run / "autoencoder.pt").write_bytes(b"PK\x03\x04 broken")
+    ae_run2 = tmp_path / "tex_run2"  # a readable file whose weights do not fit its config
+    save_torch_atomic(ae_run2 / "autoencoder.pt", {"format": "animateme.texture_ae", "version": 1,
+                                                  "ae_config": json.dumps({"size": 64}), "ae": {"w": torch.zeros(2)}})
     bl = ["baseline", "train", "mo3dgan", "--data", tmp_path / "missing.npz", "--out", tmp_path / "b"]
     cases = [
         (bl + ["--landmarks", obj], [str(obj), "unreadable"]),
@@ -446,7 +449,9 @@ def test_landmarks_and_side_inputs_table(env, tmp_path, capsys):
         (["generate-texture", "--animation", trunc, "--out", tmp_path / "t"], [str(trunc), "unreadable"]),
         (["generate-texture", "--animation", npz, "--out", tmp_path / "t", "--device", "nope"], ["--device"]),
         (["train-texture", "--data", tmp_path / "nodata", "--out", ae_run, "--resume"],
-         [str(ae_run / "autoencoder.pt"), "expected a texture checkpoint"]),
+         [str(ae_run / "autoencoder.pt"), "expected a texture checkpoint", "truncated or damaged zip archive"]),
+        (["train-texture", "--data", tmp_path / "nodata", "--out", ae_run2, "--resume", "--size", "64"],
+         [str(ae_run2 / "autoencoder.pt"), "expected an autoencoder whose weights match its stored config"]),
         (["train-texture", "--data", tmp_path / "nodata", "--out", ae_run, "--threads", "-1"], ["--threads"]),
         (["train-texture", "--data", tmp_path / "nodata", "--out", ae_run, "--device", "cuda:abc"], ["--device"]),
         (["demo", "--out", tmp_path / "d", "--texture-ckpt", tmp_path / "missing_tex.pt"],
