@@ -158,9 +158,12 @@ class TrainConfig:
 
         p = Path(path)
         d = read_toml(p, table="train")  # a [train] table is allowed too
+        from .utils import check_field_types
+
         try:
             cfg = cls.from_dict(d)
-            cfg.validate()
+            check_field_types(cfg, "train config")  # value ranges are checked after the flags (validate)
+            check_field_types(cfg.model, "train config model")
         except AnimateMeError as exc:
             raise AnimateMeError(f"{p}: {exc}") from exc
         except (TypeError, ValueError) as exc:
