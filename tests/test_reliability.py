@@ -511,3 +511,20 @@ def test_prepare_frame_gaps_use_frame_numbers_as_time(tmp_path, capsys):
     code, out, err = run(["data", "prepare", mm, "--out", tmp_path / "m.npz"], capsys)
     assert_one_line(code, err, "expected face meshes about 0.05-1.5 m across", "pass --units mm")
     assert not (tmp_path / "m.npz").exists()
+
+
+def test_full_disk_during_a_checkpoint_write_is_named_and_leaves_nothing(env, tmp_path, monkeypatch, capsys):
+    """torch's zip writer reports a full disk as 'unexpected pos ...': the line says what happened."""
+    import shutil as _shutil
+    from collections import namedtuple
+
+    def failing_save(obj, f, *a, **k):
+        Path(f).write_bytes(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 128 vs 0")
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(torch, "save", failing_save)
+    monkeypatch.setattr(_shutil, "disk_usage", lambda p: usage(300 * 1024, 300 * 1024, 0))
+    code, _, err = run(["export-model", env["ckpt"], tmp_path / "m.pt"], capsys)
+    assert_one_line(code, err, f"{tmp_path / 'm.pt'}: cannot write (No space left on device: 0 KB free)")
+    assert list(tmp_path.iterdir()) == []

@@ -392,8 +392,17 @@ def save_torch_atomic(path: str | os.PathLike, payload: dict) -> Path:
     with atomic_path(path) as tmp:
         try:
             torch.save(payload, tmp)
-        except RuntimeError as exc:  # torch's zip writer reports a full disk as a RuntimeError
-            msg = str(exc).strip().splitlines()[-1][-120:] if str(exc).strip() else type(exc).__name__
+        except RuntimeError as exc:  # torch's zip writer reports a full disk as an obscure RuntimeError
+            import shutil
+
+            try:
+                free = shutil.disk_usage(path.parent).free
+            except OSError:
+                free = None
+            if free is not None and free < 4 * 2 ** 20:
+                msg = f"No space left on device: {free // 1024} KB free"
+            else:
+                msg = str(exc).strip().splitlines()[-1][-120:] if str(exc).strip() else type(exc).__name__
             raise AnimateMeError(f"{path}: cannot write ({msg})") from None
     return path
 
