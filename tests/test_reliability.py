@@ -312,16 +312,20 @@ def test_stale_staging_and_temp_files_of_killed_runs_are_removed(env, tmp_path, 
     stale_stage = tmp_path / f".o.staging-{pid}-abc123"
     stale_stage.mkdir()
     (stale_stage / "animation.npz").write_bytes(b"x" * 1000)
+    fresh = tmp_path / f".o.staging-{pid}-fresh1"  # too recent: maybe a writer we cannot see; kept
+    fresh.mkdir()
+    os.utime(stale_stage, (1e9, 1e9))
     alive = tmp_path / f".o.staging-{os.getpid()}-zzz"  # this process's own: kept
     alive.mkdir()
     code, _, err = run(gen_args(env, tmp_path / "o"), capsys)
     assert code == 0, err
-    assert not stale_stage.exists() and alive.exists()
+    assert not stale_stage.exists() and alive.exists() and fresh.exists()
     # a training run removes the checkpoint temporaries a SIGKILL left in its folder
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     tmp = run_dir / f".checkpoint.{pid}.k2j4h5g6.tmp.pt"
     tmp.write_bytes(b"y" * 4096)
+    os.utime(tmp, (1e9, 1e9))
     cfg = TrainConfig(steps=2, batch_size=4, log_every=1, checkpoint_every=0, warmup_steps=1, threads=1, model=SMALL)
     train(env["ds"], run_dir, cfg, progress=False)
     assert not tmp.exists() and (run_dir / "checkpoint.pt").is_file()

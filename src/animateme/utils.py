@@ -72,19 +72,31 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_temps(folder: str | os.PathLike) -> list[Path]:
+STALE_TEMP_AGE_S = 60.0
+
+
+def remove_stale_temps(folder: str | os.PathLike, min_age_s: float = STALE_TEMP_AGE_S) -> list[Path]:
     """Remove the temporaries of :func:`atomic_path` and :func:`output_dir` in ``folder`` whose
-    process no longer runs (left by a SIGKILL or a power cut). Returns what was removed."""
+    process no longer runs (left by a SIGKILL or a power cut) and that are at least ``min_age_s``
+    old (a writer in another PID namespace, e.g. another container on a shared folder, is not
+    visible to this one). Returns what was removed."""
     import shutil
+    import time as _time
 
     removed = []
     try:
         entries = list(Path(folder).iterdir())
     except OSError:
         return removed
+    now = _time.time()
     for e in entries:
         m = _TEMP_RE.match(e.name) or _STAGE_RE.match(e.name)
         if not m or pid_alive(int(m.group(1))):
+            continue
+        try:
+            if now - e.lstat().st_mtime < min_age_s:
+                continue
+        except OSError:
             continue
         try:
             if e.is_dir() and not e.is_symlink():
