@@ -417,6 +417,12 @@ def test_evaluate_opens_every_input_before_training_the_classifier(env, tmp_path
         code, _, err = run(argv, capsys)  # a 100000-step classifier would take minutes: it never starts
         assert_one_line(code, err, *needles)
         assert not (out / "classifier.pt").exists()
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    code, _, err = run(["evaluate", "--data", env["data"], "--out", a_file / "report"], capsys)
+    assert_one_line(code, err, f"--out {a_file / 'report'}: expected a folder path, found that {a_file} is a file")
+    code, _, err = run(["data", "prepare", tmp_path, "--out", tmp_path], capsys)
+    assert_one_line(code, err, f"--out {tmp_path}: expected a file path, found a folder")
 
 
 def test_landmarks_and_side_inputs_table(env, tmp_path, capsys):
