@@ -129,10 +129,19 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
     write_text_atomic(path, dumps_json(obj, indent=2) + "\n")
 
 
-def dumps_json(obj: Any, **kw) -> str:
+def dumps_json(obj: Any, default=None, **kw) -> str:
     """``json.dumps`` that always writes strict JSON: NaN and infinities become null (JSON has no
-    such numbers; Python's default writes ``NaN``, which other readers reject)."""
-    return json.dumps(_finite_json(obj), allow_nan=False, default=_json_default, **kw)
+    such numbers; Python's default writes ``NaN``, which other readers reject). ``default``: for
+    other objects (after numpy scalars/arrays and paths)."""
+    def fallback(o):
+        try:
+            return _json_default(o)
+        except TypeError:
+            if default is None:
+                raise
+            return default(o)
+
+    return json.dumps(_finite_json(obj), allow_nan=False, default=fallback, **kw)
 
 
 def _finite_json(o: Any) -> Any:

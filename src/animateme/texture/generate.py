@@ -372,6 +372,6 @@ def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", 
                     files[ext] = [f"preview_textured.{ext}"]
         from ..utils import dumps_json
 
-        (stage / "texture_metadata.json").write_text(dumps_json(res.metadata, indent=2) + "\n")
+        (stage / "texture_metadata.json").write_text(dumps_json(res.metadata, indent=2, default=str) + "\n")
         files["metadata"] = ["texture_metadata.json"]
     return files
