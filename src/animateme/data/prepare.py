@@ -54,6 +54,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..utils import dumps_json
+
 from ..errors import AnimateMeError
 from ..utils import from_known_fields, save_npz_atomic, write_json_atomic
 from .align import align_sequence, weighted_kabsch
@@ -240,6 +242,39 @@ def _refine_radius(config: "PrepareConfig") -> int:
     if config.smoothing == "savgol":
         return int(config.savgol_window) // 2
     return 0
+
+
+def frame_gaps(numbers: np.ndarray) -> tuple[int, int, int] | None:
+    """The first gap in a sequence's frame numbers (sorted int [T]) as (before, after, missing),
+    or None. The step is the sequence's most common one (a capture that saved every 2nd frame has
+    no gap)."""
+    n = np.asarray(numbers, np.int64)
+    if n.size < 3:
+        return None
+    d = np.diff(n)
+    vals, counts = np.unique(d, return_counts=True)
+    step = int(vals[np.argmax(counts)])
+    if step <= 0:
+        return None
+    j = np.flatnonzero(d > step)
+    if j.size == 0:
+        return None
+    i = int(j[0])
+    return int(n[i]), int(n[i + 1]), int(d[i] // step - 1 + (1 if d[i] % step else 0))
+
+
+def fill_frame_gaps(frames: np.ndarray, numbers: np.ndarray) -> np.ndarray:
+    """Frames [T,N,3] at frame numbers ``numbers`` -> frames on the uniform grid of the most common
+    step from the first to the last number, linearly interpolated across gaps (float32)."""
+    n = np.asarray(numbers, np.float64)
+    d = np.diff(n)
+    vals, counts = np.unique(d, return_counts=True)
+    step = float(vals[np.argmax(counts)])
+    grid = np.arange(n[0], n[-1] + 0.5 * step, step)
+    j = np.clip(np.searchsorted(n, grid, side="right") - 1, 0, len(n) - 2)
+    w = ((grid - n[j]) / (n[j + 1] - n[j])).reshape(-1, 1, 1)
+    f = np.asarray(frames, np.float64)
+    return (f[j] * (1.0 - w) + f[j + 1] * w).astype(np.float32)
 
 
 def resample_times(length: int, frames: int) -> np.ndarray:
@@ -599,8 +634,8 @@ class PreparedDataset:
         arrays.update(
             format=np.array(FORMAT_NAME),
             format_version=np.array(FORMAT_VERSION, dtype=np.int64),
-            config_json=np.array(json.dumps(self.config.to_dict())),
-            stats_json=np.array(json.dumps(self.stats, default=_json_default)),
+            config_json=np.array(dumps_json(self.config.to_dict())),
+            stats_json=np.array(dumps_json(self.stats)),
             neutral=np.ascontiguousarray(self.neutral, dtype=np.float32),
             deformations=np.ascontiguousarray(self.deformations, dtype=np.float32),
             progression=np.asarray(self.progression, dtype=np.float32),
@@ -788,6 +823,7 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     prog = np.empty((total, k), dtype=np.float32)
     kept: list[tuple[Any, PreparedSequence]] = []
     skipped: list[dict] = []
+    gaps: list[dict] = []
     rot_all, trans_all, corr_all = [], [], []
     for i, seq in enumerate(seqs):
         name = f"{seq.subject}/{seq.expression}"
@@ -795,6 +831,18 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
         if frames.ndim != 3 or frames.shape[1:] != (n_vertices, 3):
             raise AnimateMeError(f"{name}: expected frames [T,{n_vertices},3], found "
                                  f"{frames.shape}")
+        nums = getattr(seq, "frame_numbers", None)
+        if nums is not None and len(nums) == frames.shape[0]:
+            gap = frame_gaps(nums)
+            if gap is not None:
+                msg = (f"{name}: frame numbers jump from {gap[0]} to {gap[1]} ({gap[2]} frame(s) missing); "
+                       "the frame numbers are used as time (frames interpolated across the gap)")
+                if config.on_degenerate == "error":
+                    raise AnimateMeError(msg + "; --on-degenerate error refuses it")
+                warnings.warn(msg, UserWarning, stacklevel=2)
+                gaps.append({"sequence": name, "from": int(gap[0]), "to": int(gap[1]), "missing": int(gap[2]),
+                             "reason": msg})
+                frames = fill_frame_gaps(frames, nums)
         try:
             ps = prepare_sequence(frames, config, name=name)
         except DegenerateSequence as exc:
@@ -854,6 +902,7 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
         "sequences_in": total,
         "animations": a,
         "skipped": skipped,
+        "frame_gaps": gaps,
         "frames": k,
         "vertices": n_vertices,
         "classes": classes,

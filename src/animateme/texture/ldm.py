@@ -34,6 +34,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ..utils import dumps_json
 import torch
 from torch import nn
 
@@ -207,7 +209,7 @@ def save_autoencoder(path, ae: TextureAutoencoder, layout: UVLayout | None = Non
     """Stage-1 checkpoint: the autoencoder (+ layout)."""
 
     obj = {"format": AE_FORMAT, "version": VERSION, "ae_config": json.dumps(ae.config.to_dict()),
-           "ae": _state(ae), "metadata": json.dumps(metadata or {}, default=_json_default)}
+           "ae": _state(ae), "metadata": dumps_json(metadata or {})}
     if layout is not None:
         obj.update(layout.to_torch())
         obj["uv_method"] = layout.method
@@ -224,8 +226,15 @@ def load_autoencoder(path, device=None) -> tuple[TextureAutoencoder, UVLayout | 
     d = _load(path)
     if d.get("format") not in (AE_FORMAT, FORMAT):
         raise AnimateMeError(f"{path}: expected format {AE_FORMAT} or {FORMAT}, found {d.get('format')!r}")
-    ae = TextureAutoencoder(AEConfig.from_dict(json.loads(d["ae_config"])))
-    ae.load_state_dict(d["ae"])
+    try:
+        ae = TextureAutoencoder(AEConfig.from_dict(json.loads(d["ae_config"])))
+        ae.load_state_dict(_float32(d["ae"]))
+    except KeyError as exc:
+        raise AnimateMeError(f"{path}: expected field {exc.args[0]!r} in the autoencoder checkpoint, found none") from None
+    except (RuntimeError, ValueError, TypeError, AttributeError) as exc:
+        msg = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise AnimateMeError(f"{path}: expected an autoencoder whose weights match its stored config, found "
+                             f"a broken checkpoint ({msg})") from None
     ae.eval()
     if device is not None:
         ae.to(device)
@@ -240,10 +249,10 @@ def save_texture_checkpoint(path, ae: TextureAutoencoder, denoiser: TextureDenoi
 
     obj = {"format": FORMAT, "version": VERSION,
            "ae_config": json.dumps(ae.config.to_dict()), "ldm_config": json.dumps(denoiser.config.to_dict()),
-           "train_config": json.dumps(train_config or {}, default=_json_default),
+           "train_config": dumps_json(train_config or {}),
            "schedule": json.dumps(schedule.to_dict()), "classes": json.dumps(list(classes)),
            "ae": _state(ae), "ldm": _state(denoiser), "uv_method": layout.method,
-           "metadata": json.dumps(metadata or {}, default=_json_default)}
+           "metadata": dumps_json(metadata or {})}
     obj.update(layout.to_torch())
     path = Path(path)
     save_torch_atomic(path, obj)
@@ -306,7 +315,7 @@ def export_texture_model(ckpt, path, half: bool = True) -> Path:
     meta = json.loads(d.get("metadata", "{}"))
     meta["exported_from"] = Path(ckpt).name
     meta["weights_dtype"] = "float16" if half else "float32"
-    out["metadata"] = json.dumps(meta, default=_json_default)
+    out["metadata"] = dumps_json(meta)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_torch_atomic(path, out)

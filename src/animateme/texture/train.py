@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import AnimateMeError
-from ..utils import from_known_fields
+from ..utils import dumps_json, from_known_fields
 
 __all__ = ["TextureTrainConfig", "TextureData", "load_texture_data", "train_texture", "train_denoiser"]
 
@@ -86,6 +86,9 @@ class TextureTrainConfig:
         def bad(name, expected):
             raise AnimateMeError(f"TextureTrainConfig.{name}: expected {expected}, found {getattr(self, name)!r}")
 
+        from ..utils import check_field_types
+
+        check_field_types(self, "TextureTrainConfig")
         s = int(self.size)
         if s < 8 or s & (s - 1):
             bad("size", "a power of two >= 8 (128 default, 256 an option)")
@@ -293,7 +296,7 @@ def _save_ldm_state(path, step, den, ema, opt, rng, log, cfg) -> None:
         "model": {k: v.detach().cpu().clone() for k, v in den.state_dict().items()},
         "ema": {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()},
         "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
-        "numpy_rng": json.dumps(rng.bit_generator.state), "log": json.dumps(log)})
+        "numpy_rng": json.dumps(rng.bit_generator.state), "log": dumps_json(log)})
 
 
 def _load_ldm_state(path, cfg) -> dict:
@@ -417,9 +420,21 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     config.validate()
     if stage not in STAGES:
         raise AnimateMeError(f"stage: expected one of {', '.join(STAGES)}, found {stage!r}")
+    from ..utils import check_output_location
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(config.device)
+    check_output_location(out, "--out", folder=True)
+    ae_path = out / "autoencoder.pt"
+    pre_ae = None
+    if stage == "ldm" or (stage == "all" and resume and ae_path.is_file()):
+        if not ae_path.is_file():
+            raise AnimateMeError(f"{ae_path}: expected the autoencoder of `--stage ae` (or --stage all), found no such file")
+        pre_ae, _ = load_autoencoder(ae_path, device=device)  # a broken file fails before the data is read
+        if pre_ae.config.size != config.size:
+            raise AnimateMeError(f"{ae_path}: expected an autoencoder for {config.size}px textures, found "
+                                 f"{pre_ae.config.size}px")
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     td = texture_data or load_texture_data(data, config, texture_root=texture_root)
     t_data = time.perf_counter() - t0
@@ -427,7 +442,6 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     summary = {"format": "animateme.texture_train", "config": config.to_dict(), "data": td.stats,
                "device": str(device), "data_s": round(t_data, 2), "log": []}
     logp = out / "train_log.json"
-    ae_path = out / "autoencoder.pt"
     reuse_ae = stage == "ldm" or (stage == "all" and resume and ae_path.is_file())
     if logp.exists() and reuse_ae:
         try:
@@ -451,10 +465,7 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
         summary["autoencoder"] = str(ae_path)
         write_json_atomic(logp, summary)          # the autoencoder's log survives an interrupted LDM
     else:
-        ae, _ = load_autoencoder(ae_path, device=device)
-        if ae.config.size != config.size:
-            raise AnimateMeError(f"{ae_path}: expected an autoencoder for {config.size}px textures, found "
-                                 f"{ae.config.size}px")
+        ae = pre_ae
     if stage in ("all", "ldm"):
         t2 = time.perf_counter()
         A, K = td.textures.shape[:2]
