@@ -481,8 +481,10 @@ def test_prepare_frame_gaps_use_frame_numbers_as_time(tmp_path, capsys):
     from animateme.data.synthetic import synthesize_dataset
 
     root = tmp_path / "synth"
-    synthesize_dataset(root, subjects=2, seed=1, vertices=300, expressions=["high_smile"], frames=30)
-    cfg = PrepareConfig(frames=12, test_subjects=None, test_fraction=0.5)
+    synthesize_dataset(root, subjects=2, seed=1, vertices=300, expressions=["high_smile"], frames=30,
+                       variation="easy")
+    # evenly spaced resampling: the time axis alone decides where the K frames fall
+    cfg = PrepareConfig(frames=12, test_subjects=None, test_fraction=0.5, resample="linear", neutral_hold=0.0)
     full = prepare_dataset(read_dataset(root, cache=False), cfg)
     seq_dir = sorted(p for p in root.iterdir() if p.is_dir())[0] / "high_smile"
     files = sorted(seq_dir.glob("*.ply"))
