@@ -276,13 +276,9 @@ def test_ours_end_to_end_with_a_tiny_checkpoint(data, clf, tmp_path):
                       model=DenoiserConfig(channels=(8, 8, 8), encoder_convs=(1, 1, 1), decoder_convs=(1, 1, 1),
                                            signal_dim=3, identity_encoder=False))
     ckpt = train(data.to_prepared(), tmp_path / "run", cfg, progress=False)
-    try:
-        generate(data.neutral[0], data.classes[0], 1.0, frames=data.num_frames, samples=1, sampler="ddim",
-                 steps=2, checkpoint=ckpt)
-    except AnimateMeError:
-        raise
-    except Exception as exc:  # the generate module is not usable yet
-        pytest.skip(f"animateme.generation.generate fails on a tiny checkpoint: {type(exc).__name__}: {exc}")
+    one = generate(data.neutral[0], data.classes[0], 1.0, frames=data.num_frames, samples=1, sampler="ddim",
+                   steps=2, checkpoint=ckpt)
+    assert one.animations.shape == (1, data.num_frames, data.num_vertices, 3)
     res = evaluate(data, tmp_path / "rep", ckpt=ckpt, local_ckpt=ckpt, methods="ours-extreme,ours-varying,ours-local",
                    samples=2, sampler="ddim", steps=3, classifier=clf, max_items=3, extra_temperatures=(0.0,))
     rows = {r["key"]: r for r in res["rows"]}
@@ -316,3 +312,49 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys):
             main(["evaluate", "--data", str(tmp_path / "missing.npz"), flag, value])
         err = capsys.readouterr().err.strip()
         assert e.value.code == 2 and needle in err and "\n" not in err  # checked before the data is read
+
+
+def test_training_mean_signal_intervals_and_paired_ratios(data, clf, tmp_path):
+    """The "training-mean" row gets each class's training mean progression and extremeness (nothing
+    from the held-out animation); rows carry bootstrap intervals and paired ratios to mean
+    interpolation; the report shows them; the training-subject gap is measured."""
+    from animateme.evaluate.pipeline import evaluate
+
+    mean = fit_mean(data)
+    seen = []
+
+    def fn(neutral, label, progression, intensity, n, seed):
+        seen.append((int(label), np.array(progression), float(intensity)))
+        return np.repeat(mean.means[label][None], n, 0)     # exactly mean interpolation
+
+    tm = Method("tm", "Training-mean copy", fn, stochastic=False, intensity="training-mean")
+    far = Method("far", "Far", lambda ne, la, pr, it, n, se: np.repeat(2 * mean.means[la][None], n, 0),
+                 stochastic=False)
+    res, _ = run_evaluation(data, [tm, far, from_baseline(mean, "mean")], clf, samples=2)
+    tr = data.train_indices
+    assert len(seen) == data.test_indices.size
+    for label, prog, inten in seen:
+        idx = tr[data.label[tr] == label]
+        np.testing.assert_allclose(prog, data.progression[idx].mean(0), rtol=1e-6)
+        assert inten == pytest.approx(float(data.extremeness[idx].mean()), rel=1e-6)
+    rows = {r["key"]: r for r in res["rows"]}
+    r = rows["tm"]["specificity_over_mean_interpolation"]
+    assert r["ratio"] == pytest.approx(1.0) and r["ci95"] == pytest.approx([1.0, 1.0])
+    f = rows["far"]["specificity_over_mean_interpolation"]
+    assert f["ratio"] > 1.0 and f["ci95"][0] <= f["ratio"] <= f["ci95"][1]
+    sp = rows["mean"]["specificity_mm"]
+    assert sp["ci95"][0] < sp["mean"] < sp["ci95"][1]
+    assert 0 <= rows["gt"]["accuracy_ci95"][0] <= rows["gt"]["accuracy"] <= rows["gt"]["accuracy_ci95"][1] <= 100
+    # the ground truth's spread around its class's training mean is what mean interpolation scores
+    assert res["gt_spread_mm"]["mean"] == pytest.approx(sp["mean"], rel=1e-5)
+    md = render_markdown(res)
+    assert "## Intervals and the simplest baseline" in md and "×1.000 [1.000, 1.000]" in md
+    # through the pipeline: the held-out / training-subject gap of mean interpolation
+    out = evaluate(data, tmp_path / "rep", methods="mean", classifier=clf, noise_floor_mm=0.2)
+    g = out["training_subjects"]
+    assert g["animations"] > 0 and set(g["rows"]) == {"mean"}
+    row = g["rows"]["mean"]
+    assert row["ratio"] == pytest.approx(row["heldout_mm"] / row["train_mm"])
+    assert not set(g["subjects"]) & set(out["dataset"]["test_subjects"])
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "Training subjects vs held-out subjects" in text and "Noise floor of this data" in text

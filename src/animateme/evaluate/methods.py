@@ -28,6 +28,7 @@ METHOD_NAMES = {
     "ours-extreme": "Ours-Extreme",
     "ours-local": "Ours-Local",
     "ours-varying": "Ours-Varying",
+    "ours-mean-signal": "Ours (training-mean signal)",
 }
 
 
@@ -37,7 +38,10 @@ class Method:
 
     key: CLI key (e.g. "ours-varying"); name: display name; fn: see module doc; stochastic: draw
     ``samples`` animations per test item (else 1); intensity: "extreme" (1.0), "varying" (the
-    held-out animation's own extremeness) or "ignored" (1.0 is passed; the method does not use it); sampler: free text for the report; notes: free text.
+    held-out animation's own extremeness), "training-mean" (per class the training animations'
+    mean progression curve and mean extremeness: nothing from the held-out animation, what a
+    user has) or "ignored" (1.0 is passed; the method does not use it); sampler: free text for
+    the report; notes: free text.
     """
 
     key: str
@@ -49,9 +53,9 @@ class Method:
     notes: str = ""
 
     def __post_init__(self):
-        if self.intensity not in ("extreme", "varying", "ignored"):
-            raise AnimateMeError(f"method {self.key} intensity: expected 'extreme', 'varying' or 'ignored', "
-                                 f"found {self.intensity!r}")
+        if self.intensity not in ("extreme", "varying", "training-mean", "ignored"):
+            raise AnimateMeError(f"method {self.key} intensity: expected 'extreme', 'varying', 'training-mean' "
+                                 f"or 'ignored', found {self.intensity!r}")
 
 
 def from_baseline(baseline, key: str | None = None) -> Method:
@@ -105,10 +109,14 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
         return np.asarray(res.deformations, dtype=np.float32)
 
     base = key.split("@")[0]
-    intensity = "varying" if base == "ours-varying" else "extreme"
+    intensity = {"ours-varying": "varying", "ours-mean-signal": "training-mean"}.get(base, "extreme")
     notes = {"ours-extreme": "intensity 1", "ours-varying": "intensity = the held-out animation's own extremeness",
-             "ours-local": "model trained with --scaling local; intensity 1"}.get(base, "")
-    notes += f"; progression = the held-out animation's own curve; checkpoint {getattr(model, 'path', '') or checkpoint}"
+             "ours-local": "model trained with --scaling local; intensity 1",
+             "ours-mean-signal": "per class the training animations' mean progression and mean extremeness "
+                                 "(nothing from the held-out animation)"}.get(base, "")
+    if base != "ours-mean-signal":
+        notes += "; progression = the held-out animation's own curve"
+    notes += f"; checkpoint {getattr(model, 'path', '') or checkpoint}"
     samp = (sampler + (f" ({steps} steps)" if steps else "") + f", t_s = {branch_step if branch_step is not None else 'T'}"
             + (f", τ = {temperature:g}" if temperature != 1.0 else ""))
     name = METHOD_NAMES.get(base, key) + (f" (τ = {temperature:g})" if temperature != 1.0 else "")

@@ -17,7 +17,7 @@ from .run import run_evaluation
 
 __all__ = ["evaluate", "DEFAULT_METHODS", "parse_methods", "parse_baseline_ckpts"]
 
-DEFAULT_METHODS = ("ours-extreme", "ours-varying", "ours-local", "lstm", "mo3dgan", "mean")
+DEFAULT_METHODS = ("ours-extreme", "ours-varying", "ours-mean-signal", "ours-local", "lstm", "mo3dgan", "mean")
 
 
 def parse_methods(text: str | Sequence[str] | None) -> list[str]:
@@ -57,6 +57,33 @@ def _check_baseline(b, data, path) -> None:
                              f"found {b.frames} x {b.num_vertices}")
 
 
+def _training_gap(data, methods, clf, samples, seed, max_items, results) -> dict | None:
+    """Score the Ours rows and mean interpolation on training subjects (as many as held out)."""
+    from dataclasses import replace as dc_replace
+
+    from .run import bootstrap_ci
+
+    test_subj = sorted({int(data.subject[a]) for a in data.test_indices})
+    train_subj = sorted({int(data.subject[a]) for a in data.train_indices})[: len(test_subj)]
+    items = np.asarray([a for a in data.train_indices if int(data.subject[a]) in train_subj], dtype=np.int64)
+    keep = [m for m in methods if m.key.startswith("ours") or m.key == "mean"]
+    if not keep or items.size == 0:
+        return None
+    view = dc_replace(data, test_indices=items)
+    res, _ = run_evaluation(view, keep, clf, samples=samples, seed=seed, max_items=max_items)
+    held = {r["key"]: r for r in results["rows"]}
+    out = {"subjects": [data.subjects[s] for s in train_subj], "animations": int(res["dataset"]["test_animations"]),
+           "rows": {}}
+    for r in res["rows"][1:]:
+        h = held.get(r["key"])
+        if h is None:
+            continue
+        tm, hm = r["specificity_mm"]["mean"], h["specificity_mm"]["mean"]
+        out["rows"][r["key"]] = {"name": r["name"], "train_mm": tm, "train_ci95": r["specificity_mm"].get("ci95"),
+                                 "heldout_mm": hm, "ratio": hm / tm if tm > 0 else None}
+    return out
+
+
 def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts=None, samples: int = 50,
              sampler: str = "consistent", steps: int | None = None, seed: int = 0, classifier=None,
              classifier_config: ClassifierConfig | None = None, train_baselines: bool = False,
@@ -64,7 +91,8 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
              extra_methods: Sequence[Method] = (), landmarks=None, progress: Callable[[str, int, int], None] | None = None,
              texture_ckpt=None, texture_data=None, texture_samples: int = 1, texture_sampler: str | None = None,
              texture_steps: int | None = None, texture_max_items: int | None = None,
-             temperature: float = 1.0, extra_temperatures: Sequence[float] = (), branch_step: int | None = None) -> dict:
+             temperature: float = 1.0, extra_temperatures: Sequence[float] = (), branch_step: int | None = None,
+             training_gap: bool = True, noise_floor_mm: float | None = None) -> dict:
     """Run the full evaluation and write ``out/report.{md,json}``, figures and the classifier.
 
     data: PreparedDataset, EvalData or path. ckpt / local_ckpt: "ours" checkpoints (global /
@@ -80,6 +108,10 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     :func:`animateme.texture.evaluate.evaluate_texture`). temperature: the sampling temperature of
     every "ours" row; extra_temperatures: more Ours-Varying rows at these temperatures (the
     specificity / diversity trade-off); branch_step: t_s of the Ours rows (default None = T).
+    training_gap: also score every Ours row and mean interpolation on as many *training* subjects
+    as there are held-out ones (the report's "training subjects vs held-out" table; a model that
+    memorises its training faces shows a larger gap than the average). noise_floor_mm: printed
+    beside the table (from ``benchmarks/bench_noise_floor.py``).
     Returns the results dict.
     """
     t_start = time.perf_counter()
@@ -194,6 +226,10 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     results, arrays = run_evaluation(data, built, clf, samples=samples, seed=seed, progress=progress,
                                      max_items=max_items)
     results["skipped"] = skipped
+    if noise_floor_mm is not None:
+        results["noise_floor_mm"] = float(noise_floor_mm)
+    if training_gap:
+        results["training_subjects"] = _training_gap(data, built, clf, samples, seed, max_items, results)
     results["classifier"] = clf_info
     results["config"] = {"ckpt": None if ckpt is None else str(ckpt), "local_ckpt": None if local_ckpt is None else str(local_ckpt),
                          "methods": keys, "baseline_ckpts": bck, "samples": samples, "sampler": sampler, "steps": steps,

@@ -43,6 +43,7 @@ def render_markdown(results: dict) -> str:
             continue
         sp = r["specificity_mm"]
         lines.append(f"| {r['name']} | {fmt_num(r['accuracy'])} | {fmt_num(sp['mean'])} ± {fmt_num(sp['std'])} |")
+    lines += render_intervals(results)
     lines += ["", "## More metrics", "",
               "| Method | Samples / item | Best-of-S spec. (mm) | Spec. of the sample mean (mm) | Diversity (mm) | "
               "Accel. (mm/frame²) | Accel. / GT | FD (classifier features) | ms / animation | Sampler | Intensity |",
@@ -92,6 +93,54 @@ def render_markdown(results: dict) -> str:
             lines.append("")
     lines.append("")
     return "\n".join(lines)
+
+
+def _ci(ci) -> str:
+    return f"[{fmt_num(ci[0])}, {fmt_num(ci[1])}]" if ci else "—"
+
+
+def _ratio(r) -> str:
+    return f"×{fmt_num(r['ratio'], 3)} [{fmt_num(r['ci95'][0], 3)}, {fmt_num(r['ci95'][1], 3)}]" if r else "—"
+
+
+def render_intervals(results: dict) -> list[str]:
+    """The "Intervals and the simplest baseline" section: bootstrap 95% intervals over held-out
+    animations and paired ratios to per-class mean interpolation."""
+    rows = [r for r in results["rows"] if r["status"] == "ok"]
+    if not any(r.get("specificity_mm", {}).get("ci95") for r in rows):
+        return []
+    sp = results.get("gt_spread_mm") or {}
+    lines = ["", "## Intervals and the simplest baseline", "",
+             "Bootstrap 95% intervals over the held-out animations (2,000 resamples); ratios to per-class mean "
+             "interpolation are paired (same animations, same resamples): an interval that holds 1 is a tie.", "",
+             "| Method | Accuracy (%) | Specificity (mm) | Spec. / mean interp. | Spec. of the sample mean (mm) | "
+             "Sample mean / mean interp. | Diversity / GT spread |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        s = r["specificity_mm"]
+        sm = r.get("specificity_of_sample_mean_mm") or s
+        lines.append(f"| {r['name']} | {fmt_num(r['accuracy'])} {_ci(r.get('accuracy_ci95'))} | "
+                     f"{fmt_num(s['mean'])} {_ci(s.get('ci95'))} | {_ratio(r.get('specificity_over_mean_interpolation'))} | "
+                     f"{fmt_num(sm['mean'])} {_ci(sm.get('ci95'))} | {_ratio(r.get('sample_mean_over_mean_interpolation'))} | "
+                     f"{fmt_num(r.get('diversity_over_gt_spread'))} |")
+    if sp:
+        lines += ["", f"Ground truth's spread around its class's training mean: {fmt_num(sp.get('mean'))} mm "
+                  f"{_ci(sp.get('ci95'))} (diversity is compared with it: a sampler as varied as real performances "
+                  "has a diversity near √2 times that spread)."]
+    gap = results.get("training_subjects")
+    if gap:
+        lines += ["", "### Training subjects vs held-out subjects", "",
+                  f"The same rows on {gap['animations']} animations of {len(gap['subjects'])} *training* subjects "
+                  f"({', '.join(gap['subjects'])}); a model that generalises keeps the ratio near the mean "
+                  "interpolation's.", "", "| Method | Training subjects (mm) | Held-out (mm) | Held-out / training |",
+                  "|---|---:|---:|---:|"]
+        for key, g in gap["rows"].items():
+            lines.append(f"| {g['name']} | {fmt_num(g['train_mm'])} {_ci(g.get('train_ci95'))} | {fmt_num(g['heldout_mm'])} | "
+                         f"{fmt_num(g['ratio'], 3)} |")
+    floor = results.get("noise_floor_mm")
+    if floor:
+        lines += ["", f"Noise floor of this data (`benchmarks/bench_noise_floor.py`): {fmt_num(floor)} mm."]
+    return lines
 
 
 def render_texture_markdown(tx: dict) -> list[str]:

@@ -13,7 +13,10 @@ held-out animation's own extremeness for "varying"). Then:
 - diversity: mean pairwise distance between the S samples of one item, mm (stochastic only);
 - smoothness: mean vertex acceleration (mm/frame²) and its ratio to the ground truth's;
 - Fréchet distance between the classifier's LSTM features of generated and held-out animations;
-- seconds per generated animation.
+- seconds per generated animation;
+- bootstrap 95% intervals over test animations for every specificity and accuracy, and paired
+  ratios to per-class mean interpolation (same animations, same resamples), so a tie reads as a
+  tie; the ground truth's spread around its class's training mean, beside each row's diversity.
 """
 from __future__ import annotations
 
@@ -44,6 +47,42 @@ def heatmap_items(data: EvalData, test: np.ndarray, count: int = 3) -> list[int]
         if len(out) >= count:
             break
     return out
+
+
+BOOTSTRAP = 2000
+
+
+def bootstrap_ci(values, n: int = BOOTSTRAP, seed: int = 0) -> list[float] | None:
+    """95% percentile interval of the mean of ``values`` over ``n`` resamples (None for < 2)."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.size < 2:
+        return None
+    m = v[np.random.default_rng(seed).integers(0, v.size, size=(n, v.size))].mean(1)
+    return [float(np.percentile(m, 2.5)), float(np.percentile(m, 97.5))]
+
+
+def paired_ratio(num, den, n: int = BOOTSTRAP, seed: int = 0) -> dict | None:
+    """mean(num) / mean(den) over the same items, with its paired bootstrap 95% interval."""
+    a, b = np.asarray(num, float), np.asarray(den, float)
+    if a.size != b.size or a.size < 2 or b.mean() <= 0:
+        return None
+    idx = np.random.default_rng(seed).integers(0, a.size, size=(n, a.size))
+    r = a[idx].mean(1) / np.maximum(b[idx].mean(1), 1e-12)
+    return {"ratio": float(a.mean() / b.mean()), "ci95": [float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))]}
+
+
+def training_mean_signal(data: EvalData) -> tuple[np.ndarray, np.ndarray]:
+    """Per class the training animations' mean progression float32 [C,K] and mean extremeness [C]."""
+    tr = data.train_indices
+    c, k = data.num_classes, data.num_frames
+    prog = np.tile(np.linspace(0.0, 1.0, k, dtype=np.float32), (c, 1))
+    ext = np.ones(c, np.float32)
+    for i in range(c):
+        idx = tr[data.label[tr] == i]
+        if idx.size:
+            prog[i] = data.progression[idx].mean(0)
+            ext[i] = float(data.extremeness[idx].mean())
+    return prog, ext
 
 
 def _row(name, key, accuracy, confusion, spec, pf_curve, best, div, accel, accel_gt, fd, seconds, n_anim,
@@ -95,6 +134,13 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
                     "example_meshes": np.stack([data.neutral[a] + data.deformations[a, -1] for a in examples]),
                     "final_vertex_mm": {}, "examples_mm": {}, "example_labels": [data.classes[data.label[a]] for a in examples]}
 
+    tm_prog, tm_ext = training_mean_signal(data)
+    tr = data.train_indices
+    class_mean = np.stack([data.deformations[tr[data.label[tr] == i]].mean(0) if np.any(data.label[tr] == i)
+                           else np.zeros((k, n, 3), np.float32) for i in range(c)])
+    gt_spread = [float(M.per_frame_error(class_mean[data.label[a]], data.deformations[a]).mean()) for a in test]
+    per_item: dict[str, dict[str, list]] = {}
+
     gt_all = data.deformations[test]
     gt_pred, gt_feat = classifier.predict(gt_all)
     gt_accel = M.mean_acceleration(gt_all)
@@ -115,11 +161,15 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
         accel_sum, n_anim, seconds = 0.0, 0, 0.0
         fv_sum = np.zeros(n)
         ex = {}
+        item_spec, item_ok = [], []
         for j, a in enumerate(test):
             a = int(a)
             intensity = float(data.extremeness[a]) if m.intensity == "varying" else 1.0
+            prog = data.progression[a]
+            if m.intensity == "training-mean":
+                prog, intensity = tm_prog[data.label[a]], float(tm_ext[data.label[a]])
             t0 = time.perf_counter()
-            gen = m.fn(data.neutral[a], int(data.label[a]), data.progression[a], intensity, s, seed + a)
+            gen = m.fn(data.neutral[a], int(data.label[a]), prog, intensity, s, seed + a)
             seconds += time.perf_counter() - t0
             gen = np.asarray(gen, dtype=np.float32)
             if gen.ndim == 3:
@@ -139,6 +189,8 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
             accel_sum += M.mean_acceleration(gen) * gen.shape[0]
             p, f = classifier.predict(gen)
             preds.append(p); feats.append(f); targets.append(np.full(gen.shape[0], data.label[a]))
+            item_spec.append(float(per_anim.mean()))
+            item_ok.append(float((p == data.label[a]).mean() * 100))
             fv = M.per_vertex_error(gen, gt, -1)
             fv_sum += fv
             if a in examples:
@@ -156,21 +208,48 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
                          float(np.mean(divs)) if divs else 0.0, accel_sum / n_anim, gt_accel, fd,
                          seconds / n_anim, n_anim, s, m.stochastic, m.intensity, m.sampler, m.notes))
         rows[-1]["specificity_of_sample_mean_mm"] = dict(zip(("mean", "std"), M.mean_std(of_mean)))
+        rows[-1]["specificity_mm"]["ci95"] = bootstrap_ci(item_spec)
+        rows[-1]["specificity_of_sample_mean_mm"]["ci95"] = bootstrap_ci(of_mean)
+        rows[-1]["accuracy_ci95"] = bootstrap_ci(item_ok)
+        rows[-1]["diversity_over_gt_spread"] = (float(np.mean(divs)) / float(np.mean(gt_spread))
+                                                if divs and np.mean(gt_spread) > 0 else None)
+        per_item[m.key] = {"specificity": item_spec, "sample_mean": of_mean}
         arrays["final_vertex_mm"][m.key] = fv_sum / test.size
         arrays["examples_mm"][m.key] = np.stack([ex[a] for a in examples])
+
+    gt_ok = (gt_pred == data.label[test]).astype(float) * 100
+    rows[0]["accuracy_ci95"] = bootstrap_ci(gt_ok)
+    if "mean" in per_item:
+        ref = per_item["mean"]["specificity"]
+        for r in rows[1:]:
+            if r["key"] in per_item and r["key"] != "mean":
+                r["specificity_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["specificity"], ref)
+                r["sample_mean_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["sample_mean"], ref)
 
     fd_floor = None
     if train_feat is not None and test.size >= 2:
         try:
             fd_floor = M.frechet_distance(train_feat, gt_feat)
         except AnimateMeError:
-            fd_floor = None
+            gt_ok = (gt_pred == data.label[test]).astype(float) * 100
+    rows[0]["accuracy_ci95"] = bootstrap_ci(gt_ok)
+    if "mean" in per_item:
+        ref = per_item["mean"]["specificity"]
+        for r in rows[1:]:
+            if r["key"] in per_item and r["key"] != "mean":
+                r["specificity_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["specificity"], ref)
+                r["sample_mean_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["sample_mean"], ref)
+
+    fd_floor = None
     results = {
         "format": "animateme.evaluation/1",
         "dataset": {"classes": data.classes, "frames": k, "vertices": n, "train_animations": int(data.train_indices.size),
                     "test_animations": int(test.size), "test_subjects": sorted({data.subjects[data.subject[a]] for a in test})},
         "samples": int(samples), "seed": int(seed),
         "fd_train_vs_test": fd_floor,
+        "gt_spread_mm": {"mean": float(np.mean(gt_spread)), "ci95": bootstrap_ci(gt_spread),
+                         "what": "the held-out animations' distance to their class's training mean (mm)"},
+        "per_item_specificity_mm": {key: v["specificity"] for key, v in per_item.items()},
         "rows": rows,
         "skipped": [],
         "paper_coma": {k_: {"accuracy": v[0], "specificity_mm": v[1]} for k_, v in PAPER_COMA.items()},
