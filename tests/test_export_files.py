@@ -110,29 +110,82 @@ def test_glb_errors(tmp_path, anim):
     assert not (tmp_path / "x.glb").exists()
 
 
-def _validator_script():
-    node = shutil.which("node")
-    if node is None:
-        return None
-    r = subprocess.run([node, "-e", "require.resolve('gltf-validator')"], capture_output=True,
-                       env=os.environ.copy(), timeout=30)
-    return node if r.returncode == 0 else None
+def _textured_frames(tpl, layout):
+    """Rest (the mouth-fill on zero-area triangles), half-open and open mouth, mouth-filled."""
+    from _texture_fixtures import open_mouth
+
+    frames = np.stack([tpl.vertices.astype(np.float32), open_mouth(tpl, 0.006), open_mouth(tpl, 0.012)])
+    return layout.augment(frames)
 
 
-def test_khronos_gltf_validator_when_available(tmp_path, anim):
-    """Runs the npm `gltf-validator` (set NODE_PATH to its node_modules) if it is installed."""
-    node = _validator_script()
-    if node is None:
-        pytest.skip("node + npm gltf-validator not installed (npm i gltf-validator; set NODE_PATH)")
+def test_every_glb_kind_passes_the_khronos_validator(tmp_path, anim, tpl, layout):
+    """The Khronos glTF validator (npm gltf-validator, installed into .cache/npm when npm is
+    there) reports 0 errors and 0 warnings on every kind of GLB animateme writes."""
+    from _gltf_validator import khronos_validator
+
+    from animateme.export.gltf import write_textured_glb
+
+    validate, why = khronos_validator()
+    if validate is None:
+        pytest.skip(why)
     frames, f = anim
-    p = write_animated_glb(tmp_path / "v.glb", frames, f)
-    js = ("const v=require('gltf-validator');const fs=require('fs');"
-          "v.validateBytes(new Uint8Array(fs.readFileSync(process.argv[1])))"
-          ".then(r=>{console.log(JSON.stringify(r.issues));}).catch(e=>{console.error(e);process.exit(1);});")
-    r = subprocess.run([node, "-e", js, str(p)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    issues = json.loads(r.stdout)
-    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, issues["messages"]
+    verts, faces, uv = _textured_frames(tpl, layout)
+    assert np.linalg.norm(np.cross(*(verts[0][faces[-1, 1:]] - verts[0][faces[-1, 0]])), axis=-1) == 0
+    tex = np.random.default_rng(0).integers(0, 255, (3, 16, 16, 3), dtype=np.uint8)
+    paths = [write_animated_glb(tmp_path / "morph.glb", frames, f),
+             write_animated_glb(tmp_path / "morph_q.glb", frames, f, quantize=True),
+             write_animated_glb(tmp_path / "face.glb", verts[:, :tpl.vertices.shape[0]], tpl.faces),
+             write_animated_glb(tmp_path / "face_q.glb", verts[:, :tpl.vertices.shape[0]], tpl.faces, quantize=True),
+             write_textured_glb(tmp_path / "textured.glb", verts, faces, uv, tex),
+             write_textured_glb(tmp_path / "textured_q.glb", verts, faces, uv, tex, quantize=True)]
+    report = validate(*paths)
+    for p in paths:
+        issues = report[str(p)]
+        assert (p.name, issues["numErrors"], issues["numWarnings"]) == (p.name, 0, 0), issues["messages"][:5]
+
+
+def test_quantized_glb_is_half_the_size_and_decodes_within_microns(tmp_path, tpl, layout):
+    from animateme.export.gltf import read_textured_glb, write_textured_glb
+
+    from _texture_fixtures import open_mouth
+
+    verts, faces, uv = _textured_frames(tpl, layout)
+    n = tpl.vertices.shape[0]
+    clip = np.stack([open_mouth(tpl, a) for a in np.linspace(0, 0.012, 16)])   # 16 frames
+    a = write_animated_glb(tmp_path / "f.glb", clip, tpl.faces, fps=24)
+    b = write_animated_glb(tmp_path / "q.glb", clip, tpl.faces, fps=24, quantize=True)
+    ratio = b.stat().st_size / a.stat().st_size
+    assert 0.45 < ratio < 0.56, ratio   # 12 of 24 bytes per vertex and frame, plus the shared base
+    _, fq, _, _ = read_glb_morph_targets(b)
+    assert np.abs(fq - clip).max() < 5e-6
+    a = write_animated_glb(tmp_path / "f.glb", verts[:, :n], tpl.faces, fps=24)
+    b = write_animated_glb(tmp_path / "q.glb", verts[:, :n], tpl.faces, fps=24, quantize=True)
+    _, fa, _, ta = read_glb_morph_targets(a)
+    _, fq, faces_q, tq = read_glb_morph_targets(b)
+    assert np.array_equal(faces_q, tpl.faces) and np.allclose(tq, ta)
+    assert np.abs(fq - verts[:, :n]).max() < 5e-6 and np.abs(fa - verts[:, :n]).max() < 1e-7
+    tex = np.zeros((3, 8, 8, 3), np.uint8)
+    d = read_textured_glb(write_textured_glb(tmp_path / "tq.glb", verts, faces, uv, tex, quantize=True))
+    assert np.abs(d["frames"] - verts).max() < 5e-6 and np.abs(d["uv"] - uv).max() < 2e-5
+
+
+def test_glb_normals_are_unit_even_on_zero_area_mouth_fill(tmp_path, tpl, layout):
+    """The mouth fill at rest sits on zero-area triangles: its normals still have unit length
+    (glTF NORMAL and OBJ vn), taken from the lips around it."""
+    from animateme.export.gltf import write_textured_glb
+    from animateme.export.meshes import write_textured_obj
+
+    verts, faces, uv = _textured_frames(tpl, layout)
+    g, blob = _load(write_textured_glb(tmp_path / "t.glb", verts, faces, uv, np.zeros((8, 8, 3), np.uint8)))
+    for m in g.meshes:
+        nrm = decode_accessor(g, blob, m.primitives[0].attributes.NORMAL)
+        assert np.abs(np.linalg.norm(nrm, axis=1) - 1).max() < 1e-5
+    obj, _, _ = write_textured_obj(tmp_path / "t.obj", verts[0], faces, uv, np.zeros((8, 8, 3), np.uint8))
+    vn = np.array([[float(x) for x in ln.split()[1:]] for ln in obj.read_text().splitlines() if ln.startswith("vn ")])
+    assert len(vn) == len(verts[0]) and np.abs(np.linalg.norm(vn, axis=1) - 1).max() < 1e-4
+    # the fill vertices face forward like the lips they sit between (not +z by default alone)
+    fill = vn[tpl.vertices.shape[0]:]
+    assert (fill[:, 2] > 0.5).all()
 
 
 def test_write_sequence_ply_and_obj(tmp_path, anim):

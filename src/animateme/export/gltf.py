@@ -30,9 +30,10 @@ _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "M
 
 
 def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    from .render import vertex_normals
+    from .render import unit_vertex_normals
 
-    return vertex_normals(v, f).astype(np.float32)
+    n = unit_vertex_normals(v, f).astype(np.float32)
+    return n / np.linalg.norm(n, axis=1, keepdims=True)   # unit length in float32 too
 
 
 def _check_inputs(frames, faces):
@@ -68,13 +69,15 @@ class _Buffer:
         while len(self.blob) % 4:
             self.blob.append(0)
 
-    def view(self, raw: bytes, target: int | None = None) -> int:
+    def view(self, raw: bytes, target: int | None = None, stride: int | None = None) -> int:
         import pygltflib as g
 
         self._align()
         bv = g.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=len(raw))
         if target is not None:
             bv.target = target
+        if stride is not None:
+            bv.byteStride = int(stride)
         self.blob.extend(raw)
         self.views.append(bv)
         return len(self.views) - 1
@@ -90,6 +93,23 @@ class _Buffer:
             flat = arr.reshape(count, -1)
             acc.min = [float(x) for x in flat.min(axis=0)]
             acc.max = [float(x) for x in flat.max(axis=0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def add_vec3_int(self, arr: np.ndarray, dtype, ctype: int, normalized: bool, minmax: bool) -> int:
+        """A VEC3 vertex attribute of 8/16-bit integers, each element padded to 4 / 8 bytes
+        (glTF requires vertex attribute elements to be 4-byte aligned; KHR_mesh_quantization)."""
+        import pygltflib as g
+
+        a = np.asarray(arr)
+        padded = np.zeros((a.shape[0], 4), dtype=dtype)
+        padded[:, :3] = a
+        stride = padded.itemsize * 4
+        acc = g.Accessor(bufferView=self.view(padded.tobytes(), g.ARRAY_BUFFER, stride=stride), byteOffset=0,
+                         componentType=ctype, count=int(a.shape[0]), type="VEC3", normalized=bool(normalized))
+        if minmax:
+            acc.min = [int(x) for x in a.min(axis=0)]
+            acc.max = [int(x) for x in a.max(axis=0)]
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
@@ -130,12 +150,17 @@ def _load_glb(path):
 
 def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals: bool = True,
                        interpolation: str = "LINEAR", color=(0.8, 0.68, 0.6),
-                       name: str = "animateme") -> Path:
+                       name: str = "animateme", quantize: bool = False) -> Path:
     """Write an animation as a .glb with one morph target per frame.
 
-    frames: float [K,N,3] metres; faces: int [F,3]; fps: key frames per second (key k at k/fps s);
-    base: float [N,3] rest shape (default frames[0]); normals: also write smooth NORMALs (base and
-    per-target deltas); interpolation: "LINEAR" or "STEP". Written atomically; returns the path.
+    frames: float [K,N,3] metres; faces: int [F,3]; fps: key frames per second (key k at k/fps s;
+    also ``extras.fps``); base: float [N,3] rest shape (default frames[0]); normals: also write
+    smooth unit NORMALs (base and per-target deltas); interpolation: "LINEAR" or "STEP".
+    quantize: KHR_mesh_quantization (about half the size): positions and position deltas as int16
+    on one grid (the node's ``scale``/``translation`` map it back to metres; step
+    = the animation's half-extent / 32767, a few micrometres on a face), normals as normalised
+    int16 and normal deltas as normalised int8 (clamped to [-1, 1]: 1/127 steps).
+    Written atomically; returns the path.
     """
     import pygltflib as g
 
@@ -157,17 +182,46 @@ def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals:
     add = buf.add
 
     idx = add(f.reshape(-1).astype(np.uint32), "SCALAR", g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER, True)
-    pos = add(b, "VEC3", g.FLOAT, g.ARRAY_BUFFER, True)
+    node_kw = {}
+    if quantize:
+        lo = np.minimum(fr.min(axis=(0, 1)), b.min(0)).astype(np.float64)
+        hi = np.maximum(fr.max(axis=(0, 1)), b.max(0)).astype(np.float64)
+        centre = (lo + hi) / 2
+        reach = max(float((hi - lo).max()) / 2, float(np.abs(fr - b[None]).max(initial=0)), 1e-9)
+        step = reach / 32766.0   # positions and base-relative deltas both fit int16
+        node_kw = {"translation": [float(x) for x in centre], "scale": [step] * 3}
+
+        def grid(x):
+            return np.rint((np.asarray(x, np.float64) - centre) / step).astype(np.int32)
+
+        qb = grid(b)
+        pos = buf.add_vec3_int(qb.astype(np.int16), np.int16, g.SHORT, False, True)
+    else:
+        pos = add(b, "VEC3", g.FLOAT, g.ARRAY_BUFFER, True)
     attrs = g.Attributes(POSITION=pos)
     base_n = None
     if normals:
         base_n = _vertex_normals(b, f)
-        attrs.NORMAL = add(base_n, "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
+        if quantize:
+            qn = np.rint(base_n * 32767.0).astype(np.int16)
+            attrs.NORMAL = buf.add_vec3_int(qn, np.int16, g.SHORT, True, False)
+            base_n = qn.astype(np.float32) / 32767.0   # deltas are relative to what is stored
+        else:
+            attrs.NORMAL = add(base_n, "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
     targets = []
     for i in range(k):
-        t = g.Attributes(POSITION=add(fr[i] - b, "VEC3", g.FLOAT, g.ARRAY_BUFFER, True))
+        if quantize:
+            t = g.Attributes(POSITION=buf.add_vec3_int((grid(fr[i]) - qb).astype(np.int16), np.int16, g.SHORT,
+                                                       False, True))
+        else:
+            t = g.Attributes(POSITION=add(fr[i] - b, "VEC3", g.FLOAT, g.ARRAY_BUFFER, True))
         if normals:
-            t.NORMAL = add(_vertex_normals(fr[i], f) - base_n, "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
+            dn = _vertex_normals(fr[i], f) - base_n
+            if quantize:
+                t.NORMAL = buf.add_vec3_int(np.rint(np.clip(dn, -1, 1) * 127.0).astype(np.int8), np.int8, g.BYTE,
+                                            True, False)
+            else:
+                t.NORMAL = add(dn, "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
         targets.append(t)
     times = (np.arange(k, dtype=np.float64) / fps).astype(np.float32)
     t_acc = add(times, "SCALAR", g.FLOAT, None, True)
@@ -193,12 +247,15 @@ def write_animated_glb(path, frames, faces, fps: float = 25, base=None, normals:
         asset=g.Asset(version="2.0", generator="animateme"),
         scene=0,
         scenes=[g.Scene(nodes=[0])],
-        nodes=[g.Node(mesh=0, name=name)],
+        nodes=[g.Node(mesh=0, name=name, **node_kw)],
         meshes=[mesh],
         materials=[material],
         animations=[anim],
-        extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f))},
+        extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f)), "quantized": bool(quantize)},
     )
+    if quantize:
+        gltf.extensionsUsed = ["KHR_mesh_quantization"]
+        gltf.extensionsRequired = ["KHR_mesh_quantization"]
     return buf.save(gltf, path)
 
 
@@ -229,6 +286,9 @@ def decode_accessor(gltf, blob: bytes, index: int) -> np.ndarray:
             rows = np.lib.stride_tricks.as_strided(raw, shape=(acc.count, elem), strides=(stride, 1))
             out = np.ascontiguousarray(rows).view(dtype).reshape(acc.count, nc)
     out = out.astype(dtype.newbyteorder("="))
+    if acc.normalized and np.issubdtype(out.dtype, np.integer):   # the spec's dequantisation
+        info = np.iinfo(out.dtype)
+        out = np.maximum(out.astype(np.float32) / float(info.max), -1.0).astype(np.float32)
     return out[:, 0] if nc == 1 else out
 
 
@@ -258,6 +318,13 @@ def read_glb_morph_targets(path):
             delta = decode_accessor(gltf, blob, pos).astype(np.float32)
         targets.append(base + delta)
     targets = np.stack(targets) if targets else np.zeros((0,) + base.shape, np.float32)
+    node = next((nd for nd in gltf.nodes or [] if nd.mesh == 0), None)
+    if node is not None and (node.scale is not None or node.translation is not None):
+        # quantised files (KHR_mesh_quantization) keep the grid's step and centre on the node
+        sc = np.asarray(node.scale if node.scale is not None else [1, 1, 1], np.float64)
+        tr = np.asarray(node.translation if node.translation is not None else [0, 0, 0], np.float64)
+        base = (base * sc + tr).astype(np.float32)
+        targets = (targets * sc + tr).astype(np.float32)
     times = np.zeros(0, np.float32)
     for anim in gltf.animations or []:
         for ch in anim.channels:
@@ -271,7 +338,7 @@ def read_glb_morph_targets(path):
 
 # ----------------------------------------------------------------------------- textured flipbook
 def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, normals: bool = True,
-                       name: str = "animateme") -> Path:
+                       name: str = "animateme", quantize: bool = False) -> Path:
     """Write a textured animation as a .glb "flipbook": per frame its own mesh and texture.
 
     frames float [K,N,3] metres; faces int [F,3]; uv float [N,2] in [0,1] (v up, OBJ convention;
@@ -281,7 +348,10 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
     ``baseColorTexture`` is the embedded PNG of frame k), K nodes under a root node, and one
     animation whose STEP ``scale`` channels show node k (scale 1) during [k/fps, (k+1)/fps) and
     hide the others (scale 0) -- every glTF viewer plays it; texture changes (wrinkles, mouth
-    interior) are animated along with the geometry. Written atomically; returns the path.
+    interior) are animated along with the geometry. Normals are unit length everywhere (also on
+    the mouth fill's zero-area triangles at rest). quantize: KHR_mesh_quantization -- positions
+    int16 on one grid (each frame node's child node holds the grid's scale/translation), normals
+    normalised int8, TEXCOORD_0 normalised uint16. Written atomically; returns the path.
     """
     import pygltflib as g
 
@@ -307,7 +377,16 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
 
     idx = add(f.reshape(-1).astype(np.uint32), "SCALAR", g.UNSIGNED_INT, g.ELEMENT_ARRAY_BUFFER, True)
     tc = np.stack([t[:, 0], 1.0 - t[:, 1]], 1).astype(np.float32)
-    tc_acc = add(tc, "VEC2", g.FLOAT, g.ARRAY_BUFFER, False)
+    if quantize:
+        tc_q = np.rint(np.clip(tc, 0, 1) * 65535.0).astype(np.uint16)
+        tc_acc = buf.add(tc_q, "VEC2", g.UNSIGNED_SHORT, g.ARRAY_BUFFER, False)
+        buf.accessors[tc_acc].normalized = True
+        lo, hi = fr.min(axis=(0, 1)).astype(np.float64), fr.max(axis=(0, 1)).astype(np.float64)
+        centre = (lo + hi) / 2
+        step = max(float((hi - lo).max()) / 2, 1e-9) / 32766.0
+        grid_node = {"translation": [float(x) for x in centre], "scale": [step] * 3}
+    else:
+        tc_acc = add(tc, "VEC2", g.FLOAT, g.ARRAY_BUFFER, False)
     images, textures_g, materials, meshes, nodes = [], [], [], [], []
     for i in range(tex.shape[0]):
         images.append(g.Image(bufferView=view(_png_bytes(tex[i])), mimeType="image/png", name=f"texture_{i:03d}"))
@@ -317,13 +396,26 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
             pbrMetallicRoughness=g.PbrMetallicRoughness(baseColorTexture=g.TextureInfo(index=i),
                                                         metallicFactor=0.0, roughnessFactor=0.6),
             doubleSided=False))
+    grid_nodes = []
     for i in range(k):
-        attrs = g.Attributes(POSITION=add(fr[i], "VEC3", g.FLOAT, g.ARRAY_BUFFER, True), TEXCOORD_0=tc_acc)
-        if normals:
-            attrs.NORMAL = add(_vertex_normals(fr[i], f), "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
+        if quantize:
+            q = np.rint((fr[i].astype(np.float64) - centre) / step).astype(np.int16)
+            attrs = g.Attributes(POSITION=buf.add_vec3_int(q, np.int16, g.SHORT, False, True), TEXCOORD_0=tc_acc)
+            if normals:
+                qn = np.rint(_vertex_normals(fr[i], f) * 127.0).astype(np.int8)
+                attrs.NORMAL = buf.add_vec3_int(qn, np.int8, g.BYTE, True, False)
+        else:
+            attrs = g.Attributes(POSITION=add(fr[i], "VEC3", g.FLOAT, g.ARRAY_BUFFER, True), TEXCOORD_0=tc_acc)
+            if normals:
+                attrs.NORMAL = add(_vertex_normals(fr[i], f), "VEC3", g.FLOAT, g.ARRAY_BUFFER, False)
         prim = g.Primitive(attributes=attrs, indices=idx, material=0 if shared else i, mode=g.TRIANGLES)
         meshes.append(g.Mesh(name=f"frame_{i:03d}", primitives=[prim]))
-        nodes.append(g.Node(mesh=i, name=f"frame_{i:03d}", scale=[1.0, 1.0, 1.0] if i == 0 else [0.0, 0.0, 0.0]))
+        shown = [1.0, 1.0, 1.0] if i == 0 else [0.0, 0.0, 0.0]
+        if quantize:   # frame node (animated scale) -> grid node (dequantisation) -> mesh
+            nodes.append(g.Node(name=f"frame_{i:03d}", scale=shown, children=[k + 1 + i]))
+            grid_nodes.append(g.Node(mesh=i, name=f"frame_{i:03d}_mesh", **grid_node))
+        else:
+            nodes.append(g.Node(mesh=i, name=f"frame_{i:03d}", scale=shown))
     root = g.Node(name=name, children=list(range(1, k + 1)))
     times = (np.arange(k, dtype=np.float64) / fps).astype(np.float32)
     t_acc = add(times, "SCALAR", g.FLOAT, None, True)
@@ -338,15 +430,19 @@ def write_textured_glb(path, frames, faces, uv, textures, fps: float = 25, norma
         asset=g.Asset(version="2.0", generator="animateme"),
         scene=0,
         scenes=[g.Scene(nodes=[0])],
-        nodes=[root] + nodes,
+        nodes=[root] + nodes + grid_nodes,
         meshes=meshes,
         materials=materials,
         textures=textures_g,
         images=images,
         samplers=[g.Sampler(magFilter=9729, minFilter=9729, wrapS=33071, wrapT=33071)],
         animations=[g.Animation(name="expression", samplers=samplers, channels=channels)],
-        extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f)), "kind": "textured-flipbook"},
+        extras={"fps": fps, "frames": k, "vertices": n, "faces": int(len(f)), "kind": "textured-flipbook",
+                "quantized": bool(quantize)},
     )
+    if quantize:
+        gltf.extensionsUsed = ["KHR_mesh_quantization"]
+        gltf.extensionsRequired = ["KHR_mesh_quantization"]
     return buf.save(gltf, path)
 
 
@@ -371,9 +467,15 @@ def read_textured_glb(path) -> dict:
             imgs.append(np.asarray(pim.convert("RGB"), np.uint8).copy())
     frames, texs = [], []
     faces = uv = None
-    for m in gltf.meshes:
+    quantized = isinstance(gltf.extras, dict) and bool(gltf.extras.get("quantized"))
+    mesh_node = {nd.mesh: nd for nd in gltf.nodes or [] if nd.mesh is not None}
+    for mi, m in enumerate(gltf.meshes):
         prim = m.primitives[0]
-        frames.append(decode_accessor(gltf, blob, prim.attributes.POSITION).astype(np.float32))
+        pos = decode_accessor(gltf, blob, prim.attributes.POSITION).astype(np.float64)
+        nd = mesh_node.get(mi)
+        if quantized and nd is not None:   # the grid node's dequantisation
+            pos = pos * np.asarray(nd.scale or [1, 1, 1]) + np.asarray(nd.translation or [0, 0, 0])
+        frames.append(pos.astype(np.float32))
         if faces is None:
             faces = decode_accessor(gltf, blob, prim.indices).astype(np.int64).reshape(-1, 3)
             tc = decode_accessor(gltf, blob, prim.attributes.TEXCOORD_0).astype(np.float32)

@@ -93,9 +93,9 @@ def write_textured_obj(path, vertices, faces, uv, texture, normals: bool = True,
     lines += [f"vt {a:.6f} {b:.6f}" for a, b in t]
     fi = f.astype(np.int64) + 1
     if normals:
-        from .render import vertex_normals
+        from .render import unit_vertex_normals
 
-        lines += [f"vn {a:.5f} {b:.5f} {c:.5f}" for a, b, c in vertex_normals(v, f.astype(np.int64))]
+        lines += [f"vn {a:.5f} {b:.5f} {c:.5f}" for a, b, c in unit_vertex_normals(v, f.astype(np.int64))]
         lines += [f"usemtl {material}", "s 1"]
         lines += [f"f {a}/{a}/{a} {b}/{b}/{b} {c}/{c}/{c}" for a, b, c in fi]
     else:

@@ -31,6 +31,7 @@ __all__ = [
     "write_video",
     "DEFAULT_COLOR",
     "sample_texture",
+    "unit_vertex_normals",
 ]
 
 DEFAULT_COLOR = (0.8, 0.68, 0.6)
@@ -135,6 +136,36 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         out[:, c] = np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=n)
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     out /= np.where(norm > 0, norm, 1.0)
+    return out
+
+
+def unit_vertex_normals(vertices: np.ndarray, faces: np.ndarray, passes: int = 16) -> np.ndarray:
+    """Like :func:`vertex_normals`, but every row has unit length, as glTF's NORMAL and OBJ's
+    ``vn`` require: a vertex whose faces all have zero area (the mouth-interior fill at rest, a
+    collapsed triangle) takes the mean normal of its face neighbours (repeated ``passes`` times
+    so the fill's inner rows get their lip's), and any still without one gets +z (the front)."""
+    f = np.asarray(faces, dtype=np.int64)
+    out = vertex_normals(vertices, f)
+    zero = np.linalg.norm(out, axis=1) < 0.5
+    if not zero.any():
+        return out
+    n = len(out)
+    # vertex adjacency through the faces (degenerate ones included): both directions of each edge
+    a = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    b = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    for _ in range(int(passes)):
+        acc = np.zeros((n, 3))
+        for c in range(3):
+            acc[:, c] = np.bincount(a, weights=out[b, c], minlength=n)
+        norm = np.linalg.norm(acc, axis=1)
+        fix = zero & (norm > 1e-12)
+        if not fix.any():
+            break
+        out[fix] = acc[fix] / norm[fix, None]
+        zero &= ~fix
+        if not zero.any():
+            break
+    out[zero] = (0.0, 0.0, 1.0)
     return out
 
 
