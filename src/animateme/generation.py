@@ -37,6 +37,14 @@ SHIPPED_MODEL = "animateme_synthetic.pt"
 # denoised under its own signal, at K*T frame-evaluations (13% more than t_s = 900 with DDIM-25).
 # `--branch-step 400` gives the paper's setting. None = the model's T.
 DEFAULT_BRANCH_STEP = None
+# Blender's scenes run at 24 fps and its glTF importer keys frame k at k * 24 / fps: at 24 fps a
+# K-frame animation lands on K whole scene frames (25 fps landed on 0..37.44 for 40 frames).
+DEFAULT_FPS = 24
+FORMATS = ("ply", "obj", "npz", "glb", "mp4", "gif", "png")
+# png = strip.png: neutral / mid / apex / displacement heat map (animateme.export.strip)
+DEFAULT_FORMATS = ("ply", "npz", "glb", "mp4", "gif", "png")
+DEFAULT_RENDER_SIZE = 448
+DEFAULT_SUPERSAMPLE = 2   # anti-aliasing of the previews: 2x2 samples per pixel
 
 
 @dataclass
@@ -130,6 +138,118 @@ def progression_curve(spec: str | os.PathLike | Sequence[float] | np.ndarray, fr
     if values.size != frames:
         values = np.interp(np.linspace(0, 1, frames), np.linspace(0, 1, values.size), values)
     return values.astype(np.float32)
+
+
+NEUTRAL = "neutral"
+
+
+def _timeline_items(spec) -> tuple[list, str]:
+    """The raw (frame, expression) pairs of a timeline spec and its source name."""
+    def _is_file(x: str) -> bool:
+        try:
+            return Path(x).is_file()
+        except (OSError, ValueError):
+            return False
+
+    if isinstance(spec, os.PathLike) or (isinstance(spec, str) and (":" not in spec or _is_file(spec))):
+        path = Path(spec)
+        if not path.is_file():
+            raise AnimateMeError(f"timeline: expected 'FRAME:EXPRESSION, ...' or a file, found {str(spec)!r}")
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise AnimateMeError(f"{path}: cannot read the timeline ({exc})") from None
+        if text.lstrip().startswith("["):
+            try:
+                items = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise AnimateMeError(f"{path}: expected a JSON list of [frame, expression], found invalid JSON "
+                                     f"({exc.msg} at line {exc.lineno})") from None
+            return list(items) if isinstance(items, list) else [items], str(path)
+        lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
+        spec, source = ",".join(ln for ln in lines if ln), str(path)
+    else:
+        source = "timeline"
+    if isinstance(spec, str):
+        items: list = []
+        for part in (p.strip() for p in spec.replace(";", ",").split(",")):
+            if not part:
+                continue
+            if ":" in part:
+                frame, _, expr = part.partition(":")
+                items.append([frame.strip(), expr.strip()])
+            elif items:            # 'high_smile=0.8,eyebrow=0.4': a mix continues the key
+                items[-1][1] += "," + part
+            else:
+                raise AnimateMeError(f"{source}: expected FRAME:EXPRESSION, found {part!r}")
+        return items, source
+    try:
+        return list(spec), source
+    except TypeError:
+        raise AnimateMeError(f"timeline: expected a string, a file or a list of (frame, expression), "
+                             f"found {type(spec).__name__}") from None
+
+
+def parse_timeline(spec, classes: Sequence[str]) -> list[tuple[int, np.ndarray]]:
+    """Key frames of an expression timeline: [(frame, class weights float32 [M]), ...].
+
+    ``spec``: ``"0:neutral, 15:high_smile=1, 35:high_smile=1, 50:mouth_open=0.8, 70:neutral"``
+    (a key's expression is ``neutral``, a class, or a weighted mix ``high_smile=0.8+eyebrow=0.4`` /
+    ``high_smile=0.8,eyebrow=0.4``, as ``--expression``); a file of that text (one key per line
+    allowed, ``#`` comments) or of a JSON list ``[[0, "neutral"], [15, {"high_smile": 1}], ...]``;
+    or a Python list of ``(frame, expression)`` with expression a string or a dict. Frames are
+    integers, the first 0, strictly increasing; the animation has last frame + 1 frames.
+    """
+    items, source = _timeline_items(spec)
+    keys: list[tuple[int, np.ndarray]] = []
+    for i, item in enumerate(items):
+        try:
+            frame, expr = item
+        except (TypeError, ValueError):
+            raise AnimateMeError(f"{source}: key {i}: expected (frame, expression), found {item!r}") from None
+        try:
+            f = float(frame)
+        except (TypeError, ValueError):
+            raise AnimateMeError(f"{source}: key {i}: frame must be an integer, found {frame!r}") from None
+        if not f.is_integer() or f < 0:
+            raise AnimateMeError(f"{source}: key {i}: frame must be an integer >= 0, found {frame!r}")
+        if isinstance(expr, str) and expr.strip().lower() in (NEUTRAL, ""):
+            w = np.zeros(len(classes), np.float32)
+        else:
+            if isinstance(expr, str):
+                expr = expr.replace("+", ",")
+            try:
+                w = parse_expression(expr, classes)
+            except AnimateMeError as exc:
+                raise AnimateMeError(f"{source}: key {i} (frame {int(f)}): {exc}") from None
+        keys.append((int(f), w))
+    if len(keys) < 2:
+        raise AnimateMeError(f"{source}: expected at least 2 keys (FRAME:EXPRESSION), found {len(keys)}")
+    frames = [k for k, _ in keys]
+    if frames[0] != 0:
+        raise AnimateMeError(f"{source}: expected the first key at frame 0, found {frames[0]}")
+    bad = [b for a, b in zip(frames, frames[1:]) if b <= a]
+    if bad:
+        raise AnimateMeError(f"{source}: expected strictly increasing frames, found {frames}")
+    if frames[-1] + 1 > 1000:
+        raise AnimateMeError(f"{source}: expected at most 1000 frames, found {frames[-1] + 1}")
+    return keys
+
+
+def timeline_signal(keys: Sequence[tuple[int, np.ndarray]], intensity: float = 1.0) -> np.ndarray:
+    """The expression signal float32 [K, M] of timeline keys (:func:`parse_timeline`): at a key,
+    the key's class weights x intensity (a mix is a weighted sum of one-hot classes); between two
+    keys, a smoothstep blend of the two (zero speed at every key, so rises, holds and changes join
+    without a kink). K = last key frame + 1."""
+    frames = np.array([k for k, _ in keys], np.float64)
+    w = np.stack([np.asarray(v, np.float64) for _, v in keys])
+    K = int(frames[-1]) + 1
+    t = np.arange(K, dtype=np.float64)
+    j = np.clip(np.searchsorted(frames, t, side="right") - 1, 0, len(frames) - 2)
+    u = (t - frames[j]) / (frames[j + 1] - frames[j])
+    s = u * u * (3.0 - 2.0 * u)
+    sig = w[j] * (1.0 - s)[:, None] + w[j + 1] * s[:, None]
+    return (sig * float(intensity)).astype(np.float32)
 
 
 def expression_signal(weights: np.ndarray, progression: np.ndarray, intensity: float) -> np.ndarray:
@@ -254,13 +374,34 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     return d.float().cpu().numpy()
 
 
+def check_formats(formats, flag: str = "formats") -> tuple[str, ...]:
+    """Output kinds as a tuple: a sequence or a comma-separated string of ply|obj|npz|glb|mp4|gif|png."""
+    if isinstance(formats, str):
+        formats = [f.strip().lower() for f in formats.split(",") if f.strip()]
+    formats = tuple(dict.fromkeys(str(f).lower().lstrip(".") for f in formats))
+    bad = [f for f in formats if f not in FORMATS]
+    if bad:
+        raise AnimateMeError(f"{flag}: expected a comma-separated list of {', '.join(FORMATS)}, found {', '.join(bad)}")
+    if "ply" in formats and "obj" in formats:
+        raise AnimateMeError(f"{flag}: expected one per-frame mesh format (ply or obj), found both")
+    return formats
+
+
+def check_fps(fps, flag: str = "fps") -> float:
+    f = float(fps)
+    if not (np.isfinite(f) and 0 < f <= 240):
+        raise AnimateMeError(f"{flag}: expected frames per second in (0, 240], found {fps}")
+    return f
+
+
 def generate(neutral=None, expression: str | Mapping[str, float] | None = None, intensity: float = 1.0, *,
-             frames: int = 40, progression="linear", samples: int = 1, seed: int = 0,
+             frames: int | None = None, progression="linear", timeline=None, samples: int = 1, seed: int = 0,
              sampler: str = "consistent", steps: int | None = None, branch_step: int | None = DEFAULT_BRANCH_STEP,
              eta: float = 0.0, temperature: float = 1.0, checkpoint=None, subject: str | None = None, data=None, builtin_seed: int = 0,
              device: str | None = None, out: str | os.PathLike | None = None,
-             formats: Sequence[str] = ("ply", "npz", "glb", "mp4", "gif"), render_size: int = 256,
-             fps: int = 25, texture: bool = False, texture_checkpoint=None, neutral_texture=None,
+             formats: Sequence[str] | str = DEFAULT_FORMATS, render_size: int = DEFAULT_RENDER_SIZE,
+             fps: float = DEFAULT_FPS, quantize: bool = False, supersample: int = DEFAULT_SUPERSAMPLE,
+             texture: bool = False, texture_checkpoint=None, neutral_texture=None,
              texture_branch_step: int | None = None) -> GenerationResult:
     """Animate a neutral face performing an expression.
 
@@ -269,15 +410,26 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         expression: a class name or a weighted mix 'high_smile=0.8,eyebrow=0.4' (default: high_smile,
             or the model's first class if it has none of that name).
         intensity: global scaling in [0, 1].
-        frames: K, 2..1000.
+        frames: K, 2..1000 (default 40, or the timeline's length).
         progression: 'linear', 'ease-in-out', a file of values or an array.
+        timeline: instead of ``expression``/``progression``, key frames of one animation that
+            rises, holds, changes expression and returns: ``"0:neutral, 15:high_smile=1,
+            35:high_smile=1, 50:mouth_open=0.8, 70:neutral"``, a file of that (or of a JSON list),
+            or a list of (frame, expression); the signal blends smoothly between keys
+            (:func:`parse_timeline`, :func:`timeline_signal`), sampled with the same (consistent)
+            noise for every frame.
         samples: S different animations (different noise draws).
         sampler: consistent (default) | independent | shared | ddim; ``steps`` for ddim.
         branch_step: t_s, the final steps over which frames 1..K-1 branch from frame 0 (default
             None = T: every frame starts from the shared initial noise; see ``DEFAULT_BRANCH_STEP``).
         temperature: scale of every noise draw (1 = the learned distribution; lower = less
             diverse takes closer to the model's average animation; 0 = one deterministic take).
-        out: if given, write the outputs there (formats from ply|obj, npz, glb, mp4, gif).
+        out: if given, write the outputs there: ``formats`` from ply|obj (per-frame meshes), npz
+            (animation.npz), glb, mp4, gif, png (strip.png: neutral / mid / apex / heat map);
+            metadata.json is always written.
+        render_size, supersample: preview size in pixels (448) and anti-aliasing (2 = 2x2 samples).
+        fps: frames per second of the GLB, MP4 and GIF (24, Blender's default), also in metadata.
+        quantize: write the GLBs with KHR_mesh_quantization (int16 positions; about half the size).
         texture: also sample the texture animation of the generated geometry, with the same
             sampler / steps / seed / eta and the same expression signal (consistent noise across
             frames), from ``neutral_texture``; with ``out``, write the textured outputs there: per
@@ -290,24 +442,38 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         texture_branch_step: t_s of the texture sampling (default
             :data:`animateme.texture.generate.TEXTURE_BRANCH_STEP`, 800 of T = 1000).
     """
-    if not isinstance(frames, (int, np.integer)) or not 2 <= frames <= 1000:
+    if frames is not None and (not isinstance(frames, (int, np.integer)) or not 2 <= frames <= 1000):
         raise AnimateMeError(f"frames: expected an integer in 2..1000, found {frames}")
     if not (0.0 <= float(intensity) <= 1.0):
         raise AnimateMeError(f"intensity: expected a value in [0, 1], found {intensity}")
     if samples < 1:
         raise AnimateMeError(f"samples: expected >= 1, found {samples}")
-    bad = set(formats) - {"ply", "obj", "npz", "glb", "mp4", "gif"}
-    if bad:
-        raise AnimateMeError(f"formats: unknown {', '.join(sorted(bad))}")
+    formats = check_formats(formats)
+    fps = check_fps(fps)
+    if timeline is not None and expression is not None:
+        raise AnimateMeError("timeline: give an expression or a timeline, not both")
+    if timeline is not None and not (isinstance(progression, str) and progression == "linear"):
+        raise AnimateMeError("timeline: a timeline sets its own progression; drop --progression")
     model = load_checkpoint(checkpoint, device)
     branch_step = resolve_branch_step(model, branch_step)
-    if expression is None:
-        expression = "high_smile" if "high_smile" in model.classes else model.classes[0]
-    weights = parse_expression(expression, model.classes)
-    prog = progression_curve(progression, frames)
+    keys = None
+    if timeline is not None:
+        keys = parse_timeline(timeline, model.classes)
+        if frames is not None and frames != keys[-1][0] + 1:
+            raise AnimateMeError(f"frames: the timeline has {keys[-1][0] + 1} frames (0..{keys[-1][0]}), found "
+                                 f"--frames {frames}; drop one")
+        frames = keys[-1][0] + 1
+        signal = timeline_signal(keys, intensity)
+        weights = signal.max(axis=0) / max(float(intensity), 1e-12) if float(intensity) > 0 else signal.max(axis=0)
+    else:
+        frames = 40 if frames is None else int(frames)
+        if expression is None:
+            expression = "high_smile" if "high_smile" in model.classes else model.classes[0]
+        weights = parse_expression(expression, model.classes)
+        prog = progression_curve(progression, frames)
+        signal = expression_signal(weights, prog, intensity)
     neu, neutral_source = load_neutral(neutral, model.template, subject=subject, data=data,
                                        builtin_seed=builtin_seed)
-    signal = expression_signal(weights, prog, intensity)
     tex = _prepare_texture(texture_checkpoint, neutral_texture, neu, model, device) if texture else None
     stats = SamplerStats()
     t0 = time.perf_counter()
@@ -318,7 +484,10 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     metadata = {
         "expression": {c: float(w) for c, w in zip(model.classes, weights) if w > 0},
         "intensity": float(intensity), "frames": int(frames),
-        "progression": progression if isinstance(progression, str) else "array",
+        "progression": "timeline" if keys is not None else (progression if isinstance(progression, str) else "array"),
+        **({"timeline": [[int(k), {c: float(w) for c, w in zip(model.classes, v) if w > 0}] for k, v in keys]}
+           if keys is not None else {}),
+        "fps": fps, "formats": list(formats) if out is not None else [], "quantized_glb": bool(quantize),
         "samples": int(samples), "seed": int(seed), "sampler": sampler,
         "steps": steps if sampler == "ddim" else model.schedule.num_steps,
         "branch_step": int(branch_step), "eta": float(eta), "temperature": float(temperature),
@@ -341,13 +510,16 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             "checkpoint", "texture_size", "sampler", "steps", "branch_step", "neutral_texture",
             "sampling_seconds", "network_calls") if k in res.texture.metadata}
     if out is not None:
-        res.files = write_outputs(res, out, formats=formats, render_size=render_size, fps=fps)
+        res.files = write_outputs(res, out, formats=formats, render_size=render_size, fps=fps, quantize=quantize,
+                                  supersample=supersample)
         if res.texture is not None:
             from .texture.generate import write_textured_outputs
 
-            tf = [f for f, g in (("obj", "ply"), ("obj", "obj"), ("glb", "glb"), ("mp4", "mp4")) if g in formats]
+            tf = [f for f, g in (("obj", "ply"), ("obj", "obj"), ("glb", "glb"), ("mp4", "mp4"), ("gif", "gif"))
+                  if g in formats]
             written = write_textured_outputs(res.texture, out, layout=tex[0].layout, formats=tuple(dict.fromkeys(tf)),
-                                             render_size=render_size, fps=fps)
+                                             render_size=render_size, fps=fps, quantize=quantize,
+                                             supersample=supersample)
             res.files.update({f"textured_{k}": v for k, v in written.items()})
     return res
 
@@ -378,10 +550,14 @@ def _prepare_texture(checkpoint, neutral_texture, neutral: np.ndarray, model, de
 # ----------------------------------------------------------------------------- outputs
 
 def write_outputs(res: GenerationResult, out: str | os.PathLike, *,
-                  formats: Sequence[str] = ("ply", "npz", "glb", "mp4", "gif"), render_size: int = 256,
-                  fps: int = 25, labels: Sequence[str] | None = None) -> dict:
-    """Write a result under ``out``. Everything is made in a staging folder first and moved in at
-    the end, so a failure leaves nothing half-written. Returns paths by kind (relative to out)."""
+                  formats: Sequence[str] | str = DEFAULT_FORMATS, render_size: int = DEFAULT_RENDER_SIZE,
+                  fps: float = DEFAULT_FPS, labels: Sequence[str] | None = None, quantize: bool = False,
+                  supersample: int = DEFAULT_SUPERSAMPLE) -> dict:
+    """Write a result under ``out``: ``formats`` (see :func:`generate`) and always
+    ``metadata.json``. Everything is made in a staging folder first and moved in at the end, so a
+    failure leaves nothing half-written. Returns paths by kind (relative to out)."""
+    formats = check_formats(formats)
+    fps = check_fps(fps)
     files: dict[str, list[str]] = {}
     with staged_dir(out) as stage:
         S, K = res.animations.shape[:2]
@@ -392,44 +568,69 @@ def write_outputs(res: GenerationResult, out: str | os.PathLike, *,
             for s in range(S):
                 paths = write_sequence(stage / f"sample_{s:03d}", res.animations[s], res.faces, fmt=mesh_fmt)
                 files.setdefault(mesh_fmt, []).extend(str(Path(p).relative_to(stage)) for p in paths)
+        if "glb" in formats:
+            from .export.gltf import write_animated_glb
+
+            write_animated_glb(stage / "animation.glb", res.animations[0], res.faces, fps=fps, quantize=quantize)
+            files["glb"] = ["animation.glb"]
+            for s in range(1, S):
+                rel = f"sample_{s:03d}/animation.glb"
+                (stage / rel).parent.mkdir(parents=True, exist_ok=True)
+                write_animated_glb(stage / rel, res.animations[s], res.faces, fps=fps, quantize=quantize)
+                files["glb"].append(rel)
+        if "mp4" in formats or "gif" in formats:
+            video = render_preview(res.animations, res.faces, size=render_size, labels=labels,
+                                   supersample=supersample)
+            from .export.render import gif_timing, write_video
+
+            for ext in ("mp4", "gif"):
+                if ext in formats:
+                    write_video(stage / f"preview.{ext}", video, fps=fps)
+                    files[ext] = [f"preview.{ext}"]
+            if "gif" in formats:
+                step, delays = gif_timing(len(video), fps)
+                res.metadata["gif"] = {"frame_step": step, "delays_cs": sorted(set(delays)),
+                                       "seconds": sum(delays) / 100.0, "mp4_seconds": round(len(video) / fps, 4)}
+        if "png" in formats:
+            from .export.strip import write_strip
+
+            title = _strip_title(res.metadata)
+            info = write_strip(stage / "strip.png", res.animations, res.faces, size=render_size,
+                               supersample=supersample, labels=labels, title=title)
+            res.metadata["strip"] = info
+            files["png"] = ["strip.png"]
         if "npz" in formats:
             from .utils import save_npz_atomic
 
             save_npz_atomic(stage / "animation.npz", animations=res.animations, deformations=res.deformations,
                             neutral=res.neutral, faces=res.faces, signal=res.signal,
                             metadata=np.array(json.dumps(res.metadata)))
-            (stage / "metadata.json").write_text(json.dumps(res.metadata, indent=2) + "\n")
             files["npz"] = ["animation.npz"]
-            files["metadata"] = ["metadata.json"]
-        if "glb" in formats:
-            from .export.gltf import write_animated_glb
-
-            write_animated_glb(stage / "animation.glb", res.animations[0], res.faces, fps=fps)
-            files["glb"] = ["animation.glb"]
-            for s in range(1, S):
-                rel = f"sample_{s:03d}/animation.glb"
-                (stage / rel).parent.mkdir(parents=True, exist_ok=True)
-                write_animated_glb(stage / rel, res.animations[s], res.faces, fps=fps)
-                files["glb"].append(rel)
-        if "mp4" in formats or "gif" in formats:
-            video = render_preview(res.animations, res.faces, size=render_size, labels=labels)
-            from .export.render import write_video
-
-            for ext in ("mp4", "gif"):
-                if ext in formats:
-                    write_video(stage / f"preview.{ext}", video, fps=fps if ext == "mp4" else min(fps, 20))
-                    files[ext] = [f"preview.{ext}"]
+        (stage / "metadata.json").write_text(json.dumps(res.metadata, indent=2) + "\n")
+        files["metadata"] = ["metadata.json"]
     return files
 
 
-def render_preview(animations: np.ndarray, faces: np.ndarray, *, size: int = 256,
-                   labels: Sequence[str] | None = None) -> np.ndarray:
+def _strip_title(meta: dict) -> str:
+    if meta.get("timeline"):
+        keys = ", ".join(f"{k}:" + ("+".join(f"{c}={w:g}" for c, w in e.items()) or "neutral")
+                         for k, e in meta["timeline"])
+        what = f"timeline {keys}"
+    else:
+        what = "+".join(f"{c}={w:g}" for c, w in (meta.get("expression") or {}).items()) or "neutral"
+    return (f"{what}   intensity {meta.get('intensity', 1):g}, {meta.get('frames')} frames at "
+            f"{meta.get('fps', DEFAULT_FPS):g} fps, {meta.get('sampler')} sampler, seed {meta.get('seed')}")
+
+
+def render_preview(animations: np.ndarray, faces: np.ndarray, *, size: int = DEFAULT_RENDER_SIZE,
+                   labels: Sequence[str] | None = None, supersample: int = DEFAULT_SUPERSAMPLE) -> np.ndarray:
     """Shaded frames from one fixed front camera, samples side by side: uint8 [K, H, W*S, 3]."""
     from .export.render import camera_for, render_meshes, tile
 
     S, K = animations.shape[:2]
     cam = camera_for(animations[0, 0])
-    imgs = render_meshes(animations.reshape(S * K, *animations.shape[2:]), faces, size=size, camera=cam)
+    imgs = render_meshes(animations.reshape(S * K, *animations.shape[2:]), faces, size=size, camera=cam,
+                         supersample=supersample)
     imgs = imgs.reshape(S, K, *imgs.shape[1:])
     if S == 1 and not labels:
         return imgs[0]

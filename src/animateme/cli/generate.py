@@ -25,8 +25,14 @@ def register(app: typer.Typer) -> None:
                                                  help="Expression name or a weighted mix, e.g. "
                                                       "high_smile=0.8,eyebrow=0.4 (default high_smile)."),
         intensity: float = typer.Option(1.0, "--intensity", "-i", help="Global intensity in [0, 1]."),
-        frames: int = typer.Option(40, "--frames", "-k", help="Number of frames K (2..1000)."),
+        frames: Optional[int] = typer.Option(None, "--frames", "-k",
+                                             help="Number of frames K (2..1000; default 40, or the timeline's)."),
         progression: str = typer.Option("linear", help="linear | ease-in-out | FILE of values in [0, 1]."),
+        timeline: Optional[str] = typer.Option(None, "--timeline",
+                                               help="Key frames instead of --expression, e.g. \"0:neutral, "
+                                                    "15:high_smile=1, 35:high_smile=1, 50:mouth_open=0.8, "
+                                                    "70:neutral\" (smooth blends between keys), or a FILE of "
+                                                    "them (one per line, or a JSON list)."),
         samples: int = typer.Option(1, "--samples", "-s", help="Number of different animations."),
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
         sampler: str = typer.Option("consistent", help="consistent | independent | shared | ddim."),
@@ -47,6 +53,14 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("out"), "--out", "-o", help="Output folder."),
         mesh_format: str = typer.Option("ply", "--format", help="Per-frame mesh format: ply | obj."),
         no_video: bool = typer.Option(False, "--no-video", help="Skip the MP4/GIF previews."),
+        formats: Optional[str] = typer.Option(None, "--formats",
+                                              help="Outputs to write, comma-separated from ply, obj, npz, glb, "
+                                                   "mp4, gif, png (strip.png: neutral/mid/apex/heat map); "
+                                                   "default ply,npz,glb,mp4,gif,png. metadata.json always."),
+        fps: float = typer.Option(24.0, "--fps", help="Frames per second of the GLB, MP4 and GIF (24: Blender's)."),
+        quantize: bool = typer.Option(False, "--quantize",
+                                      help="Write the GLBs with KHR_mesh_quantization (about half the size)."),
+        render_size: int = typer.Option(448, "--render-size", help="Preview size in pixels per sample."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda (default: cuda when present)."),
         texture: Optional[bool] = typer.Option(None, "--texture/--no-texture",
                                                help="Also sample the texture animation and write textured "
@@ -65,21 +79,27 @@ def register(app: typer.Typer) -> None:
         from ..errors import AnimateMeError
         from ..generation import generate
 
+        from ..generation import check_formats
+
         if mesh_format not in ("ply", "obj"):
             raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")
-        formats = [mesh_format, "npz", "glb"] + ([] if no_video else ["mp4", "gif"])
+        if formats is not None:
+            kinds = check_formats(formats, "--formats")
+        else:
+            kinds = (mesh_format, "npz", "glb") + (() if no_video else ("mp4", "gif", "png"))
         res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
-                       progression=progression, samples=samples, seed=seed, sampler=sampler, steps=steps,
+                       progression=progression, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
+                       steps=steps, fps=fps, quantize=quantize, render_size=render_size,
                        branch_step=branch_step, eta=eta, temperature=temperature,
                        checkpoint=str(ckpt) if ckpt else None,
                        subject=subject, data=str(data) if data else None, builtin_seed=builtin,
-                       device=device, out=out, formats=formats,
+                       device=device, out=out, formats=kinds,
                        texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),
                        texture_checkpoint=str(texture_ckpt) if texture_ckpt else None,
                        neutral_texture=str(neutral_texture) if neutral_texture else skin,
                        texture_branch_step=texture_branch_step)
         m = res.metadata
-        typer.echo(f"{samples} animation(s) of {frames} frames, {m['sampler']} sampler, "
+        typer.echo(f"{samples} animation(s) of {m['frames']} frames, {m['sampler']} sampler, "
                    f"{m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
         echo_files(res.files)
 

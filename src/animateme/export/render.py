@@ -29,6 +29,7 @@ __all__ = [
     "colormap_values",
     "tile",
     "write_video",
+    "gif_timing",
     "DEFAULT_COLOR",
     "sample_texture",
     "unit_vertex_normals",
@@ -542,10 +543,30 @@ def _check_frames(frames) -> np.ndarray:
     return a
 
 
+GIF_MIN_DELAY_CS = 2   # browsers show GIF delays under 2/100 s as 10/100 s
+
+
+def gif_timing(frames: int, fps: float) -> tuple[int, list[int]]:
+    """How a GIF plays ``frames`` frames at ``fps``: (every n-th frame kept, delays of the kept
+    frames in 1/100 s).
+
+    GIF delays are whole centiseconds, so 1/fps is usually not one: frame k starts at
+    round(100 k / fps) cs and lasts until the next one starts (24 fps: 4, 4, 5, 4, 4, 5, ... cs,
+    averaging 100/24), so the GIF takes as long as the MP4 (to within 1 cs). Above 50 fps a frame
+    would last under 2 cs, which browsers slow down to 10 cs, so every n-th frame is kept
+    (n = ceil(fps / 50)) with n times the duration: same speed, fewer frames."""
+    fps = float(fps)
+    step = max(1, math.ceil(fps * GIF_MIN_DELAY_CS / 100.0 - 1e-9))
+    kept = list(range(0, int(frames), step))
+    starts = [int(round(100.0 * k / fps)) for k in kept] + [int(round(100.0 * int(frames) / fps))]
+    delays = [max(GIF_MIN_DELAY_CS, b - a) for a, b in zip(starts[:-1], starts[1:])]
+    return step, delays
+
+
 def write_video(path, frames, fps: float = 25) -> Path:
     """Write uint8 frames [K,H,W,3] to ``path``: ``.mp4`` (libx264, yuv420p; odd sizes are padded
-    to even by repeating the last row/column) or ``.gif`` (loops forever). Written atomically.
-    Returns the path."""
+    to even by repeating the last row/column) or ``.gif`` (loops forever, at the same speed: see
+    :func:`gif_timing`). Written atomically. Returns the path."""
     path = Path(path)
     a = _check_frames(frames)
     fps = float(fps)
@@ -573,8 +594,9 @@ def write_video(path, frames, fps: float = 25) -> Path:
     elif suffix == ".gif":
         from PIL import Image
 
-        duration = int(round(1000.0 / fps))
-        ims = [Image.fromarray(fr) for fr in a]
+        step, delays = gif_timing(len(a), fps)
+        ims = [Image.fromarray(fr) for fr in a[::step]]
+        duration = [10 * d for d in delays]   # ms; pillow stores ms // 10
         with atomic_path(path) as tmp:
             ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=duration,
                         loop=0, optimize=False, disposal=1)

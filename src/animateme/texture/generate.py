@@ -217,7 +217,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
                       steps: int | None = None, branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0,
                       device: str | None = None, out: str | os.PathLike | None = None,
                       formats: Sequence[str] = ("obj", "glb", "mp4"), render_size: int = 256,
-                      fps: int = 25, mouth_fill: bool = True) -> TexturedResult:
+                      fps: float = 24, mouth_fill: bool = True) -> TexturedResult:
     """Textures for a geometry animation, and textured outputs.
 
     Args:
@@ -297,7 +297,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
 
 
 def render_textured(animations: np.ndarray, textures: np.ndarray, layout, *, size: int = 256,
-                    mouth_fill: bool = True, camera=None) -> np.ndarray:
+                    mouth_fill: bool = True, camera=None, supersample: int = 1) -> np.ndarray:
     """Textured renders uint8 [S,K,size,size,3] of ``animations`` [S,K,N,3] with ``textures``
     [S,K,H,W,3] from the fixed front camera (framed on sample 0's first frame)."""
     from ..export.render import camera_for, render_meshes
@@ -311,12 +311,14 @@ def render_textured(animations: np.ndarray, textures: np.ndarray, layout, *, siz
         else:
             v, f, uv = anims[s], layout.faces, layout.uv
         for k in range(anims.shape[1]):
-            out[s, k] = render_meshes(v[k], f, size=size, camera=cam, uv=uv, texture=textures[s, k])[0]
+            out[s, k] = render_meshes(v[k], f, size=size, camera=cam, uv=uv, texture=textures[s, k],
+                                      supersample=supersample)[0]
     return out
 
 
 def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", "glb", "mp4"),
-                           render_size: int = 256, fps: int = 25, mouth_fill: bool = True) -> dict:
+                           render_size: int = 256, fps: float = 24, mouth_fill: bool = True,
+                           quantize: bool = False, supersample: int = 1) -> dict:
     """Write a :class:`TexturedResult` under ``out`` (staged, then moved in): per sample
     ``textured[_<s>]/frame_XXX.obj|.mtl|.png``, ``animation_textured[_<s>].glb``,
     ``preview_textured.mp4|.gif`` (samples side by side), ``textures[_<s>]/texture_XXX.png``.
@@ -339,7 +341,7 @@ def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", 
                 from ..export.gltf import write_textured_glb
 
                 p = stage / f"animation_textured{sfx(s)}.glb"
-                write_textured_glb(p, verts, faces, uv, res.textures[s], fps=fps)
+                write_textured_glb(p, verts, faces, uv, res.textures[s], fps=fps, quantize=quantize)
                 files.setdefault("glb", []).append(p.name)
             if "png" in formats:
                 from PIL import Image
@@ -352,11 +354,12 @@ def write_textured_outputs(res: TexturedResult, out, *, layout, formats=("obj", 
         if "mp4" in formats or "gif" in formats:
             from ..export.render import tile, write_video
 
-            frames = render_textured(res.animations, res.textures, layout, size=render_size, mouth_fill=mouth_fill)
+            frames = render_textured(res.animations, res.textures, layout, size=render_size, mouth_fill=mouth_fill,
+                                     supersample=supersample)
             video = tile(frames) if S > 1 else frames[0]
             for ext in ("mp4", "gif"):
                 if ext in formats:
-                    write_video(stage / f"preview_textured.{ext}", video, fps=fps if ext == "mp4" else min(fps, 20))
+                    write_video(stage / f"preview_textured.{ext}", video, fps=fps)
                     files[ext] = [f"preview_textured.{ext}"]
         (stage / "texture_metadata.json").write_text(json.dumps(res.metadata, indent=2, default=str) + "\n")
         files["metadata"] = ["texture_metadata.json"]
