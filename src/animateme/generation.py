@@ -304,6 +304,32 @@ def load_neutral(neutral, template, *, subject: str | None = None, data=None, bu
     return check_neutral(neutral, None, template, "neutral"), "array"
 
 
+def write_template(out: str | os.PathLike, *, builtin: int | None = None, checkpoint=None,
+                   binary: bool = True) -> dict:
+    """Write the model's neutral face (its template; or built-in synthetic subject ``builtin``) to
+    ``out`` (.ply, binary by default, or .obj), in the vertex order and with the faces the model
+    needs, so it can be edited in a DCC tool and given back to :func:`generate`. The mouth slit's
+    upper and lower lip vertices coincide at rest: tools that merge duplicate vertices (trimesh's
+    default ``process=True``, "merge by distance" in Blender, MeshLab's "merge close vertices")
+    break the topology. Returns dict(path, vertices, faces, source)."""
+    from .mesh.io import write_mesh
+
+    out = Path(out)
+    if out.suffix.lower() not in (".ply", ".obj"):
+        raise AnimateMeError(f"--out: expected a .ply or .obj path, found {str(out)!r}")
+    if builtin is not None and int(builtin) < 0:
+        raise AnimateMeError(f"--builtin: expected a subject number >= 0, found {builtin}")
+    model = load_checkpoint(checkpoint)
+    if builtin is None:
+        v, source = np.asarray(model.template.vertices, np.float32), "template"
+    else:
+        v, source = load_neutral(None, model.template, builtin_seed=int(builtin))
+    f = np.asarray(model.template.faces, np.int64)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_mesh(out, v, f, binary=binary)
+    return {"path": str(out), "vertices": int(len(v)), "faces": int(len(f)), "source": source}
+
+
 def load_checkpoint(checkpoint=None, device=None):
     """A LoadedModel from a path (default: the shipped model) or pass one through."""
     from .checkpoint import load_model
