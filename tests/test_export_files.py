@@ -219,7 +219,7 @@ def test_write_index_references_files(tmp_path):
     assert p == tmp_path / "index.html"
     s = p.read_text()
     assert s.startswith("<!DOCTYPE html>")
-    assert '<video autoplay loop muted playsinline preload="auto" src="a.mp4"><img src="a.gif"' in s
+    assert '<video controls autoplay loop muted playsinline preload="auto" src="a.mp4"><img src="a.gif"' in s
     assert 'href="a.glb" download' in s and '<img src="b.gif"' in s
     assert "high_smile &lt;s0&gt;" in s and "AnimateMe demo &amp; results" in s
     assert "<td>0.75</td>" in s and "frames: 40" in s

@@ -21,8 +21,9 @@ from . import generate as _generate  # noqa: E402
 from . import evaluate as _evaluate  # noqa: E402
 from . import texture as _texture  # noqa: E402
 from . import template as _template  # noqa: E402
+from . import view as _view  # noqa: E402
 
-for _mod in (_data, _train, _generate, _evaluate, _texture, _template):
+for _mod in (_data, _train, _generate, _evaluate, _texture, _template, _view):
     _mod.register(app)
 
 

@@ -19,6 +19,8 @@ p.sub{color:#666;margin:0 0 18px}
 .card{background:#fff;border:1px solid #ddd;border-radius:8px;padding:10px;overflow:hidden}
 .card h2{font-size:1em;margin:0 0 8px;word-break:break-word}
 .card video,.card img{width:100%;height:auto;display:block;background:#fff;border-radius:4px}
+.card a.strip img{margin-top:8px;border:1px solid #eee}
+.grid.wide{grid-template-columns:repeat(auto-fill,minmax(460px,1fr))}
 .card .links{margin:8px 0 0;font-size:.9em}
 .card .links a{margin-right:12px}
 .card table{font-size:.85em;border-collapse:collapse;margin-top:6px;width:100%}
@@ -73,40 +75,48 @@ def write_index(out_dir, entries: Iterable[Mapping[str, Any]], title: str = "Ani
 
     Each entry is a dict with ``title`` (str), ``video`` (path relative to ``out_dir`` of an .mp4 or
     .gif; optional), ``gif`` (optional .gif shown if the browser cannot play the mp4), ``image``
-    (optional still), ``glb`` (optional .glb download link) and ``details`` (str or dict; optional).
-    MP4s are shown with ``<video autoplay loop muted playsinline>`` whose fallback is the gif.
+    (optional still), ``glb`` (optional .glb download link), ``details`` (str or dict; optional),
+    ``strip`` (optional PNG shown under the clip, linked to the full-size image) and ``links``
+    (optional {label: path}). MP4s are shown with ``<video controls autoplay loop muted
+    playsinline>`` (play/pause, scrub) whose fallback is the gif.
     """
     out_dir = Path(out_dir)
     cards = []
     for i, e in enumerate(entries):
         if not isinstance(e, Mapping):
             raise AnimateMeError(f"entries[{i}]: expected a dict, found {type(e).__name__}")
-        unknown = set(e) - {"title", "video", "gif", "image", "glb", "details", "links"}
+        unknown = set(e) - {"title", "video", "gif", "image", "glb", "details", "links", "strip"}
         if unknown:
-            raise AnimateMeError(f"entries[{i}]: expected keys title/video/gif/image/glb/details/links, "
+            raise AnimateMeError(f"entries[{i}]: expected keys title/video/gif/image/glb/details/links/strip, "
                                  f"found {sorted(unknown)}")
         t = _html.escape(str(e.get("title", f"entry {i}")))
         video = _rel(e.get("video"), out_dir, f"entries[{i}].video")
         gif = _rel(e.get("gif"), out_dir, f"entries[{i}].gif")
         image = _rel(e.get("image"), out_dir, f"entries[{i}].image")
         glb = _rel(e.get("glb"), out_dir, f"entries[{i}].glb")
+        strip = _rel(e.get("strip"), out_dir, f"entries[{i}].strip")
         media = ""
         if video and video.lower().endswith(".gif"):
             gif, video = gif or video, None
         if video:
             fallback = (f'<img src="{_url(gif)}" alt="{t}">' if gif else
                         f'<a href="{_url(video)}">{_html.escape(video)}</a>')
-            media = (f'<video autoplay loop muted playsinline preload="auto" src="{_url(video)}">'
+            media = (f'<video controls autoplay loop muted playsinline preload="auto" src="{_url(video)}">'
                      f"{fallback}</video>")
         elif gif:
             media = f'<img src="{_url(gif)}" alt="{t}" loading="lazy">'
         elif image:
             media = f'<img src="{_url(image)}" alt="{t}" loading="lazy">'
+        if strip:
+            media += (f'<a class="strip" href="{_url(strip)}"><img src="{_url(strip)}" '
+                      f'alt="{t}: neutral, mid, apex, displacement (mm)" loading="lazy"></a>')
         links = []
         if video:
             links.append(f'<a href="{_url(video)}">mp4</a>')
         if gif:
             links.append(f'<a href="{_url(gif)}">gif</a>')
+        if strip:
+            links.append(f'<a href="{_url(strip)}">strip (png)</a>')
         if glb:
             links.append(f'<a href="{_url(glb)}" download>glb (3D)</a>')
         for label, target in (e.get("links") or {}).items():
@@ -119,7 +129,7 @@ def write_index(out_dir, entries: Iterable[Mapping[str, Any]], title: str = "Ani
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
         "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
         f"<title>{_html.escape(str(title))}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
-        f"<h1>{_html.escape(str(title))}</h1>\n{sub}\n<div class=\"grid\">\n"
+        f"<h1>{_html.escape(str(title))}</h1>\n{sub}\n<div class=\"grid wide\">\n"
         + "\n".join(cards)
         + "\n</div>\n</body>\n</html>\n"
     )
