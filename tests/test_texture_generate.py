@@ -298,9 +298,16 @@ def test_shipped_texture_model_and_textured_demo(tmp_path):
     assert tm.size == 64 and set(geo_model.classes) <= set(tm.classes)
     tm.layout.check_faces(np.asarray(geo_model.template.faces), "shipped geometry model")
     s = run_demo(tmp_path, expressions=("eyebrow",), samples=1, frames=3, steps=2, render_size=48,
-                 checkpoint=geo_model, log=lambda m: None)
+                 checkpoint=geo_model, timeline="0:neutral, 2:high_smile, 3:neutral", log=lambda m: None)
     assert s["texture_skipped"] is None and s["rows"][-1]["textured"]
     d = tmp_path / "high_smile_textured"
     assert (d / "preview_textured.mp4").exists() and (d / "animation_textured.glb").exists()
-    assert len(list((d / "textured").glob("frame_*.png"))) == 3
-    assert "high_smile_textured/preview_textured.mp4" in (tmp_path / "index.html").read_text()
+    assert (d / "viewer.html").exists() and not (d / "textured").exists()   # the demo writes what it shows
+    index = (tmp_path / "index.html").read_text()
+    assert "high_smile_textured/preview_textured.mp4" in index and "high_smile_textured/viewer.html" in index
+    # the page embeds the timeline's 3D viewer, and every card links its viewer and strip
+    assert '<iframe src="timeline/viewer.html"' in index and "eyebrow/viewer.html" in index
+    assert "eyebrow/strip.png" in index and (tmp_path / "eyebrow" / "strip.png").exists()
+    assert sorted(p.name for p in (tmp_path / "eyebrow").iterdir()) == [
+        "animation.glb", "metadata.json", "preview.mp4", "strip.png", "viewer.html"]
+    assert s["rows"][1]["expression"] == "timeline" and (tmp_path / "timeline" / "viewer.html").exists()

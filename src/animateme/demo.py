@@ -1,8 +1,11 @@
 """`animateme demo`: the first thing a new user runs.
 
 The shipped model animates built-in synthetic subjects (never seen in training) through a handful
-of expressions, two samples each, plus one textured animation (the shipped texture model on the
-same geometry sampler), and writes every output plus an ``index.html`` that shows them.
+of expressions, two samples each, one expression timeline (rise, hold, change, return), plus one
+textured animation (the shipped texture model on the same geometry sampler), and writes what its
+``index.html`` shows: per animation an MP4 (448 px, anti-aliased, with controls), the PNG strip
+(neutral / mid / apex / displacement heat map), the GLB, and the interactive 3D viewer
+(``viewer.html``, k3d, offline); the page embeds the timeline's viewer and links the others.
 """
 from __future__ import annotations
 
@@ -20,19 +23,31 @@ DEMO_STEPS = 50
 # README "Sampler cost", and halves the texture LDM's time)
 DEMO_TEXTURED = ("high_smile", 0, 0)
 DEMO_TEXTURED_STEPS = 25
+# the timeline: smile, hold, open the mouth, back to neutral (71 frames at 24 fps: 2.96 s)
+DEMO_TIMELINE = "0:neutral, 15:high_smile=1, 35:high_smile=1, 50:mouth_open=0.8, 70:neutral"
+# what the page shows (metadata.json is always written); `animateme generate` writes more by default
+DEMO_FORMATS = ("glb", "mp4", "png")
 
 
 def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_EXPRESSIONS, samples: int = 2,
              frames: int = 40, sampler: str = DEMO_SAMPLER, steps: int | None = DEMO_STEPS, seed: int = 0,
-             checkpoint=None, device: str | None = None, render_size: int = 224, texture: bool = True,
-             texture_checkpoint=None, log: Callable[[str], None] = print) -> dict:
+             checkpoint=None, device: str | None = None, render_size: int = 448, texture: bool = True,
+             texture_checkpoint=None, timeline: str | None = DEMO_TIMELINE, formats=DEMO_FORMATS,
+             viewer: bool = True, log: Callable[[str], None] = print) -> dict:
     """Generate the demo animations under ``out``; returns a summary dict (paths, timings).
 
     ``texture``: add one textured animation (:data:`DEMO_TEXTURED`, one sample, DDIM with at most
     :data:`DEMO_TEXTURED_STEPS` steps for geometry and texture) with the texture
     model ``texture_checkpoint`` (default: the shipped one). With a custom geometry ``checkpoint``
-    whose topology the texture model does not share it is skipped (the summary says why)."""
+    whose topology the texture model does not share it is skipped (the summary says why).
+    ``timeline``: add one timeline animation (None: none). ``formats``: per animation (see
+    :func:`animateme.generate`). ``viewer``: write each animation's ``viewer.html``."""
     from .export.html import write_index
+    from .generation import check_formats
+
+    formats = check_formats(formats)
+    npz_for_viewer = viewer and "npz" not in formats and "glb" not in formats
+    gen_formats = formats + (("npz",) if npz_for_viewer else ())
 
     out = Path(out)
     t0 = time.perf_counter()
@@ -43,15 +58,29 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
         t1 = time.perf_counter()
         res = generate(None, expr, 1.0, frames=frames, samples=samples, seed=seed + i, sampler=sampler,
                        steps=steps if sampler == "ddim" else None, checkpoint=model, builtin_seed=subject,
-                       out=out / expr, render_size=render_size)
+                       out=out / expr, render_size=render_size, formats=gen_formats)
+        entries.append(_entry(out, expr, f"{expr} (built-in subject {subject}, {samples} samples)",
+                              f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
+                              f"sampled in {res.metadata['sampling_seconds']:.1f} s", res.files, viewer))
         dt = time.perf_counter() - t1
         rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
                      "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(out / expr)})
-        entries.append({"title": f"{expr} (built-in subject {subject}, {samples} samples)",
-                        "video": f"{expr}/preview.mp4", "gif": f"{expr}/preview.gif", "glb": f"{expr}/animation.glb",
-                        "details": f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
-                                   f"sampled in {res.metadata['sampling_seconds']:.1f} s"})
         log(f"  {expr:<14} {dt:6.1f} s  -> {out / expr}")
+    timeline_entry = None
+    if timeline:
+        t1 = time.perf_counter()
+        res = generate(None, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
+                       steps=steps if sampler == "ddim" else None, checkpoint=model, builtin_seed=0,
+                       out=out / "timeline", render_size=render_size, formats=gen_formats)
+        timeline_entry = _entry(out, "timeline", f"timeline: {timeline} (built-in subject 0, {samples} samples)",
+                                f"one animation of {res.metadata['frames']} frames: the signal blends smoothly "
+                                f"between the keys; consistent noise for every frame; sampled in "
+                                f"{res.metadata['sampling_seconds']:.1f} s", res.files, viewer)
+        entries.insert(0, timeline_entry)
+        dt = time.perf_counter() - t1
+        rows.append({"expression": "timeline", "timeline": timeline, "subject": "builtin:0", "seconds": round(dt, 2),
+                     "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(out / "timeline")})
+        log(f"  {'timeline':<14} {dt:6.1f} s  -> {out / 'timeline'}")
     skipped = None
     if texture:
         from .errors import AnimateMeError
@@ -63,7 +92,7 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
         try:
             res = generate(None, expr, 1.0, frames=frames, samples=1, seed=seed, sampler=sampler,
                            steps=tsteps, checkpoint=model, builtin_seed=subject,
-                           out=out / name, render_size=render_size, formats=("ply", "glb", "mp4"),
+                           out=out / name, render_size=render_size, formats=("glb", "mp4", "png"),
                            texture=True, texture_checkpoint=texture_checkpoint, neutral_texture=skin)
         except AnimateMeError as exc:
             if checkpoint is None and texture_checkpoint is None:
@@ -76,14 +105,48 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
             rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
                          "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(out / name),
                          "texture_sampling_seconds": tm["sampling_seconds"], "textured": True})
-            entries.append({"title": f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
-                            "video": f"{name}/preview_textured.mp4", "glb": f"{name}/animation_textured.glb",
-                            "details": f"{sampler}{'-' + str(tsteps) if sampler == 'ddim' else ''} geometry + "
-                                       f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
-                                       f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s; "
-                                       f"textured OBJ+MTL+PNG per frame in {name}/textured/"})
+            e = _entry(out, name, f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
+                       f"{sampler}{'-' + str(tsteps) if sampler == 'ddim' else ''} geometry + "
+                       f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
+                       f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s "
+                       "(`animateme generate --texture` also writes textured OBJ+MTL+PNG per frame)",
+                       res.files, viewer)
+            e.update(video=f"{name}/preview_textured.mp4", glb=f"{name}/animation_textured.glb")
+            entries.append(e)
             log(f"  {name:<14} {dt:6.1f} s  -> {out / name}")
-    index = write_index(out, entries, title="animateme demo: the shipped model on unseen synthetic faces")
+    embed = None
+    if viewer and entries:
+        first = timeline_entry or entries[0]
+        embed = first.get("links", {}).get("3D viewer")
+    index = write_index(out, entries, title="animateme demo: the shipped model on unseen synthetic faces",
+                        subtitle="Each card: the MP4 preview (play / pause / scrub), the strip (neutral, mid, apex, "
+                                 "displacement in mm) and its interactive 3D viewer (orbit, zoom, play, scrub; "
+                                 "works offline). `animateme view demo_out/<name>` opens one.",
+                        embed=embed, embed_title=(timeline_entry or {}).get("title"))
+    if npz_for_viewer:   # the viewer's data, not shown by the page
+        for d in [r["dir"] for r in rows]:
+            p = Path(d) / "animation.npz"
+            if p.exists():
+                p.unlink()
     total = time.perf_counter() - t0
     return {"out": str(out), "index": str(index), "rows": rows, "seconds": round(total, 1),
             "sampler": sampler, "steps": steps, "texture_skipped": skipped}
+
+
+def _entry(out: Path, name: str, title: str, details: str, files: dict, viewer: bool) -> dict:
+    """An index card for the output folder ``out/name`` (and its viewer page, when asked)."""
+    e: dict = {"title": title, "details": details}
+    if "mp4" in files:
+        e["video"] = f"{name}/{files['mp4'][0]}"
+    if "gif" in files:
+        e["gif"] = f"{name}/{files['gif'][0]}"
+    if "glb" in files:
+        e["glb"] = f"{name}/{files['glb'][0]}"
+    if "png" in files:
+        e["strip"] = f"{name}/{files['png'][0]}"
+    if viewer:
+        from .export.viewer import build_viewer
+
+        page = build_viewer(out / name)
+        e["links"] = {"3D viewer": f"{name}/{page.name}"}
+    return e

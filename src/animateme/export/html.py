@@ -21,6 +21,8 @@ p.sub{color:#666;margin:0 0 18px}
 .card video,.card img{width:100%;height:auto;display:block;background:#fff;border-radius:4px}
 .card a.strip img{margin-top:8px;border:1px solid #eee}
 .grid.wide{grid-template-columns:repeat(auto-fill,minmax(460px,1fr))}
+.embed{margin:0 0 18px}.embed h2{font-size:1em;margin:0 0 6px}
+.embed iframe{width:100%;height:620px;border:1px solid #ddd;border-radius:8px;background:#fff}
 .card .links{margin:8px 0 0;font-size:.9em}
 .card .links a{margin-right:12px}
 .card table{font-size:.85em;border-collapse:collapse;margin-top:6px;width:100%}
@@ -70,7 +72,8 @@ def _fmt(v: Any) -> str:
 
 
 def write_index(out_dir, entries: Iterable[Mapping[str, Any]], title: str = "AnimateMe results",
-                subtitle: str | None = None, filename: str = "index.html") -> Path:
+                subtitle: str | None = None, filename: str = "index.html", embed: str | None = None,
+                embed_title: str | None = None) -> Path:
     """Write ``out_dir/index.html`` (atomically) showing ``entries`` in a grid and return its path.
 
     Each entry is a dict with ``title`` (str), ``video`` (path relative to ``out_dir`` of an .mp4 or
@@ -78,7 +81,8 @@ def write_index(out_dir, entries: Iterable[Mapping[str, Any]], title: str = "Ani
     (optional still), ``glb`` (optional .glb download link), ``details`` (str or dict; optional),
     ``strip`` (optional PNG shown under the clip, linked to the full-size image) and ``links``
     (optional {label: path}). MP4s are shown with ``<video controls autoplay loop muted
-    playsinline>`` (play/pause, scrub) whose fallback is the gif.
+    playsinline>`` (play/pause, scrub) whose fallback is the gif. ``embed``: a page (path relative
+    to ``out_dir``, e.g. a 3D viewer) shown in a frame above the grid, titled ``embed_title``.
     """
     out_dir = Path(out_dir)
     cards = []
@@ -125,6 +129,11 @@ def write_index(out_dir, entries: Iterable[Mapping[str, Any]], title: str = "Ani
         link_html = f'<div class="links">{" ".join(links)}</div>' if links else ""
         cards.append(f'<div class="card"><h2>{t}</h2>{media}{link_html}{_details_html(e.get("details"))}</div>')
     sub = f'<p class="sub">{_html.escape(subtitle)}</p>' if subtitle else ""
+    emb = _rel(embed, out_dir, "embed")
+    if emb:
+        cap = _html.escape(str(embed_title or emb))
+        sub += (f'<div class="embed"><h2>{cap} <a href="{_url(emb)}">(open full page)</a></h2>'
+                f'<iframe src="{_url(emb)}" title="{cap}"></iframe></div>\n')
     doc = (
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
         "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
