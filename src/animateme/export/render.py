@@ -244,14 +244,14 @@ def _rasterize(px: np.ndarray, py: np.ndarray, depth: np.ndarray, faces: np.ndar
         w0 = A0[t] * cx + B0[t] * cy + C0[t]
         w1 = A1[t] * cx + B1[t] * cy + C1[t]
         inside = (w0 >= eps) & (w1 >= eps) & (w0 + w1 <= 1.0 - eps)
-        z = ZA[t] * cx + ZB[t] * cy + ZC[t]
         sel = np.nonzero(inside)[0]
+        ts, cxs, cys = t[sel], cx[sel], cy[sel]   # depth only where inside
+        z = ZA[ts] * cxs + ZB[ts] * cys + ZC[ts]
         pix = iy[sel] * w + ix[sel]
-        z = z[sel]
         np.minimum.at(zbuf, pix, z)
         win = z <= zbuf[pix]
         # duplicate indices: numpy assigns in order, so the last winner in face order is kept
-        ids[pix[win]] = tri[t[sel[win]]]
+        ids[pix[win]] = tri[ts[win]]
         start = stop
     return ids
 
@@ -401,8 +401,12 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
                 enclosed = binary_fill_holes(covered) & ~covered
                 img[enclosed.reshape(-1)] = hole
         img = img.reshape(H, W, 3)
-        if ss > 1:
-            img = img.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+        if ss > 1:   # box filter: the sum of the ss x ss strided sub-images (faster than a 5-D mean)
+            acc = np.zeros((h, w, 3))
+            for dy_ in range(ss):
+                for dx_ in range(ss):
+                    acc += img[dy_::ss, dx_::ss]
+            img = acc / (ss * ss)
         np.clip(img, 0.0, 1.0, out=img)
         out[i] = np.rint(img * 255.0).astype(np.uint8)
         if len(cov) == 0:
