@@ -52,7 +52,7 @@ def register(app: typer.Typer) -> None:
         builtin: int = typer.Option(0, help="Which built-in synthetic subject, when no neutral is given."),
         out: Path = typer.Option(Path("out"), "--out", "-o", help="Output folder."),
         mesh_format: str = typer.Option("ply", "--format", help="Per-frame mesh format: ply | obj."),
-        no_video: bool = typer.Option(False, "--no-video", help="Skip the MP4/GIF previews."),
+        no_video: bool = typer.Option(False, "--no-video", help="Skip the rendered previews (MP4, GIF, strip.png)."),
         formats: Optional[str] = typer.Option(None, "--formats",
                                               help="Outputs to write, comma-separated from ply, obj, npz, glb, "
                                                    "mp4, gif, png (strip.png: neutral/mid/apex/heat map); "
