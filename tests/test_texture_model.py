@@ -139,7 +139,7 @@ def test_generate_textured_writes_obj_glb_mp4(tmp_path, layout, tpl):
     v_aug, f_aug, uv_aug = layout.augment(anim)
     assert np.allclose(g["frames"], v_aug, atol=1e-6) and np.array_equal(g["faces"], f_aug)
     assert np.allclose(g["uv"], uv_aug, atol=1e-6) and np.array_equal(g["textures"], res.textures[0])
-    assert g["times"] == pytest.approx([0.0, 0.04, 0.08])
+    assert g["times"] == pytest.approx([0.0, 1 / 24, 2 / 24])   # 24 fps by default (Blender's)
     assert (tmp_path / "preview_textured.mp4").stat().st_size > 500
     with pytest.raises(AnimateMeError, match="texture layout"):
         generate_textured(anim[:, :10], tpl.faces, checkpoint=model)
