@@ -49,6 +49,8 @@ _SHININESS = 24.0
 
 # fragments processed per rasterisation chunk (bounds memory for huge triangles)
 _CHUNK_FRAGMENTS = 1 << 21
+# stencil sizes (pixels per side) for triangles whose bounding box fits
+_STENCILS = (4, 8, 12, 16, 24, 32)
 
 
 @dataclass(frozen=True)
@@ -219,40 +221,68 @@ def _rasterize(px: np.ndarray, py: np.ndarray, depth: np.ndarray, faces: np.ndar
     XM, YM = xmin[tri].astype(np.int64), ymin[tri].astype(np.int64)
     eps = -1e-7
 
-    # process triangles in chunks with a bounded number of candidate fragments
-    cum = np.cumsum(counts)
-    start = 0
-    n_t = len(tri)
-    while start < n_t:
-        base = cum[start - 1] if start > 0 else 0
-        stop = int(np.searchsorted(cum, base + _CHUNK_FRAGMENTS, side="right"))
-        stop = max(stop, start + 1)
-        sl = slice(start, stop)
-        cnt = counts[sl]
-        total = int(cnt.sum())
-        local_t = np.repeat(np.arange(stop - start), cnt)
-        offs = np.cumsum(cnt) - cnt
-        k = np.arange(total, dtype=np.int64) - offs[local_t]
-        bwl = bw_t[sl][local_t]
-        iy = k // bwl
-        ix = k - iy * bwl
-        ix += XM[sl][local_t]
-        iy += YM[sl][local_t]
-        cx = ix + 0.5
-        cy = iy + 0.5
-        t = local_t + start
-        w0 = A0[t] * cx + B0[t] * cy + C0[t]
-        w1 = A1[t] * cx + B1[t] * cy + C1[t]
-        inside = (w0 >= eps) & (w1 >= eps) & (w0 + w1 <= 1.0 - eps)
-        sel = np.nonzero(inside)[0]
-        ts, cxs, cys = t[sel], cx[sel], cy[sel]   # depth only where inside
-        z = ZA[ts] * cxs + ZB[ts] * cys + ZC[ts]
-        pix = iy[sel] * w + ix[sel]
-        np.minimum.at(zbuf, pix, z)
-        win = z <= zbuf[pix]
-        # duplicate indices: numpy assigns in order, so the last winner in face order is kept
-        ids[pix[win]] = tri[ts[win]]
-        start = stop
+    # Fragments (pixel, depth, face) of every triangle: small triangles (nearly all of a face mesh)
+    # on dense n x n stencils over their bounding boxes (broadcast arithmetic, no gathers), the
+    # few large ones in chunks with a bounded number of candidates. Same formulas as one loop.
+    frag_pix, frag_z, frag_t = [], [], []
+    side = np.maximum(bw_t, bh_t)
+    done = np.zeros(len(tri), dtype=bool)
+    for n in _STENCILS:
+        sel_t = np.nonzero(~done & (side <= n))[0]
+        done[sel_t] = True
+        for lo in range(0, len(sel_t), max(1, _CHUNK_FRAGMENTS // (n * n))):
+            t = sel_t[lo:lo + max(1, _CHUNK_FRAGMENTS // (n * n))]
+            j = np.arange(n)
+            gx = XM[t][:, None] + j[None, :]            # [T, n] pixel columns
+            gy = YM[t][:, None] + j[None, :]            # [T, n] pixel rows
+            cx, cy = gx + 0.5, gy + 0.5
+            w0 = (A0[t][:, None] * cx)[:, None, :] + (B0[t][:, None] * cy)[:, :, None]
+            w0 += C0[t][:, None, None]
+            w1 = (A1[t][:, None] * cx)[:, None, :] + (B1[t][:, None] * cy)[:, :, None]
+            w1 += C1[t][:, None, None]
+            inside = (w0 >= eps) & (w1 >= eps) & (w0 + w1 <= 1.0 - eps)
+            inside &= (j[None, :] < bw_t[t][:, None])[:, None, :]
+            inside &= (j[None, :] < bh_t[t][:, None])[:, :, None]
+            tt, yy, xx = np.nonzero(inside)
+            ts = t[tt]
+            ix, iy = XM[ts] + xx, YM[ts] + yy
+            frag_z.append(ZA[ts] * (ix + 0.5) + ZB[ts] * (iy + 0.5) + ZC[ts])
+            frag_pix.append(iy * w + ix)
+            frag_t.append(ts)
+    rest = np.nonzero(~done)[0]
+    if len(rest):
+        cum = np.cumsum(counts[rest])
+        start, n_t = 0, len(rest)
+        while start < n_t:
+            base = cum[start - 1] if start > 0 else 0
+            stop = max(int(np.searchsorted(cum, base + _CHUNK_FRAGMENTS, side="right")), start + 1)
+            r = rest[start:stop]
+            cnt = counts[r]
+            local_t = np.repeat(np.arange(len(r)), cnt)
+            k = np.arange(int(cnt.sum()), dtype=np.int64) - (np.cumsum(cnt) - cnt)[local_t]
+            bwl = bw_t[r][local_t]
+            iy = k // bwl
+            ix = k - iy * bwl
+            t = r[local_t]
+            ix += XM[t]
+            iy += YM[t]
+            cx = ix + 0.5
+            cy = iy + 0.5
+            w0 = A0[t] * cx + B0[t] * cy + C0[t]
+            w1 = A1[t] * cx + B1[t] * cy + C1[t]
+            sel = np.nonzero((w0 >= eps) & (w1 >= eps) & (w0 + w1 <= 1.0 - eps))[0]
+            ts = t[sel]
+            frag_z.append(ZA[ts] * cx[sel] + ZB[ts] * cy[sel] + ZC[ts])
+            frag_pix.append(iy[sel] * w + ix[sel])
+            frag_t.append(ts)
+            start = stop
+    if not frag_pix:
+        return ids
+    pix, z, ts = np.concatenate(frag_pix), np.concatenate(frag_z), np.concatenate(frag_t)
+    np.minimum.at(zbuf, pix, z)
+    win = z <= zbuf[pix]
+    # ties (equal depth): the last face in face order, deterministic whatever the processing order
+    np.maximum.at(ids, pix[win], tri[ts[win]])
     return ids
 
 
@@ -366,33 +396,47 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
             t = ids[cov]
             ux = (cov % W) + 0.5
             uy = (cov // W) + 0.5
-            a, bb, c = f[t, 0], f[t, 1], f[t, 2]
-            xa, ya = px[a], py[a]
-            e1x, e1y = px[bb] - xa, py[bb] - ya
-            e2x, e2y = px[c] - xa, py[c] - ya
-            det = e1x * e2y - e2x * e1y
-            dx, dy = ux - xa, uy - ya
-            l1 = (dx * e2y - e2x * dy) / det
-            l2 = (e1x * dy - dx * e1y) / det
-            l0 = 1.0 - l1 - l2
+            # Per face, the barycentric coordinates l1, l2 are affine in the pixel position:
+            # l = c + u * ux + v * uy. So is the interpolated (unnormalised) normal, whose
+            # coefficients are computed per face; per pixel only gathers and multiply-adds remain.
+            a, bb, c = f[:, 0], f[:, 1], f[:, 2]
+            e1x, e1y = px[bb] - px[a], py[bb] - py[a]
+            e2x, e2y = px[c] - px[a], py[c] - py[a]
+            with np.errstate(divide="ignore", invalid="ignore"):   # zero-area faces are never drawn
+                inv = 1.0 / (e1x * e2y - e2x * e1y)
+            l1u, l1v = e2y * inv, -e2x * inv
+            l2u, l2v = -e1y * inv, e1x * inv
+            l1c = -(px[a] * l1u + py[a] * l1v)
+            l2c = -(px[a] * l2u + py[a] * l2v)
             vn = vertex_normals(vi, f)
-            nrm = l0[:, None] * vn[a] + l1[:, None] * vn[bb] + l2[:, None] * vn[c]
-            nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+            na, db, dc = vn[a], vn[bb] - vn[a], vn[c] - vn[a]
+            coef = np.concatenate([na + l1c[:, None] * db + l2c[:, None] * dc,
+                                   l1u[:, None] * db + l2u[:, None] * dc,
+                                   l1v[:, None] * db + l2v[:, None] * dc], axis=1)[t]   # [P, 9]
+            nx = coef[:, 0] + coef[:, 3] * ux + coef[:, 6] * uy
+            ny = coef[:, 1] + coef[:, 4] * ux + coef[:, 7] * uy
+            nz = coef[:, 2] + coef[:, 5] * ux + coef[:, 8] * uy
+            rn = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
             if not cull_backfaces:  # two-sided lighting
-                nrm *= np.where(nrm[:, 2:3] < 0, -1.0, 1.0)
-            ndl = np.clip(nrm @ key, 0, None)
-            ndf = np.clip(nrm @ fill, 0, None)
-            ndh = np.clip(nrm @ half, 0, None)
+                rn *= np.where(nz < 0, -1.0, 1.0)
+            ndl = np.clip((nx * key[0] + ny * key[1] + nz * key[2]) * rn, 0, None)
+            ndf = np.clip((nx * fill[0] + ny * fill[1] + nz * fill[2]) * rn, 0, None)
+            ndh = np.clip((nx * half[0] + ny * half[1] + nz * half[2]) * rn, 0, None)
             diffuse = _AMBIENT + _KEY * ndl + _FILL * ndf
             spec = _SPECULAR * ndh ** _SHININESS
+            if tex is not None or vc is not None:
+                l1 = l1c[t] + l1u[t] * ux + l1v[t] * uy
+                l2 = l2c[t] + l2u[t] * ux + l2v[t] * uy
+                l0 = 1.0 - l1 - l2
+                ta, tb, tc = a[t], bb[t], c[t]
             if tex is not None:
-                puv = l0[:, None] * tex_uv[a] + l1[:, None] * tex_uv[bb] + l2[:, None] * tex_uv[c]
+                puv = l0[:, None] * tex_uv[ta] + l1[:, None] * tex_uv[tb] + l2[:, None] * tex_uv[tc]
                 albedo = sample_texture(tex[i if tex.shape[0] > 1 else 0], puv)
             elif vc is None:
                 albedo = base_col[None, :]
             else:
                 vci = vc[i if vc.shape[0] > 1 else 0]
-                albedo = l0[:, None] * vci[a] + l1[:, None] * vci[bb] + l2[:, None] * vci[c]
+                albedo = l0[:, None] * vci[ta] + l1[:, None] * vci[tb] + l2[:, None] * vci[tc]
             img[cov] = albedo * diffuse[:, None] + spec[:, None]
             if hole is not None:
                 covered = np.zeros(H * W, dtype=bool)
