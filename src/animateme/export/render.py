@@ -402,8 +402,9 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
             a, bb, c = f[:, 0], f[:, 1], f[:, 2]
             e1x, e1y = px[bb] - px[a], py[bb] - py[a]
             e2x, e2y = px[c] - px[a], py[c] - py[a]
-            with np.errstate(divide="ignore", invalid="ignore"):   # zero-area faces are never drawn
-                inv = 1.0 / (e1x * e2y - e2x * e1y)
+            det = e1x * e2y - e2x * e1y
+            inv = np.zeros_like(det)
+            np.divide(1.0, det, out=inv, where=det != 0)   # zero-area faces are never drawn
             l1u, l1v = e2y * inv, -e2x * inv
             l2u, l2v = -e1y * inv, e1x * inv
             l1c = -(px[a] * l1u + py[a] * l1v)
