@@ -104,3 +104,12 @@ def test_view_cli_builds_once_and_demo_folders_open_their_index(output, tmp_path
     with pytest.raises(SystemExit) as e:
         main(["view", str(tmp_path / "missing"), "--no-open"])
     assert e.value.code == 2 and "missing" in capsys.readouterr().err
+    # a demo folder: every animation's viewer is built, and its index is the page to open
+    import shutil
+
+    demo = tmp_path / "demo"
+    (demo / "smile").mkdir(parents=True)
+    for name in ("animation.npz", "metadata.json"):
+        shutil.copy(out / name, demo / "smile" / name)
+    (demo / "index.html").write_text("<!DOCTYPE html><title>demo</title>")
+    assert view_folder(demo) == demo / "index.html" and (demo / "smile" / "viewer.html").stat().st_size > 1e6
