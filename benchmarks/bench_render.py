@@ -57,6 +57,14 @@ def main() -> None:
     t0 = time.perf_counter()
     render_meshes(frames[:10], f, size=256, camera=cam, supersample=2)
     print(f"render 256x256 supersample=2: {(time.perf_counter() - t0) / 10 * 1e3:.1f} ms/frame")
+    # the previews' default since the 3D-viewer work: 448 px, 2x2 supersampled
+    t0 = time.perf_counter()
+    render_meshes(frames[:10], f, size=448, camera=cam)
+    t1 = time.perf_counter()
+    render_meshes(frames[:10], f, size=448, camera=cam, supersample=2)
+    t2 = time.perf_counter()
+    print(f"render 448x448: {(t1 - t0) / 10 * 1e3:.1f} ms/frame, supersample=2 (the preview default) "
+          f"{(t2 - t1) / 10 * 1e3:.1f} ms/frame, ratio {(t2 - t1) / (t1 - t0):.2f}")
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -69,10 +77,12 @@ def main() -> None:
         t3 = time.perf_counter()
         write_animated_glb(d / "a.glb", frames, f, fps=25)
         t4 = time.perf_counter()
-        sizes = {p.suffix: p.stat().st_size / 1e6 for p in d.iterdir()}
+        write_animated_glb(d / "a_quantized.glb", frames, f, fps=25, quantize=True)
+        sizes = {p.name: p.stat().st_size / 1e6 for p in d.iterdir()}
     print(f"40-frame export: render {t1 - t0:.2f} s, mp4 {t2 - t1:.2f} s, gif {t3 - t2:.2f} s, "
           f"glb {t4 - t3:.2f} s; total {t4 - t0:.2f} s")
-    print("sizes (MB): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(sizes.items())))
+    print("sizes (MB): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(sizes.items()))
+          + f"; quantised / float GLB {sizes['a_quantized.glb'] / sizes['a.glb']:.2f}")
 
 
 if __name__ == "__main__":
