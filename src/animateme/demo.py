@@ -1,8 +1,11 @@
 """`animateme demo`: the first thing a new user runs.
 
 The shipped model animates built-in synthetic subjects (never seen in training) through a handful
-of expressions, two samples each, plus one textured animation (the shipped texture model on the
-same geometry sampler), and writes every output plus an ``index.html`` that shows them.
+of expressions, two samples each, one expression timeline (rise, hold, change, return), plus one
+textured animation (the shipped texture model on the same geometry sampler), and writes what its
+``index.html`` shows: per animation an MP4 (448 px, anti-aliased, with controls), the PNG strip
+(neutral / mid / apex / displacement heat map), the GLB, and the interactive 3D viewer
+(``viewer.html``, k3d, offline); the page embeds the timeline's viewer and links the others.
 """
 from __future__ import annotations
 
@@ -20,12 +23,17 @@ DEMO_STEPS = 50
 # README "Sampler cost", and halves the texture LDM's time)
 DEMO_TEXTURED = ("high_smile", 0, 0)
 DEMO_TEXTURED_STEPS = 25
+# the timeline: smile, hold, open the mouth, back to neutral (71 frames at 24 fps: 2.96 s)
+DEMO_TIMELINE = "0:neutral, 15:high_smile=1, 35:high_smile=1, 50:mouth_open=0.8, 70:neutral"
+# what the page shows (metadata.json is always written); `animateme generate` writes more by default
+DEMO_FORMATS = ("glb", "mp4", "png")
 
 
 def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_EXPRESSIONS, samples: int = 2,
              frames: int = 40, sampler: str = DEMO_SAMPLER, steps: int | None = DEMO_STEPS, seed: int = 0,
-             checkpoint=None, device: str | None = None, render_size: int = 224, texture: bool = True,
-             texture_checkpoint=None, log: Callable[[str], None] = print, overwrite: bool = False) -> dict:
+             checkpoint=None, device: str | None = None, render_size: int = 448, texture: bool = True,
+             texture_checkpoint=None, timeline: str | None = DEMO_TIMELINE, formats=DEMO_FORMATS,
+             viewer: bool = True, log: Callable[[str], None] = print, overwrite: bool = False) -> dict:
     """Generate the demo animations under ``out``; returns a summary dict (paths, timings).
 
     ``texture``: add one textured animation (:data:`DEMO_TEXTURED`, one sample, DDIM with at most
@@ -33,8 +41,15 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
     model ``texture_checkpoint`` (default: the shipped one). With a custom geometry ``checkpoint``
     whose topology the texture model does not share it is skipped (the summary says why); an
     explicit ``texture_checkpoint`` that cannot be used is an error. ``out`` must be new or empty
-    unless ``overwrite`` (then it is replaced whole once the demo has finished)."""
+    unless ``overwrite`` (then it is replaced whole once the demo has finished).
+    ``timeline``: add one timeline animation (None: none). ``formats``: per animation (see
+    :func:`animateme.generate`). ``viewer``: write each animation's ``viewer.html``."""
+    from .generation import check_formats
     from .utils import check_output_dir, output_dir
+
+    formats = check_formats(formats)
+    npz_for_viewer = viewer and "npz" not in formats and "glb" not in formats
+    gen_formats = formats + (("npz",) if npz_for_viewer else ())
 
     final = Path(out)
     check_output_dir(final, overwrite=overwrite)
@@ -47,14 +62,16 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
         texture_checkpoint = load_texture_model(texture_checkpoint, device=model.device)
     with output_dir(final, overwrite=overwrite) as stage:
         summary = _run_demo(stage, final, model, expressions, samples, frames, sampler, steps, seed, checkpoint,
-                            render_size, texture, texture_checkpoint, log)
+                            render_size, texture, texture_checkpoint, log, timeline, formats, gen_formats,
+                            npz_for_viewer, viewer)
     summary["index"] = str(final / Path(summary["index"]).name)
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     return summary
 
 
 def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampler, steps, seed, checkpoint,
-              render_size, texture, texture_checkpoint, log) -> dict:
+              render_size, texture, texture_checkpoint, log, timeline, formats, gen_formats, npz_for_viewer,
+              viewer) -> dict:
     from .export.html import write_index
 
     t0 = time.perf_counter()
@@ -64,15 +81,29 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
         t1 = time.perf_counter()
         res = generate(None, expr, 1.0, frames=frames, samples=samples, seed=seed + i, sampler=sampler,
                        steps=steps if sampler == "ddim" else None, checkpoint=model, builtin_seed=subject,
-                       out=out / expr, render_size=render_size)
+                       out=out / expr, render_size=render_size, formats=gen_formats)
+        entries.append(_entry(out, expr, f"{expr} (built-in subject {subject}, {samples} samples)",
+                              f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
+                              f"sampled in {res.metadata['sampling_seconds']:.1f} s", res.files, viewer))
         dt = time.perf_counter() - t1
         rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
                      "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / expr)})
-        entries.append({"title": f"{expr} (built-in subject {subject}, {samples} samples)",
-                        "video": f"{expr}/preview.mp4", "gif": f"{expr}/preview.gif", "glb": f"{expr}/animation.glb",
-                        "details": f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
-                                   f"sampled in {res.metadata['sampling_seconds']:.1f} s"})
         log(f"  {expr:<14} {dt:6.1f} s  -> {final / expr}")
+    timeline_entry = None
+    if timeline:
+        t1 = time.perf_counter()
+        res = generate(None, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
+                       steps=steps if sampler == "ddim" else None, checkpoint=model, builtin_seed=0,
+                       out=out / "timeline", render_size=render_size, formats=gen_formats)
+        timeline_entry = _entry(out, "timeline", f"timeline: {timeline} (built-in subject 0, {samples} samples)",
+                                f"one animation of {res.metadata['frames']} frames: the signal blends smoothly "
+                                f"between the keys; consistent noise for every frame; sampled in "
+                                f"{res.metadata['sampling_seconds']:.1f} s", res.files, viewer)
+        entries.insert(0, timeline_entry)
+        dt = time.perf_counter() - t1
+        rows.append({"expression": "timeline", "timeline": timeline, "subject": "builtin:0", "seconds": round(dt, 2),
+                     "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / "timeline")})
+        log(f"  {'timeline':<14} {dt:6.1f} s  -> {final / 'timeline'}")
     skipped = None
     if texture:
         from .errors import AnimateMeError
@@ -84,7 +115,7 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
         try:
             res = generate(None, expr, 1.0, frames=frames, samples=1, seed=seed, sampler=sampler,
                            steps=tsteps, checkpoint=model, builtin_seed=subject,
-                           out=out / name, render_size=render_size, formats=("ply", "glb", "mp4"),
+                           out=out / name, render_size=render_size, formats=("glb", "mp4", "png"),
                            texture=True, texture_checkpoint=texture_checkpoint, neutral_texture=skin)
         except AnimateMeError as exc:
             if texture_checkpoint is not None or checkpoint is None:
@@ -97,14 +128,48 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
             rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
                          "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / name),
                          "texture_sampling_seconds": tm["sampling_seconds"], "textured": True})
-            entries.append({"title": f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
-                            "video": f"{name}/preview_textured.mp4", "glb": f"{name}/animation_textured.glb",
-                            "details": f"{sampler}{'-' + str(tsteps) if sampler == 'ddim' else ''} geometry + "
-                                       f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
-                                       f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s; "
-                                       f"textured OBJ+MTL+PNG per frame in {name}/textured/"})
+            e = _entry(out, name, f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
+                       f"{sampler}{'-' + str(tsteps) if sampler == 'ddim' else ''} geometry + "
+                       f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
+                       f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s "
+                       "(`animateme generate --texture` also writes textured OBJ+MTL+PNG per frame)",
+                       res.files, viewer)
+            e.update(video=f"{name}/preview_textured.mp4", glb=f"{name}/animation_textured.glb")
+            entries.append(e)
             log(f"  {name:<14} {dt:6.1f} s  -> {final / name}")
-    index = write_index(out, entries, title="animateme demo: the shipped model on unseen synthetic faces")
+    embed = None
+    if viewer and entries:
+        first = timeline_entry or entries[0]
+        embed = first.get("links", {}).get("3D viewer")
+    index = write_index(out, entries, title="animateme demo: the shipped model on unseen synthetic faces",
+                        subtitle="Each card: the MP4 preview (play / pause / scrub), the strip (neutral, mid, apex, "
+                                 "displacement in mm) and its interactive 3D viewer (orbit, zoom, play, scrub; "
+                                 "works offline). `animateme view demo_out/<name>` opens one.",
+                        embed=embed, embed_title=(timeline_entry or {}).get("title"))
+    if npz_for_viewer:   # the viewer's data, not shown by the page
+        for d in [r["dir"] for r in rows]:
+            p = out / Path(d).name / "animation.npz"   # still in the staging folder
+            if p.exists():
+                p.unlink()
     total = time.perf_counter() - t0
     return {"out": str(final), "index": str(index), "rows": rows, "seconds": round(total, 1),
             "sampler": sampler, "steps": steps, "texture_skipped": skipped}
+
+
+def _entry(out: Path, name: str, title: str, details: str, files: dict, viewer: bool) -> dict:
+    """An index card for the output folder ``out/name`` (and its viewer page, when asked)."""
+    e: dict = {"title": title, "details": details}
+    if "mp4" in files:
+        e["video"] = f"{name}/{files['mp4'][0]}"
+    if "gif" in files:
+        e["gif"] = f"{name}/{files['gif'][0]}"
+    if "glb" in files:
+        e["glb"] = f"{name}/{files['glb'][0]}"
+    if "png" in files:
+        e["strip"] = f"{name}/{files['png'][0]}"
+    if viewer:
+        from .export.viewer import build_viewer
+
+        page = build_viewer(out / name)
+        e["links"] = {"3D viewer": f"{name}/{page.name}"}
+    return e

@@ -29,8 +29,10 @@ __all__ = [
     "colormap_values",
     "tile",
     "write_video",
+    "gif_timing",
     "DEFAULT_COLOR",
     "sample_texture",
+    "unit_vertex_normals",
 ]
 
 DEFAULT_COLOR = (0.8, 0.68, 0.6)
@@ -47,6 +49,8 @@ _SHININESS = 24.0
 
 # fragments processed per rasterisation chunk (bounds memory for huge triangles)
 _CHUNK_FRAGMENTS = 1 << 21
+# stencil sizes (pixels per side) for triangles whose bounding box fits
+_STENCILS = (4, 8, 12, 16, 24, 32)
 
 
 @dataclass(frozen=True)
@@ -138,6 +142,36 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out
 
 
+def unit_vertex_normals(vertices: np.ndarray, faces: np.ndarray, passes: int = 16) -> np.ndarray:
+    """Like :func:`vertex_normals`, but every row has unit length, as glTF's NORMAL and OBJ's
+    ``vn`` require: a vertex whose faces all have zero area (the mouth-interior fill at rest, a
+    collapsed triangle) takes the mean normal of its face neighbours (repeated ``passes`` times
+    so the fill's inner rows get their lip's), and any still without one gets +z (the front)."""
+    f = np.asarray(faces, dtype=np.int64)
+    out = vertex_normals(vertices, f)
+    zero = np.linalg.norm(out, axis=1) < 0.5
+    if not zero.any():
+        return out
+    n = len(out)
+    # vertex adjacency through the faces (degenerate ones included): both directions of each edge
+    a = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    b = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    for _ in range(int(passes)):
+        acc = np.zeros((n, 3))
+        for c in range(3):
+            acc[:, c] = np.bincount(a, weights=out[b, c], minlength=n)
+        norm = np.linalg.norm(acc, axis=1)
+        fix = zero & (norm > 1e-12)
+        if not fix.any():
+            break
+        out[fix] = acc[fix] / norm[fix, None]
+        zero &= ~fix
+        if not zero.any():
+            break
+    out[zero] = (0.0, 0.0, 1.0)
+    return out
+
+
 def _rasterize(px: np.ndarray, py: np.ndarray, depth: np.ndarray, faces: np.ndarray, h: int, w: int,
                cull: bool) -> np.ndarray:
     """Z-buffer rasterisation. ``px, py`` [N] pixel coordinates (pixel i spans [i, i+1)), ``depth``
@@ -187,40 +221,68 @@ def _rasterize(px: np.ndarray, py: np.ndarray, depth: np.ndarray, faces: np.ndar
     XM, YM = xmin[tri].astype(np.int64), ymin[tri].astype(np.int64)
     eps = -1e-7
 
-    # process triangles in chunks with a bounded number of candidate fragments
-    cum = np.cumsum(counts)
-    start = 0
-    n_t = len(tri)
-    while start < n_t:
-        base = cum[start - 1] if start > 0 else 0
-        stop = int(np.searchsorted(cum, base + _CHUNK_FRAGMENTS, side="right"))
-        stop = max(stop, start + 1)
-        sl = slice(start, stop)
-        cnt = counts[sl]
-        total = int(cnt.sum())
-        local_t = np.repeat(np.arange(stop - start), cnt)
-        offs = np.cumsum(cnt) - cnt
-        k = np.arange(total, dtype=np.int64) - offs[local_t]
-        bwl = bw_t[sl][local_t]
-        iy = k // bwl
-        ix = k - iy * bwl
-        ix += XM[sl][local_t]
-        iy += YM[sl][local_t]
-        cx = ix + 0.5
-        cy = iy + 0.5
-        t = local_t + start
-        w0 = A0[t] * cx + B0[t] * cy + C0[t]
-        w1 = A1[t] * cx + B1[t] * cy + C1[t]
-        inside = (w0 >= eps) & (w1 >= eps) & (w0 + w1 <= 1.0 - eps)
-        z = ZA[t] * cx + ZB[t] * cy + ZC[t]
-        sel = np.nonzero(inside)[0]
-        pix = iy[sel] * w + ix[sel]
-        z = z[sel]
-        np.minimum.at(zbuf, pix, z)
-        win = z <= zbuf[pix]
-        # duplicate indices: numpy assigns in order, so the last winner in face order is kept
-        ids[pix[win]] = tri[t[sel[win]]]
-        start = stop
+    # Fragments (pixel, depth, face) of every triangle: small triangles (nearly all of a face mesh)
+    # on dense n x n stencils over their bounding boxes (broadcast arithmetic, no gathers), the
+    # few large ones in chunks with a bounded number of candidates. Same formulas as one loop.
+    frag_pix, frag_z, frag_t = [], [], []
+    side = np.maximum(bw_t, bh_t)
+    done = np.zeros(len(tri), dtype=bool)
+    for n in _STENCILS:
+        sel_t = np.nonzero(~done & (side <= n))[0]
+        done[sel_t] = True
+        for lo in range(0, len(sel_t), max(1, _CHUNK_FRAGMENTS // (n * n))):
+            t = sel_t[lo:lo + max(1, _CHUNK_FRAGMENTS // (n * n))]
+            j = np.arange(n)
+            gx = XM[t][:, None] + j[None, :]            # [T, n] pixel columns
+            gy = YM[t][:, None] + j[None, :]            # [T, n] pixel rows
+            cx, cy = gx + 0.5, gy + 0.5
+            w0 = (A0[t][:, None] * cx)[:, None, :] + (B0[t][:, None] * cy)[:, :, None]
+            w0 += C0[t][:, None, None]
+            w1 = (A1[t][:, None] * cx)[:, None, :] + (B1[t][:, None] * cy)[:, :, None]
+            w1 += C1[t][:, None, None]
+            inside = (w0 >= eps) & (w1 >= eps) & (w0 + w1 <= 1.0 - eps)
+            inside &= (j[None, :] < bw_t[t][:, None])[:, None, :]
+            inside &= (j[None, :] < bh_t[t][:, None])[:, :, None]
+            tt, yy, xx = np.nonzero(inside)
+            ts = t[tt]
+            ix, iy = XM[ts] + xx, YM[ts] + yy
+            frag_z.append(ZA[ts] * (ix + 0.5) + ZB[ts] * (iy + 0.5) + ZC[ts])
+            frag_pix.append(iy * w + ix)
+            frag_t.append(ts)
+    rest = np.nonzero(~done)[0]
+    if len(rest):
+        cum = np.cumsum(counts[rest])
+        start, n_t = 0, len(rest)
+        while start < n_t:
+            base = cum[start - 1] if start > 0 else 0
+            stop = max(int(np.searchsorted(cum, base + _CHUNK_FRAGMENTS, side="right")), start + 1)
+            r = rest[start:stop]
+            cnt = counts[r]
+            local_t = np.repeat(np.arange(len(r)), cnt)
+            k = np.arange(int(cnt.sum()), dtype=np.int64) - (np.cumsum(cnt) - cnt)[local_t]
+            bwl = bw_t[r][local_t]
+            iy = k // bwl
+            ix = k - iy * bwl
+            t = r[local_t]
+            ix += XM[t]
+            iy += YM[t]
+            cx = ix + 0.5
+            cy = iy + 0.5
+            w0 = A0[t] * cx + B0[t] * cy + C0[t]
+            w1 = A1[t] * cx + B1[t] * cy + C1[t]
+            sel = np.nonzero((w0 >= eps) & (w1 >= eps) & (w0 + w1 <= 1.0 - eps))[0]
+            ts = t[sel]
+            frag_z.append(ZA[ts] * cx[sel] + ZB[ts] * cy[sel] + ZC[ts])
+            frag_pix.append(iy[sel] * w + ix[sel])
+            frag_t.append(ts)
+            start = stop
+    if not frag_pix:
+        return ids
+    pix, z, ts = np.concatenate(frag_pix), np.concatenate(frag_z), np.concatenate(frag_t)
+    np.minimum.at(zbuf, pix, z)
+    win = z <= zbuf[pix]
+    # ties (equal depth): the last face in face order, deterministic whatever the processing order
+    np.maximum.at(ids, pix[win], tri[ts[win]])
     return ids
 
 
@@ -334,33 +396,48 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
             t = ids[cov]
             ux = (cov % W) + 0.5
             uy = (cov // W) + 0.5
-            a, bb, c = f[t, 0], f[t, 1], f[t, 2]
-            xa, ya = px[a], py[a]
-            e1x, e1y = px[bb] - xa, py[bb] - ya
-            e2x, e2y = px[c] - xa, py[c] - ya
+            # Per face, the barycentric coordinates l1, l2 are affine in the pixel position:
+            # l = c + u * ux + v * uy. So is the interpolated (unnormalised) normal, whose
+            # coefficients are computed per face; per pixel only gathers and multiply-adds remain.
+            a, bb, c = f[:, 0], f[:, 1], f[:, 2]
+            e1x, e1y = px[bb] - px[a], py[bb] - py[a]
+            e2x, e2y = px[c] - px[a], py[c] - py[a]
             det = e1x * e2y - e2x * e1y
-            dx, dy = ux - xa, uy - ya
-            l1 = (dx * e2y - e2x * dy) / det
-            l2 = (e1x * dy - dx * e1y) / det
-            l0 = 1.0 - l1 - l2
+            inv = np.zeros_like(det)
+            np.divide(1.0, det, out=inv, where=det != 0)   # zero-area faces are never drawn
+            l1u, l1v = e2y * inv, -e2x * inv
+            l2u, l2v = -e1y * inv, e1x * inv
+            l1c = -(px[a] * l1u + py[a] * l1v)
+            l2c = -(px[a] * l2u + py[a] * l2v)
             vn = vertex_normals(vi, f)
-            nrm = l0[:, None] * vn[a] + l1[:, None] * vn[bb] + l2[:, None] * vn[c]
-            nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+            na, db, dc = vn[a], vn[bb] - vn[a], vn[c] - vn[a]
+            coef = np.concatenate([na + l1c[:, None] * db + l2c[:, None] * dc,
+                                   l1u[:, None] * db + l2u[:, None] * dc,
+                                   l1v[:, None] * db + l2v[:, None] * dc], axis=1)[t]   # [P, 9]
+            nx = coef[:, 0] + coef[:, 3] * ux + coef[:, 6] * uy
+            ny = coef[:, 1] + coef[:, 4] * ux + coef[:, 7] * uy
+            nz = coef[:, 2] + coef[:, 5] * ux + coef[:, 8] * uy
+            rn = 1.0 / np.maximum(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-12)
             if not cull_backfaces:  # two-sided lighting
-                nrm *= np.where(nrm[:, 2:3] < 0, -1.0, 1.0)
-            ndl = np.clip(nrm @ key, 0, None)
-            ndf = np.clip(nrm @ fill, 0, None)
-            ndh = np.clip(nrm @ half, 0, None)
+                rn *= np.where(nz < 0, -1.0, 1.0)
+            ndl = np.clip((nx * key[0] + ny * key[1] + nz * key[2]) * rn, 0, None)
+            ndf = np.clip((nx * fill[0] + ny * fill[1] + nz * fill[2]) * rn, 0, None)
+            ndh = np.clip((nx * half[0] + ny * half[1] + nz * half[2]) * rn, 0, None)
             diffuse = _AMBIENT + _KEY * ndl + _FILL * ndf
             spec = _SPECULAR * ndh ** _SHININESS
+            if tex is not None or vc is not None:
+                l1 = l1c[t] + l1u[t] * ux + l1v[t] * uy
+                l2 = l2c[t] + l2u[t] * ux + l2v[t] * uy
+                l0 = 1.0 - l1 - l2
+                ta, tb, tc = a[t], bb[t], c[t]
             if tex is not None:
-                puv = l0[:, None] * tex_uv[a] + l1[:, None] * tex_uv[bb] + l2[:, None] * tex_uv[c]
+                puv = l0[:, None] * tex_uv[ta] + l1[:, None] * tex_uv[tb] + l2[:, None] * tex_uv[tc]
                 albedo = sample_texture(tex[i if tex.shape[0] > 1 else 0], puv)
             elif vc is None:
                 albedo = base_col[None, :]
             else:
                 vci = vc[i if vc.shape[0] > 1 else 0]
-                albedo = l0[:, None] * vci[a] + l1[:, None] * vci[bb] + l2[:, None] * vci[c]
+                albedo = l0[:, None] * vci[ta] + l1[:, None] * vci[tb] + l2[:, None] * vci[tc]
             img[cov] = albedo * diffuse[:, None] + spec[:, None]
             if hole is not None:
                 covered = np.zeros(H * W, dtype=bool)
@@ -369,8 +446,12 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
                 enclosed = binary_fill_holes(covered) & ~covered
                 img[enclosed.reshape(-1)] = hole
         img = img.reshape(H, W, 3)
-        if ss > 1:
-            img = img.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
+        if ss > 1:   # box filter: the sum of the ss x ss strided sub-images (faster than a 5-D mean)
+            acc = np.zeros((h, w, 3))
+            for dy_ in range(ss):
+                for dx_ in range(ss):
+                    acc += img[dy_::ss, dx_::ss]
+            img = acc / (ss * ss)
         np.clip(img, 0.0, 1.0, out=img)
         out[i] = np.rint(img * 255.0).astype(np.uint8)
         if len(cov) == 0:
@@ -511,10 +592,30 @@ def _check_frames(frames) -> np.ndarray:
     return a
 
 
+GIF_MIN_DELAY_CS = 2   # browsers show GIF delays under 2/100 s as 10/100 s
+
+
+def gif_timing(frames: int, fps: float) -> tuple[int, list[int]]:
+    """How a GIF plays ``frames`` frames at ``fps``: (every n-th frame kept, delays of the kept
+    frames in 1/100 s).
+
+    GIF delays are whole centiseconds, so 1/fps is usually not one: frame k starts at
+    round(100 k / fps) cs and lasts until the next one starts (24 fps: 4, 4, 5, 4, 4, 5, ... cs,
+    averaging 100/24), so the GIF takes as long as the MP4 (to within 1 cs). Above 50 fps a frame
+    would last under 2 cs, which browsers slow down to 10 cs, so every n-th frame is kept
+    (n = ceil(fps / 50)) with n times the duration: same speed, fewer frames."""
+    fps = float(fps)
+    step = max(1, math.ceil(fps * GIF_MIN_DELAY_CS / 100.0 - 1e-9))
+    kept = list(range(0, int(frames), step))
+    starts = [int(round(100.0 * k / fps)) for k in kept] + [int(round(100.0 * int(frames) / fps))]
+    delays = [max(GIF_MIN_DELAY_CS, b - a) for a, b in zip(starts[:-1], starts[1:])]
+    return step, delays
+
+
 def write_video(path, frames, fps: float = 25) -> Path:
     """Write uint8 frames [K,H,W,3] to ``path``: ``.mp4`` (libx264, yuv420p; odd sizes are padded
-    to even by repeating the last row/column) or ``.gif`` (loops forever). Written atomically.
-    Returns the path."""
+    to even by repeating the last row/column) or ``.gif`` (loops forever, at the same speed: see
+    :func:`gif_timing`). Written atomically. Returns the path."""
     path = Path(path)
     a = _check_frames(frames)
     fps = float(fps)
@@ -542,8 +643,9 @@ def write_video(path, frames, fps: float = 25) -> Path:
     elif suffix == ".gif":
         from PIL import Image
 
-        duration = int(round(1000.0 / fps))
-        ims = [Image.fromarray(fr) for fr in a]
+        step, delays = gif_timing(len(a), fps)
+        ims = [Image.fromarray(fr) for fr in a[::step]]
+        duration = [10 * d for d in delays]   # ms; pillow stores ms // 10
         with atomic_path(path) as tmp:
             ims[0].save(tmp, format="GIF", save_all=True, append_images=ims[1:], duration=duration,
                         loop=0, optimize=False, disposal=1)
