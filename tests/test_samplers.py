@@ -154,3 +154,161 @@ def test_bad_arguments():
         sample(mock_eps, signals(1, 2), FRAME, steps=50)
     with pytest.raises(ValueError, match="branch_step"):
         sample(mock_eps, signals(1, 2), FRAME, branch_step=2000)
+
+
+# ----------------------------------------------------------------------------- one chain at t_s = T
+
+@pytest.mark.parametrize("sampler,kw", [("consistent", {}), ("ddim", {"steps": 20, "eta": 1.0}),
+                                        ("dpm++2m", {"steps": 8}), ("unipc", {"steps": 8})])
+def test_one_chain_at_ts_T_is_bit_identical_to_two_phase_and_shared(sampler, kw):
+    sched = DiffusionSchedule(num_steps=200)
+    T, S, K = sched.num_steps, 2, 5
+    one, two = SamplerStats(), SamplerStats()
+    a = sample(mock_eps, signals(S, K), FRAME, schedule=sched, sampler=sampler, seed=7, branch_step=T, stats=one, **kw)
+    b = sample(mock_eps, signals(S, K), FRAME, schedule=sched, sampler=sampler, seed=7, branch_step=T, stats=two,
+               one_chain=False, **kw)
+    assert torch.equal(a, b)
+    n = kw.get("steps", T)
+    assert one.network_calls == n and one.frame_evaluations == S * K * n
+    assert two.network_calls == 2 * n and two.frame_evaluations == S * K * n
+    if sampler == "consistent":
+        shared = sample(mock_eps, signals(S, K), FRAME, schedule=sched, sampler="shared", seed=7, branch_step=T)
+        assert torch.equal(a, shared)
+    # the frames differ (own signals), and frame 0 is the frame-0 chain of the paper's branching
+    assert not torch.allclose(a[:, 0], a[:, -1])
+    paper = sample(mock_eps, signals(S, K), FRAME, schedule=sched, sampler=sampler, seed=7, branch_step=T // 2, **kw)
+    assert torch.equal(a[:, 0], paper[:, 0]) and not torch.allclose(a[:, -1], paper[:, -1])
+
+
+def test_one_chain_with_a_real_denoiser_is_shared_bit_for_bit():
+    """The same with the spiral U-Net: the one chain is `shared` bit for bit (the same batches); the
+    two-phase form calls the network on batches of S and S*(K-1) instead of S*K, and CPU GEMM
+    kernels round differently by batch size (~1 ulp), so it matches to float tolerance."""
+    from _nn_fixtures import tiny_template
+
+    from animateme.nn import Denoiser, DenoiserConfig
+
+    torch.manual_seed(0)
+    sched = DiffusionSchedule(num_steps=30)
+    net = Denoiser(tiny_template(), DenoiserConfig(channels=(8, 16, 16), signal_dim=3, diffusion_steps=30)).eval()
+    n = net.level_sizes[0]
+    with torch.no_grad():
+        net.output_conv.weight.mul_(10.0)  # a non-trivial eps
+    neutral = torch.randn(2, 1, n, 3) * 0.1
+
+    def eps_fn(x, t, c):
+        return net(x, t, c["signal"], c["neutral"])
+
+    cond = {**signals(2, 4), "neutral": neutral}
+    with torch.inference_mode():
+        a = sample(eps_fn, cond, (n, 3), schedule=sched, seed=1, branch_step=30)
+        b = sample(eps_fn, cond, (n, 3), schedule=sched, seed=1, branch_step=30, one_chain=False)
+        s = sample(eps_fn, cond, (n, 3), schedule=sched, seed=1, sampler="shared", branch_step=30)
+    assert torch.equal(a, s)
+    assert torch.allclose(a, b, rtol=0, atol=1e-5)
+    assert not torch.allclose(a[:, 0], a[:, -1])
+
+
+# ----------------------------------------------------------------------------- multistep solvers
+
+def gaussian_eps(sched, mu, s):
+    """The exact E[eps | x_t] when every coordinate of the data is N(mu, s^2): x_t = a x0 + sigma eps
+    is Gaussian, so E[eps | x_t] = sigma (x_t - a mu) / (a^2 s^2 + sigma^2)."""
+    def eps(x, t, cond):
+        ab = sched.alpha_bar[t].to(x.dtype).view(-1, 1, 1)
+        a, sig = ab.sqrt(), (1 - ab).sqrt()
+        return sig * (x - a * mu) / (ab * s * s + sig * sig)
+    return eps
+
+
+def gaussian_flow_endpoint(sched, x_T, mu, s):
+    """The probability-flow ODE of Gaussian data is affine: it maps x_T to mu + s (x_T - a_T mu) / sd_T."""
+    ab = float(sched.alpha_bar[-1])
+    return mu + s * (x_T - ab ** 0.5 * mu) / (ab * s * s + 1 - ab) ** 0.5
+
+
+@pytest.mark.parametrize("sampler", ["dpm++2m", "unipc"])
+@pytest.mark.parametrize("std", [0.1, 0.3, 1.0])
+def test_multistep_solvers_solve_the_gaussian_flow(sampler, std):
+    """Gaussian data: the exact eps is known and the probability-flow ODE is affine, so the exact
+    endpoint of every initial noise is known. The second-order solvers land within a few % of it
+    in 10 calls (DDIM-10: 16-40%), and converge with more steps (to the ~0.5% floor of the final
+    first-order step from t = 0 at std 0.1)."""
+    from animateme.diffusion import KeyedNoise
+
+    sched = DiffusionSchedule()
+    mu = 0.7
+    eps = gaussian_eps(sched, mu, std)
+    x_T = KeyedNoise(4, FRAME, "cpu", torch.float64).draw([0], [0], -1)[0]
+    exact = gaussian_flow_endpoint(sched, x_T, mu, std)
+    scale = float((exact - mu).abs().max())
+
+    def rel_err(name, n):
+        st = SamplerStats()
+        out = sample(eps, signals(1, 1), FRAME, sampler=name, steps=n, seed=4, dtype=torch.float64, stats=st)
+        assert st.network_calls == n
+        return float((out[0, 0] - exact).abs().max()) / scale
+
+    e10, e50, d10 = rel_err(sampler, 10), rel_err(sampler, 50), rel_err("ddim", 10)
+    assert e10 < 0.06 and e10 < 0.4 * d10, (e10, d10)
+    assert e50 <= e10 and e50 < 0.005, (e10, e50)  # (floor: the final x_0 step from sigma ~ 0.01)
+
+
+@pytest.mark.parametrize("sampler,spacing", [("dpm++2m", "diffusers"), ("dpm++2m", "ours"), ("unipc", "diffusers")])
+def test_multistep_solvers_match_diffusers(sampler, spacing):
+    """diffusers' schedulers as an oracle, configured as ours: epsilon prediction, no clipping /
+    thresholding, order 2, a first-order final step to sigma = 0; on diffusers' "linspace"
+    timesteps (passed to ours) and on our log-SNR ones (passed to diffusers' DPM-Solver)."""
+    import diffusers  # a project dependency (the texture autoencoder)
+
+    from animateme.diffusion import KeyedNoise, logsnr_timesteps
+
+    sched = DiffusionSchedule()
+    eps = gaussian_eps(sched, 0.4, 0.5)
+
+    def eps2(x, t, cond):  # non-linear in x, and conditioned
+        return eps(x, t, cond) + 0.1 * torch.tanh(x) * cond["signal"].sum(-1).view(-1, 1, 1).to(x.dtype)
+
+    cond = signals(1, 1)
+    cond["signal"][:] = 0.8
+    kw = dict(num_train_timesteps=1000, beta_start=1e-4, beta_end=0.02, beta_schedule="linear", solver_order=2,
+              prediction_type="epsilon", thresholding=False, final_sigmas_type="zero", lower_order_final=True,
+              timestep_spacing="linspace")
+    for n in (6, 12):
+        if sampler == "dpm++2m":
+            oracle = diffusers.DPMSolverMultistepScheduler(algorithm_type="dpmsolver++", solver_type="midpoint", **kw)
+        else:  # diffusers' UniPC takes no custom timesteps
+            oracle = diffusers.UniPCMultistepScheduler(predict_x0=True, solver_type="bh2", **kw)
+        if spacing == "ours":
+            oracle.set_timesteps(timesteps=logsnr_timesteps(sched, n))
+        else:
+            oracle.set_timesteps(n)
+        ts = [int(v) for v in oracle.timesteps]
+        assert len(ts) == n and (spacing == "ours") == (ts[-1] == 0)
+        x = KeyedNoise(9, FRAME, "cpu", torch.float64).draw([0], [0], -1)
+        for t in oracle.timesteps:
+            x = oracle.step(eps2(x, torch.full((1,), int(t)), {"signal": cond["signal"][:, 0]}), t, x).prev_sample
+        st = SamplerStats()
+        ours = sample(eps2, cond, FRAME, sampler=sampler, steps=n, seed=9, dtype=torch.float64, stats=st,
+                      timesteps=None if spacing == "ours" else ts)
+        assert st.network_calls == n
+        assert torch.allclose(ours[0, 0], x[0], rtol=1e-5, atol=1e-5), float((ours[0, 0] - x[0]).abs().max())
+
+
+@pytest.mark.parametrize("sampler", ["dpm++2m", "unipc"])
+def test_multistep_branching_carries_the_solver_history(sampler):
+    """Frames branched from frame 0 continue its multistep trajectory: with identical conditions
+    they land exactly on frame 0; with their own conditions they differ."""
+    st = SamplerStats()
+    same = sample(mock_eps, signals(2, 4, same=True), FRAME, sampler=sampler, steps=10, seed=2, branch_step=400,
+                  stats=st)
+    for k in range(1, 4):
+        assert torch.equal(same[:, k], same[:, 0])
+    from animateme.diffusion import logsnr_timesteps
+
+    after = sum(t < 400 for t in logsnr_timesteps(DiffusionSchedule(), 10))
+    assert 0 < after < 10
+    assert st.network_calls == 10 + after and st.frame_evaluations == 2 * (10 + after * 3)
+    own = sample(mock_eps, signals(2, 4), FRAME, sampler=sampler, steps=10, seed=2, branch_step=400)
+    assert not torch.allclose(own[:, 0], own[:, -1])
+    assert torch.equal(sample(mock_eps, signals(2, 4), FRAME, sampler=sampler, steps=10, seed=2, branch_step=400), own)

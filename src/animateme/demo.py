@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from .diffusion.samplers import FEW_STEP_SAMPLERS
 from .generation import generate, load_checkpoint
 
 DEMO_EXPRESSIONS = ("high_smile", "mouth_open", "eyebrow", "bareteeth", "mouth_side", "lips_up")
@@ -42,14 +43,14 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
         subject = i % 2
         t1 = time.perf_counter()
         res = generate(None, expr, 1.0, frames=frames, samples=samples, seed=seed + i, sampler=sampler,
-                       steps=steps if sampler == "ddim" else None, checkpoint=model, builtin_seed=subject,
+                       steps=steps if sampler in FEW_STEP_SAMPLERS else None, checkpoint=model, builtin_seed=subject,
                        out=out / expr, render_size=render_size)
         dt = time.perf_counter() - t1
         rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
                      "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(out / expr)})
         entries.append({"title": f"{expr} (built-in subject {subject}, {samples} samples)",
                         "video": f"{expr}/preview.mp4", "gif": f"{expr}/preview.gif", "glb": f"{expr}/animation.glb",
-                        "details": f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
+                        "details": f"{sampler}{'-' + str(steps) if sampler in FEW_STEP_SAMPLERS else ''}, K={frames}, "
                                    f"sampled in {res.metadata['sampling_seconds']:.1f} s"})
         log(f"  {expr:<14} {dt:6.1f} s  -> {out / expr}")
     skipped = None
@@ -59,7 +60,7 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
         expr, subject, skin = DEMO_TEXTURED
         name = f"{expr}_textured"
         t1 = time.perf_counter()
-        tsteps = min(int(steps or DEMO_TEXTURED_STEPS), DEMO_TEXTURED_STEPS) if sampler == "ddim" else None
+        tsteps = min(int(steps or DEMO_TEXTURED_STEPS), DEMO_TEXTURED_STEPS) if sampler in FEW_STEP_SAMPLERS else None
         try:
             res = generate(None, expr, 1.0, frames=frames, samples=1, seed=seed, sampler=sampler,
                            steps=tsteps, checkpoint=model, builtin_seed=subject,
@@ -78,7 +79,7 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
                          "texture_sampling_seconds": tm["sampling_seconds"], "textured": True})
             entries.append({"title": f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
                             "video": f"{name}/preview_textured.mp4", "glb": f"{name}/animation_textured.glb",
-                            "details": f"{sampler}{'-' + str(tsteps) if sampler == 'ddim' else ''} geometry + "
+                            "details": f"{sampler}{'-' + str(tsteps) if sampler in FEW_STEP_SAMPLERS else ''} geometry + "
                                        f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
                                        f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s; "
                                        f"textured OBJ+MTL+PNG per frame in {name}/textured/"})

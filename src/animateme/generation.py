@@ -20,7 +20,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from .diffusion.samplers import SAMPLERS, SamplerStats, sample
+from .diffusion.samplers import DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
 from .errors import AnimateMeError
 from .utils import staged_dir
 
@@ -237,7 +237,7 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     frame_shape = tuple(neu.shape[1:])
     T = model.schedule.num_steps
     branch_step = resolve_branch_step(model, branch_step)
-    if steps is not None and sampler != "ddim" and steps != T:
+    if steps is not None and sampler not in FEW_STEP_SAMPLERS and steps != T:
         raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
     if steps is not None and not 1 <= steps <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
@@ -320,7 +320,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         "intensity": float(intensity), "frames": int(frames),
         "progression": progression if isinstance(progression, str) else "array",
         "samples": int(samples), "seed": int(seed), "sampler": sampler,
-        "steps": steps if sampler == "ddim" else model.schedule.num_steps,
+        "steps": (steps or DEFAULT_STEPS[sampler]) if sampler in FEW_STEP_SAMPLERS else model.schedule.num_steps,
         "branch_step": int(branch_step), "eta": float(eta), "temperature": float(temperature),
         "neutral": neutral_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else

@@ -29,8 +29,10 @@ def register(app: typer.Typer) -> None:
         progression: str = typer.Option("linear", help="linear | ease-in-out | FILE of values in [0, 1]."),
         samples: int = typer.Option(1, "--samples", "-s", help="Number of different animations."),
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
-        sampler: str = typer.Option("consistent", help="consistent | independent | shared | ddim."),
-        steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler; default 50)."),
+        sampler: str = typer.Option("consistent", help="consistent (the paper's DDPM-1000) | ddim | dpm++2m | unipc | "
+                                                        "independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim (default 50), dpm++2m or unipc "
+                                                       "(default 20)."),
         branch_step: Optional[int] = typer.Option(None, "--branch-step",
                                                   help="Branch step t_s of consistent noise sampling (default: "
                                                        "T, every frame from the shared initial noise; the "
@@ -87,8 +89,8 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
         samples: int = typer.Option(2, help="Samples per expression."),
-        sampler: str = typer.Option("ddim", help="consistent | ddim | independent | shared."),
-        steps: int = typer.Option(50, help="DDIM steps."),
+        sampler: str = typer.Option("ddim", help="consistent | ddim | dpm++2m | unipc | independent | shared."),
+        steps: int = typer.Option(50, help="Steps of ddim / dpm++2m / unipc."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
         texture: bool = typer.Option(True, "--texture/--no-texture", help="Add the textured animation."),
@@ -99,7 +101,7 @@ def register(app: typer.Typer) -> None:
         (and one textured animation with the shipped texture model)."""
         from ..demo import run_demo
 
-        typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler == 'ddim' else ''} "
+        typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler in ('ddim', 'dpm++2m', 'unipc') else ''} "
                    f"sampler with consistent noise, {samples} samples per expression")
         summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
                            checkpoint=str(ckpt) if ckpt else None, device=device, texture=texture,

@@ -33,6 +33,31 @@ t_s (batch S·(K-1)); frame-evaluations per animation T + t_s·(K-1).
 ``ddim``: consistent noise on a DDIM trajectory of ``steps`` steps (eta = 0 deterministic ... 1
 DDPM-like), frame 0 over the whole trajectory, the other frames branching at the same fraction
 of the trajectory as t_s / T.
+
+``dpm++2m``: DPM-Solver++(2M) (Lu et al. 2022), the second-order multistep solver of the
+probability-flow ODE in data (x_0) prediction, on ``steps`` network calls; consistent noise = the
+shared keyed initial noise of the animation (the ODE adds none). Frame 0 runs the whole trajectory;
+at the branch position the other frames copy its state *and* its solver history (the previous
+x_0 estimate), so a branched frame continues the same multistep trajectory.
+
+``unipc``: UniPC (Zhao et al. 2023), the B(h) = e^h - 1 ("bh2") predictor-corrector of order 2 in
+data prediction: each step's network output corrects the state it was evaluated at (no extra
+calls) before the order-2 predictor moves on. Consistent noise and branching as ``dpm++2m``.
+
+``ddim`` evaluates at ``ddim_timesteps(T, steps)`` (evenly spaced indices from T-1 down to 0);
+the multistep solvers at ``logsnr_timesteps(schedule, steps)`` (evenly spaced in log-SNR from T-1
+down to 0). Each takes a final first-order step from t = 0 (sigma ~ 0.01) to the clean sample, so
+``steps`` is the number of network calls. On Gaussian data (exact eps known, see the tests) the
+log-SNR spacing keeps the 10-step solvers within ~3% of the exact flow for data std 0.1 .. 1,
+while time-uniform spacing errs by 20-70% at small std (its last steps span a large log-SNR
+range); diffusers' "linspace" spacing, which stops at about T/steps and jumps to sigma = 0 from
+there, shrinks the spread of data of std 0.3 by ~0.66 at 10 steps.
+
+Whenever the branch step leaves no shared trunk (t_s >= T for ``consistent`` and every
+few-step sampler, i.e. the branch position is the very start of the trajectory) all K frames of
+an animation run as one batched chain from the shared initial noise: ``steps`` (or T) calls and
+K per animation per call, with exactly the output of the two-phase form (frame 0 first, then the
+others) and of ``shared``.
 """
 from __future__ import annotations
 
@@ -46,7 +71,11 @@ from .schedule import DiffusionSchedule
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor, Mapping[str, torch.Tensor]], torch.Tensor]
 
-SAMPLERS = ("consistent", "independent", "shared", "ddim")
+SAMPLERS = ("consistent", "independent", "shared", "ddim", "dpm++2m", "unipc")
+# samplers that run a trajectory of ``steps`` network calls (the others run all T steps)
+FEW_STEP_SAMPLERS = ("ddim", "dpm++2m", "unipc")
+MULTISTEP_SAMPLERS = ("dpm++2m", "unipc")
+DEFAULT_STEPS = {"ddim": 50, "dpm++2m": 20, "unipc": 20}
 
 _MASK64 = (1 << 64) - 1
 
@@ -161,6 +190,140 @@ def ddim_timesteps(num_steps: int, steps: int) -> list[int]:
     return [int(v) for v in ts[::-1]]
 
 
+def logsnr_timesteps(sched: DiffusionSchedule, steps: int) -> list[int]:
+    """Descending 0-based timesteps evenly spaced in log-SNR lambda_t = log(alpha_t / sigma_t) from
+    T-1 to 0 (DPM-Solver's "logSNR" spacing), rounded to the nearest index and kept strictly
+    descending; the multistep solvers' default trajectory."""
+    T = sched.num_steps
+    if not 1 <= steps <= T:
+        raise ValueError(f"steps: expected 1..{T}, found {steps}")
+    if steps == 1:
+        return [T - 1]
+    ab = sched.alpha_bar.numpy()
+    lam = 0.5 * (np.log(ab) - np.log1p(-ab))  # increasing as t decreases
+    targets = np.linspace(lam[-1], lam[0], steps)
+    ts = np.clip(np.round(np.interp(targets, lam[::-1], np.arange(T)[::-1])).astype(int), 0, T - 1)
+    ts[-1], ts[0] = 0, T - 1
+    for j in range(steps - 2, -1, -1):  # strictly descending where rounding collides near t = 0
+        ts[j] = max(ts[j], ts[j + 1] + 1)
+    if ts[0] > T - 1:
+        return ddim_timesteps(T, steps)
+    return [int(v) for v in ts]
+
+
+def _alpha_sigma(sched: DiffusionSchedule, t: int) -> tuple[float, float]:
+    """(alpha_t, sigma_t) = (sqrt(alpha_bar), sqrt(1 - alpha_bar)); t = -1 is the clean sample (1, 0)."""
+    if t < 0:
+        return 1.0, 0.0
+    ab = float(sched.alpha_bar[t])
+    return float(np.sqrt(ab)), float(np.sqrt(1.0 - ab))
+
+
+def _lam(sched: DiffusionSchedule, t: int) -> float:
+    """Half log-SNR lambda_t = log(alpha_t / sigma_t)."""
+    a, s = _alpha_sigma(sched, t)
+    return float(np.log(a) - np.log(s))
+
+
+class _Multistep:
+    """DPM-Solver++(2M) and UniPC-bh2 (order 2) on a fixed descending trajectory ``ts``.
+
+    ``step(x, eps, i, state)`` takes the state x at ``ts[i]`` and the network's eps there and
+    returns (x at ``ts[i+1]`` (the clean sample after the last), new state). The state holds the
+    previous x_0 estimates (and for UniPC the pre-corrector sample): tensors with the batch
+    dimension of x, so branched frames take a copy of frame 0's (:meth:`expand`)."""
+
+    def __init__(self, kind: str, sched: DiffusionSchedule, ts: list[int]):
+        self.kind = kind
+        self.sched = sched
+        self.ts = list(ts)
+        self.n = len(ts)
+        self.ab = [_alpha_sigma(sched, t) for t in ts] + [(1.0, 0.0)]
+        self.lam = [_lam(sched, t) for t in ts] + [float("inf")]
+
+    @staticmethod
+    def expand(state: dict, repeat: int) -> dict:
+        out = {}
+        for k, v in state.items():
+            if isinstance(v, torch.Tensor):
+                out[k] = v.repeat_interleave(repeat, dim=0)
+            elif isinstance(v, list):
+                out[k] = [m.repeat_interleave(repeat, dim=0) for m in v]
+            else:
+                out[k] = v
+        return out
+
+    def x0(self, x: torch.Tensor, eps: torch.Tensor, i: int) -> torch.Tensor:
+        a, s = self.ab[i]
+        return (x - s * eps) / a
+
+    def step(self, x: torch.Tensor, eps: torch.Tensor, i: int, state: dict):
+        m = self.x0(x, eps, i)
+        if self.kind == "dpm++2m":
+            return self._dpm(x, m, i, state)
+        return self._unipc(x, m, i, state)
+
+    # DPM-Solver++(2M): x_t = (s_t/s_s) x - a_t (e^{-h} - 1) D, D = x0 (first / final step) or
+    # (1 + 1/(2r)) x0_i - 1/(2r) x0_{i-1}, r = h_{i-1} / h_i.
+    def _dpm(self, x, m, i, state):
+        if i == self.n - 1:  # the final step to sigma = 0 is first order: the x_0 estimate
+            return m, {}
+        (a_t, s_t), (a_s, s_s) = self.ab[i + 1], self.ab[i]
+        h = self.lam[i + 1] - self.lam[i]
+        c = -np.expm1(-h) * a_t
+        if "m" not in state:
+            d = m
+        else:
+            r = (self.lam[i] - self.lam[i - 1]) / h
+            d = (1.0 + 0.5 / r) * m - (0.5 / r) * state["m"]
+        return (s_t / s_s) * x + c * d, {"m": m}
+
+    # UniPC bh2: R / b system of the paper (Alg. 1-2) at orders 1-2.
+    def _coefs(self, i_from: int, i_to: int, order: int, prev: int | None):
+        h = self.lam[i_to] - self.lam[i_from]
+        hh = -h
+        h_phi_1 = np.expm1(hh)
+        b_h = np.expm1(hh)
+        rks = ([(self.lam[prev] - self.lam[i_from]) / h] if prev is not None else []) + [1.0]
+        rks = np.asarray(rks[-order:] if order > 1 else [1.0])
+        R, b = [], []
+        h_phi_k = h_phi_1 / hh - 1.0
+        fact = 1
+        for k in range(1, order + 1):
+            R.append(rks ** (k - 1))
+            b.append(h_phi_k * fact / b_h)
+            fact *= k + 1
+            h_phi_k = h_phi_k / hh - 1.0 / fact
+        return h, h_phi_1, b_h, float(rks[0]), np.stack(R), np.asarray(b)
+
+    def _unipc(self, x, m, i, state):
+        if "last" in state:  # corrector: the new output m at ts[i] corrects the predicted x there
+            order = state["order"]
+            m0 = state["m"][-1]
+            (a_t, s_t), (a_s, s_s) = self.ab[i], self.ab[i - 1]
+            h, h_phi_1, b_h, rk, R, b = self._coefs(i - 1, i, order, i - 2 if order > 1 else None)
+            xc = (s_t / s_s) * state["last"] - (a_t * h_phi_1) * m0
+            if order == 1:
+                x = xc - (a_t * b_h * 0.5) * (m - m0)
+            else:
+                rhos = np.linalg.solve(R, b)
+                d1 = (state["m"][-2] - m0) / rk
+                x = xc - (a_t * b_h) * (rhos[0] * d1 + rhos[1] * (m - m0))
+        ms = (state.get("m", []) + [m])[-2:]
+        done = state.get("done", 0)
+        order = min(2, self.n - i, done + 1)
+        new = {"m": ms, "last": x, "order": order, "done": min(done + 1, 2)}
+        if i == self.n - 1:
+            return m, new  # the final predictor to sigma = 0 is first order: the x_0 estimate
+        (a_t, s_t), (a_s, s_s) = self.ab[i + 1], self.ab[i]
+        h, h_phi_1, b_h, rk, R, b = self._coefs(i, i + 1, order, i - 1 if order > 1 else None)
+        xp = (s_t / s_s) * x - (a_t * h_phi_1) * m
+        if order > 1:
+            d1 = (ms[-2] - m) / rk
+            xp = xp - (a_t * b_h * 0.5) * d1
+        return xp, new
+
+
 @torch.no_grad()
 def sample(
     eps_fn: EpsFn,
@@ -181,6 +344,8 @@ def sample(
     stats: SamplerStats | None = None,
     return_branch_state: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    one_chain: bool = True,
+    timesteps: list[int] | None = None,
 ):
     """Sample S animations of K frames.
 
@@ -192,12 +357,17 @@ def sample(
         sampler: one of ``SAMPLERS``.
         seed: noise seed; sample s of a call with ``seed`` always gets the same noise.
         branch_step: t_s, the number of final steps that frames 1..K-1 are denoised over.
-        steps: DDIM steps (``ddim`` only; default 50).
+        steps: network calls of a few-step sampler (``ddim`` default 50, ``dpm++2m`` / ``unipc``
+            default 20); the other samplers run all T steps.
         eta: DDIM stochasticity (0 deterministic, 1 DDPM-like).
         temperature: scales every noise draw (the initial noise and each step's z_t); 1 samples
             the learned distribution, < 1 trades diversity for samples closer to the conditional
             mean (0: the noise-free trajectory, one deterministic output per condition).
         sample_ids: noise keys of the S samples (default 0..S-1).
+        timesteps: an explicit descending trajectory (0-based indices) for a few-step sampler
+            instead of ``ddim_timesteps(T, steps)``.
+        one_chain: at t_s >= T (no shared trunk) run all frames as one batched chain (the same
+            output as the two-phase form, ``one_chain=False``, at a fraction of the sequential calls).
     Returns:
         ``[S, K, *frame_shape]`` denoised frames (in the model's normalised space), and with
         ``return_branch_state`` also the frame-0 state at the branch step ``[S, *frame_shape]``.
@@ -220,20 +390,27 @@ def sample(
     call = _Caller(eps_fn, cond, stats, max_batch)
     noise = KeyedNoise(seed, frame_shape, device, dtype, scale=temperature)
 
-    if sampler == "ddim":
-        ts = ddim_timesteps(T, steps or 50)
+    if sampler in FEW_STEP_SAMPLERS:
+        n = steps or DEFAULT_STEPS[sampler]
+        if timesteps is not None:
+            ts = _check_timesteps(timesteps, T)
+        else:
+            ts = ddim_timesteps(T, n) if sampler == "ddim" else logsnr_timesteps(sched, n)
     else:
-        if steps not in (None, T):
+        if steps not in (None, T) or timesteps is not None:
             raise ValueError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
         ts = list(range(T - 1, -1, -1))
     total = len(ts)
+    solver = _Multistep(sampler, sched, ts) if sampler in MULTISTEP_SAMPLERS else None
+    stoch = sampler not in FEW_STEP_SAMPLERS or (sampler == "ddim" and eta > 0)
 
-    def step(x, i, s_idx, k_idx, noise_frames, repeat=1):
+    def step(x, i, s_idx, k_idx, noise_frames, state, repeat=1):
         """Step trajectory position i; with ``repeat`` > 1 each noise draw serves that many rows."""
         t = ts[i]
         eps = call(x, t, s_idx, k_idx)
+        if solver is not None:
+            return solver.step(x, eps, i, state)
         last = i == total - 1
-        stoch = sampler != "ddim" or eta > 0
         z = None
         if stoch and not last:
             rows = s_idx.tolist()[::repeat]
@@ -242,34 +419,48 @@ def sample(
                 z = z.repeat_interleave(repeat, dim=0)
         if sampler == "ddim":
             t_prev = ts[i + 1] if not last else -1
-            return _ddim_step(sched, x, eps, t, t_prev, eta, z)
-        return _ddpm_step(sched, x, eps, t, z)
+            return _ddim_step(sched, x, eps, t, t_prev, eta, z), state
+        return _ddpm_step(sched, x, eps, t, z), state
 
     ar_s = torch.arange(S, device=device)
+    # consistent / few-step: frame 0 over the whole trajectory, the others branch at t_s.
+    # The branch index: first trajectory position whose timestep is below t_s (the last t_s steps).
+    branch_i = next((i for i, t in enumerate(ts) if t < branch_step), total)
 
-    if sampler in ("independent", "shared"):
+    if sampler in ("independent", "shared") or (branch_i == 0 and one_chain):
+        # one batched chain of all S*K frames (for consistent noise at t_s = T this is exactly
+        # `shared`: every frame starts from the shared initial noise and gets the shared z_t)
         s_idx = ar_s.repeat_interleave(K)
         k_idx = torch.arange(K, device=device).repeat(S)
-        keys_k = k_idx.tolist() if sampler == "independent" else [0] * (S * K)
-        x = noise.draw([sample_ids[s] for s in s_idx.tolist()], keys_k, -1)
+        if sampler == "independent":
+            keys_k, rep = k_idx.tolist(), 1
+        else:
+            keys_k, rep = [0] * (S * K), K
+        x = noise.draw([sample_ids[s] for s in s_idx.tolist()[::rep]], keys_k[::rep], -1)
+        if rep > 1:
+            x = x.repeat_interleave(rep, dim=0)
+        branch_state = x.view(S, K, *frame_shape)[:, 0].clone() if return_branch_state else None
+        state: dict = {}
         for i in range(total):
-            x = step(x, i, s_idx, k_idx, keys_k)
+            x, state = step(x, i, s_idx, k_idx, keys_k, state, repeat=rep)
             if progress:
                 progress(i + 1, total)
         out = x.view(S, K, *frame_shape)
-        return (out, None) if return_branch_state else out
+        if sampler in ("independent", "shared"):
+            branch_state = None
+        return (out, branch_state) if return_branch_state else out
 
-    # consistent / ddim: frame 0 over the whole trajectory, the others branch at t_s.
-    # The branch index: first trajectory position whose timestep is below t_s (the last t_s steps).
-    branch_i = next((i for i, t in enumerate(ts) if t < branch_step), total)
     zeros_k = [0] * S
     k0 = torch.zeros(S, dtype=torch.long, device=device)
     x0 = noise.draw(sample_ids, zeros_k, -1)
     branch_state = x0.clone() if branch_i == 0 else None
+    state0: dict = {}
+    branch_solver = {}
     for i in range(total):
-        x0 = step(x0, i, ar_s, k0, zeros_k)
+        x0, state0 = step(x0, i, ar_s, k0, zeros_k, state0)
         if i + 1 == branch_i:
             branch_state = x0.clone()
+            branch_solver = state0
         if progress:
             progress(i + 1, total + (total - branch_i if K > 1 else 0))
     out = torch.empty((S, K, *frame_shape), dtype=dtype, device=device)
@@ -278,13 +469,21 @@ def sample(
         s_idx = ar_s.repeat_interleave(K - 1)
         k_idx = torch.arange(1, K, device=device).repeat(S)
         x = branch_state.repeat_interleave(K - 1, dim=0)
+        state = _Multistep.expand(branch_solver, K - 1)  # the branched frames continue frame 0's history
         keys0 = [0] * (S * (K - 1))  # the shared z_t of frame 0's chain
         for j, i in enumerate(range(branch_i, total)):
-            x = step(x, i, s_idx, k_idx, keys0, repeat=K - 1)
+            x, state = step(x, i, s_idx, k_idx, keys0, state, repeat=K - 1)
             if progress:
                 progress(total + j + 1, total + (total - branch_i))
         out[:, 1:] = x.view(S, K - 1, *frame_shape)
     return (out, branch_state) if return_branch_state else out
+
+
+def _check_timesteps(timesteps, T: int) -> list[int]:
+    ts = [int(t) for t in timesteps]
+    if not ts or any(not 0 <= t < T for t in ts) or any(a <= b for a, b in zip(ts, ts[1:])):
+        raise ValueError(f"timesteps: expected strictly descending indices in 0..{T - 1}, found {ts[:6]}...")
+    return ts
 
 
 def _cond_dims(cond: Mapping[str, torch.Tensor]) -> tuple[int, int]:

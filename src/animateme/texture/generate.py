@@ -20,7 +20,7 @@ from ..utils import staged_dir
 import numpy as np
 import torch
 
-from ..diffusion.samplers import SAMPLERS, SamplerStats, sample
+from ..diffusion.samplers import DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
 from ..errors import AnimateMeError
 
 __all__ = ["TexturedResult", "sample_textures", "generate_textured", "write_textured_outputs",
@@ -101,7 +101,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
     T = model.schedule.num_steps
     if not 0 <= int(branch_step) <= T:
         raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
-    if steps is not None and sampler != "ddim" and steps != T:
+    if steps is not None and sampler not in FEW_STEP_SAMPLERS and steps != T:
         raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
     if steps is not None and not 1 <= int(steps) <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
@@ -280,7 +280,8 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     elapsed = time.perf_counter() - t0
     metadata = {
         "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
-        "sampler": sampler, "steps": steps if sampler == "ddim" else model.schedule.num_steps,
+        "sampler": sampler, "steps": (steps or DEFAULT_STEPS[sampler]) if sampler in FEW_STEP_SAMPLERS
+        else model.schedule.num_steps,
         "branch_step": int(branch_step), "eta": float(eta), "neutral_texture": nt_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         ("animateme_texture.pt" if checkpoint is None else "object"),
