@@ -27,6 +27,9 @@ for _mod in (_data, _train, _generate, _evaluate, _texture):
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point: bad input becomes one line on stderr and exit status 2."""
+    from ..threads import early_configure
+
+    early_configure(sys.argv[1:] if argv is None else argv)  # before anything imports torch
     try:
         app(args=argv)
     except AnimateMeError as exc:

@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from ..errors import AnimateMeError
+from ..threads import THREADS_HELP
 
 
 @contextlib.contextmanager
@@ -66,13 +67,10 @@ def _landmarks_arg(text: Optional[str]):
         raise AnimateMeError(f"--landmarks: expected a file (.npy/.txt) or comma list of vertex indices, found {text!r}") from None
 
 
-def _set_threads(threads: int) -> None:
-    if threads < 0:
-        raise AnimateMeError(f"--threads: expected >= 0, found {threads}")
-    if threads:
-        import torch
+def _set_threads(threads: Optional[int]) -> None:
+    from ..threads import set_threads
 
-        torch.set_num_threads(threads)
+    set_threads(threads)
 
 
 def register(app: typer.Typer) -> None:
@@ -88,7 +86,7 @@ def register(app: typer.Typer) -> None:
         steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps per training stage (default 3000)."),
         seed: int = typer.Option(0, "--seed"),
         device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda if present)."),
-        threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
         landmarks: Optional[str] = typer.Option(None, "--landmarks",
                                                 help="mo3dgan: landmark vertex indices: .npy, .txt, a JSON with 'landmarks' (the synthetic meta.json) or a comma list."),
     ) -> None:
@@ -144,7 +142,7 @@ def register(app: typer.Typer) -> None:
         baseline_steps: Optional[int] = typer.Option(None, "--baseline-steps", help="Steps per stage for --train-baselines."),
         max_items: Optional[int] = typer.Option(None, "--max-items", help="Only the first N test animations (quick runs)."),
         device: Optional[str] = typer.Option(None, "--device"),
-        threads: int = typer.Option(0, "--threads", help="torch CPU threads (0 = torch's default)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
         landmarks: Optional[str] = typer.Option(None, "--landmarks",
                                                 help="Landmarks for a MO3DGAN trained by --train-baselines (as in `baseline train`)."),
         texture_ckpt: Optional[str] = typer.Option(None, "--texture-ckpt",

@@ -6,6 +6,8 @@ from typing import Optional
 
 import typer
 
+from ..threads import THREADS_HELP
+
 
 def echo_files(files: dict) -> None:
     """Print the written outputs, one line per kind (the first path and how many more)."""
@@ -61,12 +63,15 @@ def register(app: typer.Typer) -> None:
                                                        help="Neutral UV texture image (PNG/JPEG) instead of --skin."),
         texture_branch_step: Optional[int] = typer.Option(None, "--texture-branch-step",
                                                           help="Texture branch step t_s (default 800)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
     ) -> None:
         """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif
         (and with --texture the textured OBJ/GLB/MP4)."""
         from ..errors import AnimateMeError
         from ..generation import generate
+        from ..threads import set_threads
 
+        set_threads(threads)
         if mesh_format not in ("ply", "obj"):
             raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")
         formats = [mesh_format, "npz", "glb"] + ([] if no_video else ["mp4", "gif"])
@@ -96,10 +101,14 @@ def register(app: typer.Typer) -> None:
         texture: bool = typer.Option(True, "--texture/--no-texture", help="Add the textured animation."),
         texture_ckpt: Optional[Path] = typer.Option(None, "--texture-ckpt",
                                                     help="Texture model (default: the shipped texture model)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
     ) -> None:
         """Generate a handful of expressions on built-in synthetic faces with the shipped model
         (and one textured animation with the shipped texture model)."""
         from ..demo import run_demo
+        from ..threads import set_threads
+
+        set_threads(threads)
 
         typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler in ('ddim', 'dpm++2m', 'unipc') else ''} "
                    f"sampler with consistent noise, {samples} samples per expression")

@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 
+from ..threads import THREADS_HELP
 from .generate import echo_files
 
 
@@ -50,17 +51,15 @@ def register(app: typer.Typer) -> None:
         resume: bool = typer.Option(False, "--resume", help="Reuse OUT/autoencoder.pt and continue the LDM "
                                     "from OUT/ldm_state.pt (same settings)."),
         device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda when present)."),
-        threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
         seed: Optional[int] = typer.Option(None, "--seed"),
         quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
     ) -> None:
         """Train the texture model: the autoencoder on all textures, then the LDM one frame at a time."""
         from ..texture.train import TextureTrainConfig, train_texture
+        from ..threads import set_threads
 
-        if threads:
-            import torch
-
-            torch.set_num_threads(int(threads))
+        set_threads(threads)
         kw = dict(size=size, frames=frames, residual=residual, device=device, seed=seed,
                   test_subjects=test_subjects, checkpoint_every=checkpoint_every, ldm_batch=batch_size,
                   ldm_lr=lr)
@@ -116,12 +115,16 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(256, "--render-size", help="Preview video size."),
         no_video: bool = typer.Option(False, "--no-video"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
     ) -> None:
         """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
         import numpy as np
 
         from ..errors import AnimateMeError
         from ..texture.generate import generate_textured
+        from ..threads import set_threads
+
+        set_threads(threads)
 
         formats = ["obj", "glb", "png"] + ([] if no_video else ["mp4"])
         if animation is not None:

@@ -28,7 +28,8 @@ def register(app: typer.Typer) -> None:
         checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every"),
         log_every: Optional[int] = typer.Option(None, "--log-every"),
         eval_every: Optional[int] = typer.Option(None, "--eval-every", help="Held-out loss every N steps (0 = off)."),
-        threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads (0 = all cores)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads, >= 1; 0 = all cores, "
+                                              "re-measuring 1 vs all every 1,000 steps (the default)."),
         time_embedding: Optional[str] = typer.Option(None, "--time-embedding", help="luo|sinusoidal|learned."),
         identity_encoder: Optional[bool] = typer.Option(None, "--identity-encoder/--no-identity-encoder"),
         export: Optional[Path] = typer.Option(None, "--export", help="Also write a shipped model here at the end."),
@@ -37,6 +38,10 @@ def register(app: typer.Typer) -> None:
         """Train the denoiser (frame-wise DDPM). Under torchrun it runs data-parallel."""
         from ..train import TrainConfig, train
 
+        if threads is not None and threads != 0:  # 0: TrainConfig's auto-tuned thread count
+            from ..threads import check_threads
+
+            check_threads(threads)
         over = dict(steps=steps, batch_size=batch_size, lr=lr, lr_final=lr_final, device=device,
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,

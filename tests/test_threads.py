@@ -1,0 +1,107 @@
+"""--threads on every command that computes, and OpenMP set up before torch is imported."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from animateme.errors import AnimateMeError
+from animateme.threads import _threads_from_argv, check_threads, default_threads, set_threads
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+def _env(**kw):
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OMP_WAIT_POLICY")}
+    env["PYTHONPATH"] = SRC + os.pathsep + env.get("PYTHONPATH", "")
+    env.update(kw)
+    return env
+
+
+def test_check_threads():
+    assert check_threads(1) == 1 and check_threads("3") == 3
+    for bad in (0, -2, "x", 1.5, None):
+        with pytest.raises(AnimateMeError, match=r"--threads: expected an integer >= 1"):
+            check_threads(bad)
+    assert 1 <= default_threads() <= 8
+    assert _threads_from_argv(["generate", "--threads", "3"]) == 3
+    assert _threads_from_argv(["generate", "--threads=2", "-o", "x"]) == 2
+    assert _threads_from_argv(["generate", "--threads", "0"]) is None
+    assert _threads_from_argv(["generate"]) is None
+
+
+def test_set_threads_applies_and_respects_the_environment(monkeypatch):
+    n0 = torch.get_num_threads()
+    try:
+        assert set_threads(1) == 1 and torch.get_num_threads() == 1
+        monkeypatch.setenv("OMP_NUM_THREADS", "2")
+        assert set_threads(None) == 2 and torch.get_num_threads() == 2
+        monkeypatch.delenv("OMP_NUM_THREADS")
+        assert set_threads(None) == default_threads()
+        with pytest.raises(AnimateMeError, match="--threads"):
+            set_threads(0)
+    finally:
+        torch.set_num_threads(n0)
+
+
+CODE = ("import sys; from animateme.threads import early_configure; early_configure(sys.argv[1:]); import os, torch; "
+        "print(torch.get_num_threads(), os.environ['OMP_NUM_THREADS'], os.environ['OMP_WAIT_POLICY'])")
+
+
+@pytest.mark.parametrize("argv,env,expect", [
+    (["generate", "--threads", "1"], {"OMP_NUM_THREADS": "2"}, (1, "PASSIVE")),
+    (["generate"], {"OMP_NUM_THREADS": "1"}, (1, "PASSIVE")),
+    (["generate", "--threads", "2"], {"OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "ACTIVE"}, (2, "ACTIVE")),
+    (["generate"], {}, (None, "PASSIVE")),
+])
+def test_early_configure_sets_openmp_before_torch(argv, env, expect):
+    out = subprocess.run([sys.executable, "-c", CODE, *argv], env=_env(**env), capture_output=True, text=True,
+                         check=True).stdout.split()
+    n, policy = expect
+    n = n or default_threads()
+    # torch's intra-op pool takes OMP_NUM_THREADS (capped at the cores)
+    assert out == [str(min(n, os.cpu_count())), str(n), policy]
+
+
+@pytest.mark.parametrize("argv", [
+    ["generate", "--threads", "0"],
+    ["demo", "--threads", "0"],
+    ["evaluate", "--data", "missing.npz", "--threads", "0"],
+    ["baseline", "train", "mean", "--data", "missing.npz", "--out", "o", "--threads", "-1"],
+    ["generate-texture", "--threads", "0"],
+    ["train-texture", "--data", "missing", "--out", "o", "--threads", "0"],
+    ["train", "--data", "missing.npz", "--out", "o", "--threads", "-1"],
+])
+def test_every_computing_command_validates_threads_first(argv, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "animateme", *argv], env=_env(), capture_output=True, text=True,
+                       cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert "error: --threads: expected an integer >= 1" in r.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_generate_runs_with_the_requested_threads(monkeypatch, tmp_path):
+    """The command hands torch the count before any work (the API call sees it)."""
+    import animateme.generation as gen
+    from animateme.cli import main
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_generate(*a, **kw):
+        seen["threads"] = torch.get_num_threads()
+        raise Stop
+
+    monkeypatch.setattr(gen, "generate", fake_generate)
+    n0 = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            with pytest.raises(Stop):
+                main(["generate", "--threads", str(n), "-o", str(tmp_path / "o")])
+            assert seen["threads"] == n
+    finally:
+        torch.set_num_threads(n0)
