@@ -218,11 +218,13 @@ def resolve_branch_step(model, branch_step: int | None) -> int:
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
                         sampler: str = "consistent", steps: int | None = None,
                         branch_step: int | None = DEFAULT_BRANCH_STEP, eta: float = 0.0, temperature: float = 1.0,
-                        sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None) -> np.ndarray:
+                        sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None,
+                        progress=None) -> np.ndarray:
     """Batched sampling: deformations float32 [S, K, N, 3] metres.
 
     ``neutral`` is [N, 3] (shared) or [S, N, 3] (one per sample); ``signal`` is [K, M] (shared) or
-    [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``.
+    [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``. ``progress``:
+    the sampler's ``progress(network calls done, total)`` callback.
     """
     if sampler not in SAMPLERS:
         raise AnimateMeError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
@@ -249,7 +251,7 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
         x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
                    branch_step=branch_step, steps=steps, eta=eta, temperature=temperature,
                    sample_ids=sample_ids, device=dev,
-                   max_batch=max_batch, stats=stats)
+                   max_batch=max_batch, stats=stats, progress=progress)
         d = model.denormalise(x)
     return d.float().cpu().numpy()
 
@@ -261,7 +263,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
              device: str | None = None, out: str | os.PathLike | None = None,
              formats: Sequence[str] = ("ply", "npz", "glb", "mp4", "gif"), render_size: int = 256,
              fps: int = 25, texture: bool = False, texture_checkpoint=None, neutral_texture=None,
-             texture_branch_step: int | None = None) -> GenerationResult:
+             texture_branch_step: int | None = None, progress=None) -> GenerationResult:
     """Animate a neutral face performing an expression.
 
     Args:
@@ -289,6 +291,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             an int: the procedural texture of the neutral mesh with that skin seed (None = 0).
         texture_branch_step: t_s of the texture sampling (default
             :data:`animateme.texture.generate.TEXTURE_BRANCH_STEP`, 800 of T = 1000).
+        progress: ``progress(stage, done, total)``, called for the stages "sampling" (network
+            calls), "texture sampling" and "writing outputs" (e.g. the CLI's progress bars).
     """
     if not isinstance(frames, (int, np.integer)) or not 2 <= frames <= 1000:
         raise AnimateMeError(f"frames: expected an integer in 2..1000, found {frames}")
@@ -312,7 +316,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     stats = SamplerStats()
     t0 = time.perf_counter()
     d = sample_deformations(model, neu, signal, samples=samples, seed=seed, sampler=sampler, steps=steps,
-                            branch_step=branch_step, eta=eta, temperature=temperature, stats=stats)
+                            branch_step=branch_step, eta=eta, temperature=temperature, stats=stats,
+                            progress=_stage(progress, "sampling"))
     elapsed = time.perf_counter() - t0
     anims = (neu[None, None] + d).astype(np.float32)
     metadata = {
@@ -335,12 +340,15 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         tm, nt_img, nt_source, tex_ckpt = tex
         res.texture = generate_textured(res, neutral_texture=nt_img, checkpoint=tm, seed=seed, sampler=sampler,
                                         steps=steps, eta=eta, branch_step=default_texture_branch_step(tm)
-                                        if texture_branch_step is None else int(texture_branch_step))
+                                        if texture_branch_step is None else int(texture_branch_step),
+                                        progress=_stage(progress, "texture sampling"))
         res.texture.metadata.update(neutral_texture=nt_source, checkpoint=tex_ckpt)
         metadata["texture"] = {k: res.texture.metadata[k] for k in (
             "checkpoint", "texture_size", "sampler", "steps", "branch_step", "neutral_texture",
             "sampling_seconds", "network_calls") if k in res.texture.metadata}
     if out is not None:
+        if progress:
+            progress("writing outputs", 0, 1)
         res.files = write_outputs(res, out, formats=formats, render_size=render_size, fps=fps)
         if res.texture is not None:
             from .texture.generate import write_textured_outputs
@@ -349,7 +357,16 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             written = write_textured_outputs(res.texture, out, layout=tex[0].layout, formats=tuple(dict.fromkeys(tf)),
                                              render_size=render_size, fps=fps)
             res.files.update({f"textured_{k}": v for k, v in written.items()})
+        if progress:
+            progress("writing outputs", 1, 1)
     return res
+
+
+def _stage(progress, stage: str):
+    """``progress(stage, done, total)`` -> the samplers' ``progress(done, total)`` (or None)."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(stage, done, total)
 
 
 def _prepare_texture(checkpoint, neutral_texture, neutral: np.ndarray, model, device):

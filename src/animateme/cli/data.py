@@ -24,20 +24,19 @@ def synth(
     frames: Optional[int] = typer.Option(None, "--frames", help="Fixed frames per sequence "
                                                                 "(default: 60-140, varying)."),
     noise_mm: float = typer.Option(0.1, "--noise-mm", help="Vertex noise (mm, std)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar / lines."),
 ) -> None:
     """Write a synthetic CoMA-like dataset: <out>/<subject>/<expression>/<expression>.NNNNNN.ply."""
     from rich.console import Console
-    from rich.progress import Progress
 
     from ..data.synthetic import synthesize_dataset
+    from .progress import progress_reporter
 
     exprs = [e.strip() for e in expressions.split(",") if e.strip()] if expressions else None
     console = Console()
-    with Progress(console=console, transient=True) as bar:
-        task = bar.add_task("synthesising", total=None)
-
+    with progress_reporter(quiet) as report:
         def progress(i, n, name):
-            bar.update(task, completed=i, total=n, description=name)
+            report("synthesising sequences", i, n)
 
         meta = synthesize_dataset(out, subjects=subjects, seed=seed, vertices=vertices,
                                   head_motion=head_motion, expressions=exprs, frames=frames,

@@ -2,7 +2,6 @@
 the Python API (:mod:`animateme.evaluate`); no logic here."""
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 from typing import Optional
 
@@ -10,38 +9,7 @@ import typer
 
 from ..errors import AnimateMeError
 from ..threads import THREADS_HELP
-
-
-@contextlib.contextmanager
-def _progress_bars():
-    """Yield a ``progress(stage, done, total)`` callback: rich progress bars on a terminal, and plain
-    lines (every 10% of a stage, with elapsed time) when the output goes to a log file."""
-    import sys
-    import time
-
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    if not sys.stderr.isatty():
-        t0 = time.perf_counter()
-        shown: dict[str, int] = {}
-
-        def plain(stage: str, done: int, total: int) -> None:
-            tenth = (10 * done) // max(total, 1)
-            if shown.get(stage, -1) < tenth:
-                shown[stage] = tenth
-                print(f"{stage}: {done}/{total} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-
-        yield plain
-        return
-    tasks: dict[str, int] = {}
-    with Progress(TextColumn("{task.description:<28}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TimeRemainingColumn(), transient=False) as bar:
-        def progress(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done, total=total)
-
-        yield progress
+from .progress import progress_reporter
 
 
 def _landmarks_arg(text: Optional[str]):
@@ -87,6 +55,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed"),
         device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda if present)."),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
         landmarks: Optional[str] = typer.Option(None, "--landmarks",
                                                 help="mo3dgan: landmark vertex indices: .npy, .txt, a JSON with 'landmarks' (the synthetic meta.json) or a comma list."),
     ) -> None:
@@ -108,7 +77,7 @@ def register(app: typer.Typer) -> None:
             if kind != "mo3dgan":
                 raise AnimateMeError(f"--landmarks: expected only with mo3dgan, found with {kind}")
             kwargs["landmarks"] = _landmarks_arg(landmarks)
-        with _progress_bars() as progress:
+        with progress_reporter(quiet) as progress:
             path = train_baseline(kind, ds, out, steps=steps, seed=seed, device=device,
                                   progress=lambda st, i, t: progress(f"{kind}/{st}", i, t), **kwargs)
         Console().print(f"wrote {path}")
@@ -124,8 +93,9 @@ def register(app: typer.Typer) -> None:
                                     help="Comma list of methods."),
         baseline_ckpt: Optional[str] = typer.Option(None, "--baseline-ckpt", help="KIND=PATH[,KIND=PATH] (lstm, mo3dgan, mean)."),
         samples: int = typer.Option(50, "--samples", help="Animations per test subject & expression (stochastic methods)."),
-        sampler: str = typer.Option("consistent", "--sampler", help="consistent | independent | shared | ddim."),
-        steps: Optional[int] = typer.Option(None, "--steps", help="Sampler steps (ddim)."),
+        sampler: str = typer.Option("consistent", "--sampler",
+                                     help="consistent | ddim | dpm++2m | unipc | independent | shared."),
+        steps: Optional[int] = typer.Option(None, "--steps", help="Network calls of ddim / dpm++2m / unipc."),
         temperature: float = typer.Option(1.0, "--temperature",
                                           help="Sampling temperature of the Ours rows (1 = the learned distribution)."),
         extra_temperatures: Optional[str] = typer.Option(None, "--extra-temperatures",
@@ -143,6 +113,7 @@ def register(app: typer.Typer) -> None:
         max_items: Optional[int] = typer.Option(None, "--max-items", help="Only the first N test animations (quick runs)."),
         device: Optional[str] = typer.Option(None, "--device"),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
         landmarks: Optional[str] = typer.Option(None, "--landmarks",
                                                 help="Landmarks for a MO3DGAN trained by --train-baselines (as in `baseline train`)."),
         texture_ckpt: Optional[str] = typer.Option(None, "--texture-ckpt",
@@ -176,7 +147,7 @@ def register(app: typer.Typer) -> None:
         for tau in [temperature, *taus]:  # before the (slow) classifier and generation
             check_temperature(tau, "--temperature")
         ds = load_eval_data(data)
-        with _progress_bars() as progress:
+        with progress_reporter(quiet) as progress:
             res = evaluate(ds, out, ckpt=ckpt, local_ckpt=local_ckpt, methods=methods, baseline_ckpts=baseline_ckpt,
                            samples=samples, sampler=sampler, steps=steps, seed=seed, classifier=classifier,
                            classifier_config=ClassifierConfig(pca_dim=pca_dim, steps=classifier_steps, seed=seed),

@@ -7,6 +7,7 @@ from typing import Optional
 import typer
 
 from ..threads import THREADS_HELP
+from .progress import progress_reporter
 
 
 def echo_files(files: dict) -> None:
@@ -64,6 +65,7 @@ def register(app: typer.Typer) -> None:
         texture_branch_step: Optional[int] = typer.Option(None, "--texture-branch-step",
                                                           help="Texture branch step t_s (default 800)."),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif
         (and with --texture the textured OBJ/GLB/MP4)."""
@@ -75,16 +77,17 @@ def register(app: typer.Typer) -> None:
         if mesh_format not in ("ply", "obj"):
             raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")
         formats = [mesh_format, "npz", "glb"] + ([] if no_video else ["mp4", "gif"])
-        res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
-                       progression=progression, samples=samples, seed=seed, sampler=sampler, steps=steps,
-                       branch_step=branch_step, eta=eta, temperature=temperature,
-                       checkpoint=str(ckpt) if ckpt else None,
-                       subject=subject, data=str(data) if data else None, builtin_seed=builtin,
-                       device=device, out=out, formats=formats,
-                       texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),
-                       texture_checkpoint=str(texture_ckpt) if texture_ckpt else None,
-                       neutral_texture=str(neutral_texture) if neutral_texture else skin,
-                       texture_branch_step=texture_branch_step)
+        with progress_reporter(quiet) as report:
+            res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
+                           progression=progression, samples=samples, seed=seed, sampler=sampler, steps=steps,
+                           branch_step=branch_step, eta=eta, temperature=temperature,
+                           checkpoint=str(ckpt) if ckpt else None,
+                           subject=subject, data=str(data) if data else None, builtin_seed=builtin,
+                           device=device, out=out, formats=formats,
+                           texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),
+                           texture_checkpoint=str(texture_ckpt) if texture_ckpt else None,
+                           neutral_texture=str(neutral_texture) if neutral_texture else skin,
+                           texture_branch_step=texture_branch_step, progress=report)
         m = res.metadata
         typer.echo(f"{samples} animation(s) of {frames} frames, {m['sampler']} sampler, "
                    f"{m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
@@ -102,6 +105,7 @@ def register(app: typer.Typer) -> None:
         texture_ckpt: Optional[Path] = typer.Option(None, "--texture-ckpt",
                                                     help="Texture model (default: the shipped texture model)."),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Generate a handful of expressions on built-in synthetic faces with the shipped model
         (and one textured animation with the shipped texture model)."""
@@ -112,7 +116,8 @@ def register(app: typer.Typer) -> None:
 
         typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler in ('ddim', 'dpm++2m', 'unipc') else ''} "
                    f"sampler with consistent noise, {samples} samples per expression")
-        summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
-                           checkpoint=str(ckpt) if ckpt else None, device=device, texture=texture,
-                           texture_checkpoint=str(texture_ckpt) if texture_ckpt else None)
+        with progress_reporter(quiet) as report:
+            summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
+                               checkpoint=str(ckpt) if ckpt else None, device=device, texture=texture,
+                               texture_checkpoint=str(texture_ckpt) if texture_ckpt else None, progress=report)
         typer.echo(f"done in {summary['seconds']:.1f} s. Open {summary['index']} to see the previews.")

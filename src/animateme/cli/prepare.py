@@ -35,6 +35,7 @@ def register_data(data_app: typer.Typer) -> None:
         on_degenerate: str = typer.Option(
             "skip", "--on-degenerate", help="'skip' (warn) or 'error' for sequences without a "
                                             "neutral->apex rise."),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Align, cut neutral->apex, resample to K frames, label and split a 4D dataset."""
         from rich.console import Console
@@ -53,13 +54,16 @@ def register_data(data_app: typer.Typer) -> None:
             test_fraction=0.25 if test_fraction is None else test_fraction, seed=seed,
             units=units, spiral_length=spiral_length, smoothing_sigma=smoothing_sigma,
             on_degenerate=on_degenerate)
+        from .progress import progress_reporter
+
         console = Console()
         t0 = time.perf_counter()
-        raw = read_dataset(data_root, units=units)
-        t_read = time.perf_counter() - t0
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # skipped sequences are listed below
-            ds = prepare_dataset(raw, config)
+        with progress_reporter(quiet) as report:
+            raw = read_dataset(data_root, units=units, progress=lambda i, n, name: report("reading sequences", i, n))
+            t_read = time.perf_counter() - t0
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # skipped sequences are listed below
+                ds = prepare_dataset(raw, config, progress=lambda i, n, name: report("preparing sequences", i, n))
         t_prep = time.perf_counter() - t0 - t_read
         ds.save(out)
         total = time.perf_counter() - t0

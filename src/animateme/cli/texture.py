@@ -9,6 +9,7 @@ import typer
 
 from ..threads import THREADS_HELP
 from .generate import echo_files
+from .progress import progress_reporter
 
 
 def register(app: typer.Typer) -> None:
@@ -105,8 +106,8 @@ def register(app: typer.Typer) -> None:
         intensity: float = typer.Option(1.0, "--intensity", "-i"),
         frames: int = typer.Option(40, "--frames", "-k"),
         geometry_ckpt: Optional[Path] = typer.Option(None, "--geometry-ckpt", help="Geometry model (default: shipped)."),
-        sampler: str = typer.Option("consistent", help="consistent | ddim | independent | shared."),
-        steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler)."),
+        sampler: str = typer.Option("consistent", help="consistent | ddim | dpm++2m | unipc | independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim / dpm++2m / unipc."),
         branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
         geometry_branch_step: Optional[int] = typer.Option(
             None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generation.DEFAULT_BRANCH_STEP)."),
@@ -116,6 +117,7 @@ def register(app: typer.Typer) -> None:
         no_video: bool = typer.Option(False, "--no-video"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
         import numpy as np
@@ -146,13 +148,16 @@ def register(app: typer.Typer) -> None:
             from ..generation import generate
 
             kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
-            geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
-                           checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device, **kw)
+            with progress_reporter(quiet) as report:
+                geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
+                               checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device,
+                               progress=report, **kw)
         nt = str(neutral_texture) if neutral_texture else skin
-        res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
-                                steps=steps,
-                                branch_step=branch_step, seed=seed, device=device, out=out, formats=formats,
-                                render_size=size)
+        with progress_reporter(quiet) as report:
+            res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
+                                    steps=steps, branch_step=branch_step, seed=seed, device=device, out=out,
+                                    formats=formats, render_size=size,
+                                    progress=lambda d, t: report("texture sampling", d, t))
         m = res.metadata
         typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
                    f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")

@@ -426,8 +426,11 @@ def sample(
     # consistent / few-step: frame 0 over the whole trajectory, the others branch at t_s.
     # The branch index: first trajectory position whose timestep is below t_s (the last t_s steps).
     branch_i = next((i for i, t in enumerate(ts) if t < branch_step), total)
+    one = sampler in ("independent", "shared") or (branch_i == 0 and one_chain)
+    if progress:  # announce the stage (the calls it will make) before the first call
+        progress(0, total if one else total + (total - branch_i if K > 1 else 0))
 
-    if sampler in ("independent", "shared") or (branch_i == 0 and one_chain):
+    if one:
         # one batched chain of all S*K frames (for consistent noise at t_s = T this is exactly
         # `shared`: every frame starts from the shared initial noise and gets the shared z_t)
         s_idx = ar_s.repeat_interleave(K)

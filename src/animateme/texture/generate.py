@@ -81,7 +81,7 @@ def _load_model(checkpoint, device=None):
 def sample_textures(model, neutral_texture, signal, label=None, *, samples: int | None = None, seed: int = 0,
                     sampler: str = "consistent", steps: int | None = None,
                     branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0, sample_ids=None, max_batch: int = 64,
-                    stats: SamplerStats | None = None, return_latents: bool = False):
+                    stats: SamplerStats | None = None, return_latents: bool = False, progress=None):
     """Sample texture sequences.
 
     Args:
@@ -149,7 +149,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
         frame_shape = tuple(z0.shape[1:])
         y = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
                    branch_step=int(branch_step), steps=steps, eta=eta, sample_ids=sample_ids, device=dev,
-                   max_batch=max_batch, stats=stats)                                # [S,K,C,h,w]
+                   max_batch=max_batch, stats=stats, progress=progress)             # [S,K,C,h,w]
         K = y.shape[1]
         z = den.from_target(y.reshape(S * K, *frame_shape), z0.repeat_interleave(K, 0))
         imgs = model.autoencoder.decode_latents(z).reshape(S, K, size, size, 3)
@@ -217,7 +217,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
                       steps: int | None = None, branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0,
                       device: str | None = None, out: str | os.PathLike | None = None,
                       formats: Sequence[str] = ("obj", "glb", "mp4"), render_size: int = 256,
-                      fps: int = 25, mouth_fill: bool = True) -> TexturedResult:
+                      fps: int = 25, mouth_fill: bool = True, progress=None) -> TexturedResult:
     """Textures for a geometry animation, and textured outputs.
 
     Args:
@@ -234,6 +234,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
         out: write outputs there: ``obj`` (per frame textured OBJ+MTL+PNG), ``glb`` (textured
             animated flipbook), ``mp4`` / ``gif`` (textured preview), ``png`` (the textures).
         mouth_fill: close the mouth slit with the textured mouth-interior fill in the outputs.
+        progress: the sampler's ``progress(network calls done, total)`` callback.
     """
     t_start = time.perf_counter()
     bad = set(formats) - set(FORMATS)
@@ -276,7 +277,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     stats = SamplerStats()
     t0 = time.perf_counter()
     textures = sample_textures(model, nt, signal, samples=S, seed=seed, sampler=sampler, steps=steps,
-                               branch_step=branch_step, eta=eta, stats=stats)
+                               branch_step=branch_step, eta=eta, stats=stats, progress=progress)
     elapsed = time.perf_counter() - t0
     metadata = {
         "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
