@@ -190,3 +190,42 @@ def test_prior_skip_is_the_gaussian_posterior_mean_of_eps(template):
     assert DenoiserConfig.from_dict(old, saved=True).prior_skip is False
     # a partial user config (TOML [model] table, overrides) keeps the default
     assert DenoiserConfig.from_dict({"channels": [8, 16]}).prior_skip is True
+
+
+@pytest.mark.parametrize("cfg", [
+    DenoiserConfig(channels=(8, 16, 16), identity_encoder=True),
+    DenoiserConfig(channels=(8, 16, 16), identity_encoder=True, neutral_input=False, index_embedding_dim=0),
+    DenoiserConfig(channels=(4, 8, 8), identity_encoder=False, neutral_input=True, index_embedding_dim=4),
+])
+def test_prepared_neutral_pass_equals_the_plain_pass(template, cfg):
+    """Sampling reuses the neutral's share of the pass (identity code, input-conv response, index
+    embedding): the same eps as the plain pass to float rounding, for every row."""
+    torch.manual_seed(1)
+    cfg.signal_dim = 4
+    m = Denoiser(template, cfg).eval()
+    n = template.vertices.shape[0]
+    x, t, s = torch.randn(4, n, 3), torch.tensor([0, 5, 500, 999]), torch.rand(4, 4)
+    nu = torch.randn(2, n, 3)
+    with torch.no_grad():
+        m.output_conv.weight.normal_()
+        prep = m.prepare_neutral(nu)  # two neutrals, each serving two rows
+        assert prep["neutral_h"].shape == (2, n, cfg.channels[0])
+        assert ("identity" in prep) == cfg.identity_encoder
+        rows = torch.tensor([0, 0, 1, 1])
+        y = m(x, t, s, prepared={k: v[rows] for k, v in prep.items()})
+        ref = m(x, t, s, nu[rows])
+        torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-5)
+        assert (ref - m(x, t, s, nu[rows.flip(0)])).abs().max() > 1e-3  # the neutral matters
+        none = m.prepare_neutral(None, batch=4)
+        torch.testing.assert_close(m(x, t, s, prepared=none), m(x, t, s, None), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("cin,cout", [(6, 8), (24, 3)])
+def test_spiral_conv_of_channel_parts_sums_to_the_conv(template, cin, cout):
+    torch.manual_seed(2)
+    conv = SpiralConv(cin, cout, template.spirals[0])
+    x = torch.randn(template.vertices.shape[0], 3, cin)
+    k = cin // 3
+    parts = conv.forward_channels(x[:, :, :k].contiguous(), 0) + \
+        conv.forward_channels(x[:, :, k:].contiguous(), k, bias=False)
+    torch.testing.assert_close(parts, conv(x), rtol=1e-5, atol=1e-5)

@@ -245,8 +245,21 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
     temperature = check_temperature(temperature)
     with torch.inference_mode():
-        def eps_fn(x, t, c):
-            return model.eps(x, t, c["signal"], c["neutral"])
+        net = getattr(model, "model", None)
+        if hasattr(net, "prepare_neutral"):
+            # the neutral's share of every pass (identity code, its input-conv response) once per
+            # sample instead of at every step for every frame: the same eps to float rounding
+            shared = neutral_shared = np.asarray(neutral).ndim == 2
+            prep = net.prepare_neutral(neu[:1] if neutral_shared else neu)
+            keys = sorted(prep)
+            cond = {"signal": cond["signal"],
+                    **{k: (v.expand(samples, *v.shape[1:]) if shared else v)[:, None] for k, v in prep.items()}}
+
+            def eps_fn(x, t, c):
+                return net(x, t, c["signal"], prepared={k: c[k] for k in keys})
+        else:
+            def eps_fn(x, t, c):
+                return model.eps(x, t, c["signal"], c["neutral"])
 
         x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
                    branch_step=branch_step, steps=steps, eta=eta, temperature=temperature,

@@ -354,32 +354,66 @@ class Denoiser(nn.Module):
         self.register_buffer("prior_coef", prior, persistent=False)
 
     # ----------------------------------------------------------------------------------------
-    def condition(self, t: torch.Tensor, signal: torch.Tensor, neutral_vm: torch.Tensor | None) -> torch.Tensor:
+    def condition(self, t: torch.Tensor, signal: torch.Tensor, neutral_vm: torch.Tensor | None,
+                  identity: torch.Tensor | None = None) -> torch.Tensor:
         parts = [self.time_embed(t), signal.to(self.input_gate.weight.dtype)]
-        if self.identity is not None:
+        if identity is not None:
+            parts.append(identity)
+        elif self.identity is not None:
             if neutral_vm is None:
                 b = t.shape[0]
                 neutral_vm = signal.new_zeros(self.level_sizes[0], b, 3)
             parts.append(self.identity(neutral_vm))
         return torch.cat(parts, dim=1)
 
+    @torch.no_grad()
+    def prepare_neutral(self, neutral: torch.Tensor | None, batch: int = 1) -> dict:
+        """The parts of a pass that depend only on the (normalised) neutral, for reuse at every
+        sampling step: ``identity`` [B, identity_dim] (the identity encoder's code; absent without
+        one) and ``neutral_h`` [B, N, C0], the input conv's response to the neutral input channels
+        plus the index embedding's conv and the bias. ``neutral`` [B, N, 3] or None (= the mean
+        neutral, ``batch`` rows). ``forward(x, t, signal, prepared=...)`` with these rows equals
+        ``forward(x, t, signal, neutral)`` up to float summation order (the input conv is linear)."""
+        n0 = self.level_sizes[0]
+        if neutral is None:
+            w = self.input_gate.weight
+            neutral = w.new_zeros(batch, n0, 3)
+        nvm = neutral.transpose(0, 1)
+        b = nvm.shape[1]
+        out = {}
+        if self.identity is not None:
+            out["identity"] = self.identity(nvm)
+        if self.config.neutral_input:
+            h = self.input_conv.forward_channels(nvm.contiguous(), 3, bias=True)
+        else:
+            h = self.input_conv.bias.expand(n0, b, -1).clone()
+        if self.index_embedding is not None:
+            h = h + self.index_conv(self.index_embedding[:, None, :])
+        out["neutral_h"] = h.transpose(0, 1).contiguous()
+        return out
+
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, signal: torch.Tensor,
-                neutral: torch.Tensor | None = None) -> torch.Tensor:
+                neutral: torch.Tensor | None = None, prepared: dict | None = None) -> torch.Tensor:
         b, n, _ = x_t.shape
         if n != self.level_sizes[0]:
             raise ValueError(f"x_t: expected {self.level_sizes[0]} vertices, found {n}")
         if t.dim() == 0:
             t = t.expand(b)
         x_vm = x_t.transpose(0, 1)
-        nvm = neutral.transpose(0, 1) if neutral is not None else None
-        c = self.condition(t, signal, nvm)
+        if prepared is not None:  # the neutral's share of the pass, computed once (prepare_neutral)
+            c = self.condition(t, signal, None, prepared.get("identity"))
+            h = self.input_conv.forward_channels(x_vm.contiguous(), 0, bias=False)
+            h = h + prepared["neutral_h"].transpose(0, 1)
+        else:
+            nvm = neutral.transpose(0, 1) if neutral is not None else None
+            c = self.condition(t, signal, nvm)
 
-        feats = [x_vm]
-        if self.config.neutral_input:
-            feats.append(nvm if nvm is not None else x_vm.new_zeros(n, b, 3))
-        h = self.input_conv(torch.cat(feats, dim=2) if len(feats) > 1 else x_vm.contiguous())
-        if self.index_embedding is not None:
-            h = h + self.index_conv(self.index_embedding[:, None, :])
+            feats = [x_vm]
+            if self.config.neutral_input:
+                feats.append(nvm if nvm is not None else x_vm.new_zeros(n, b, 3))
+            h = self.input_conv(torch.cat(feats, dim=2) if len(feats) > 1 else x_vm.contiguous())
+            if self.index_embedding is not None:
+                h = h + self.index_conv(self.index_embedding[:, None, :])
         h = self.act0(torch.addcmul(self.input_hbias(c), h, torch.sigmoid(self.input_gate(c))))
 
         skips = []

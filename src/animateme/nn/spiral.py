@@ -97,12 +97,24 @@ class SpiralConv(nn.Module):
         """x [N, B, in_ch] -> [N, B, out_ch]. A loop over the L spiral slots (not over samples):
         per slot one row gather of whole [B*C] rows and one matmul, accumulated in place —
         2-4x faster on CPU than materialising the [N, B, L*C] gather and permuting it."""
+        return self._conv(x, self.weight.view(self.length, self.in_ch, self.out_ch), self.bias, self.mode)
+
+    def forward_channels(self, x: torch.Tensor, start: int, bias: bool = True) -> torch.Tensor:
+        """The conv of the input channels ``start : start + x.shape[2]`` alone (the others taken as 0),
+        x [N, B, C'] -> [N, B, out_ch]. The conv is linear in its input, so the conv of a channel
+        concatenation is the sum of the parts (each with the bias at most once): a constant part
+        can be computed once and reused. The evaluation order is picked for these channels."""
+        c = x.shape[2]
+        w = self.weight.view(self.length, self.in_ch, self.out_ch)[:, start:start + c]
+        mode = "transform" if self.out_ch <= 1.5 * c else "gather"
+        return self._conv(x, w, self.bias if bias else None, mode)
+
+    def _conv(self, x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None, mode: str) -> torch.Tensor:
         n, b, c = x.shape
         L, o = self.length, self.out_ch
-        w = self.weight.view(L, c, o)
         cols = self.indices
         out = None
-        if self.mode == "gather":
+        if mode == "gather":
             x2 = x.reshape(n, b * c)
             for l in range(L):
                 g = x2.index_select(0, cols[l]).view(n * b, c)
@@ -113,8 +125,8 @@ class SpiralConv(nn.Module):
                 y = (x2 @ w[l]).view(n, b * o).index_select(0, cols[l])
                 out = y if out is None else out + y
         y = out.view(n, b, o)
-        if self.bias is not None:
-            y = y + self.bias
+        if bias is not None:
+            y = y + bias
         return y
 
     def extra_repr(self) -> str:
