@@ -6,8 +6,9 @@ the sequential network calls, the frame-evaluations (batch x calls), the seconds
 itself: its own neutral, progression and extremeness) and the **paired specificity ratio** to the
 reference (default: the paper's DDPM-1000 consistent sampler), i.e. mean specificity of the spec /
 mean specificity of the reference on the same held-out animations with the same noise keys
-(seed 1000 + item, sample s). Then the fastest spec within ``--tolerance`` (default 5%) of the
-reference.
+(seed 1000 + item, sample s), and with ``--samples 2`` or more the diversity (mm between two
+samples of one condition: a sampler that collapses towards the mean gains specificity and loses
+diversity). Then the fastest spec within ``--tolerance`` (default 5%) of the reference.
 
 Specs: ``NAME[-STEPS][@BRANCH_STEP]``: ``consistent`` (DDPM, all T steps), ``ddim-25``,
 ``dpm++2m-15``, ``unipc-10``, ``independent``, ``shared``; ``@400`` sets t_s (default T, as
@@ -16,7 +17,7 @@ sampler x steps pair.
 
     python benchmarks/bench_sampling.py --data data/prepared.npz [--ckpt CKPT] [--items 2] [--samples 1]
         [--reference consistent] [--samplers SPEC,...] [--grid ddim,dpm++2m,unipc] [--steps 10,15,25]
-        [--threads N] [--json out.json]
+        [--frames-every F] [--threads N] [--json out.json]
 
 The data comes from `animateme data synth` + `animateme data prepare` (the held-out split of the
 shipped model's training data). The reference costs T network calls per animation (about a minute
@@ -68,21 +69,40 @@ def pick_items(ds: PreparedDataset, n: int) -> list[int]:
     return items[:n]
 
 
-def measure(model, ds, items, signals, spec: str, samples: int) -> dict:
+def measure(model, ds, items, signals, spec: str, samples: int, every: int, time_full: bool) -> dict:
+    """Specificity on frames [::every] of each item (the same frames for every spec), and the
+    seconds of one full K-frame animation: timed on the first item's full run (``time_full``) or,
+    when only the frame subset is run (the expensive reference), scaled by K / len(subset)."""
     name, steps, branch = parse_sampler(spec)
     kw = {} if branch is None else {"branch_step": branch}
-    errs, times = [], []
-    st = SamplerStats()
+    K = ds.deformations.shape[1]
+    frames = np.arange(0, K, every)
+    errs, times, divs = [], [], []
     for j, a in enumerate(items):
         st = SamplerStats()
         t0 = time.perf_counter()
-        d = sample_deformations(model, ds.neutral[a], signals[a], samples=samples, seed=1000 + j, sampler=name,
-                                steps=steps, stats=st, **kw)
-        times.append((time.perf_counter() - t0) / samples)
-        errs.append(float(np.linalg.norm(d - ds.deformations[a][None], axis=-1).mean() * 1000.0))
-    return {"network_calls": st.network_calls, "frame_evaluations": st.frame_evaluations // samples,
-            "seconds": float(np.median(times)), "specificity_mm": float(np.mean(errs)), "per_item_mm": errs,
-            "items": len(items), "samples": samples}
+        d = sample_deformations(model, ds.neutral[a], signals[a][frames], samples=samples, seed=1000 + j,
+                                sampler=name, steps=steps, stats=st, **kw)
+        times.append((time.perf_counter() - t0) / samples * K / len(frames))
+        errs.append(float(np.linalg.norm(d - ds.deformations[a][frames][None], axis=-1).mean() * 1000.0))
+        if samples > 1:  # diversity: mean distance between two samples of the same condition
+            divs += [float(np.linalg.norm(d[p] - d[q], axis=-1).mean() * 1000.0)
+                     for p in range(samples) for q in range(p + 1, samples)]
+    calls = st.network_calls
+    extrapolated = every > 1 and not time_full
+    if every > 1 and time_full:
+        full = SamplerStats()
+        t0 = time.perf_counter()
+        sample_deformations(model, ds.neutral[items[0]], signals[items[0]], samples=1, seed=1000, sampler=name,
+                            steps=steps, stats=full, **kw)
+        times = [time.perf_counter() - t0]
+        fe = full.frame_evaluations
+    else:
+        fe = st.frame_evaluations // samples * K // len(frames)
+    return {"network_calls": calls, "frame_evaluations": int(fe), "seconds": float(np.median(times)),
+            "seconds_extrapolated": extrapolated, "specificity_mm": float(np.mean(errs)), "per_item_mm": errs,
+            "diversity_mm": float(np.mean(divs)) if divs else None,
+            "items": len(items), "samples": samples, "frames": frames.tolist()}
 
 
 def main(argv=None) -> int:
@@ -96,6 +116,10 @@ def main(argv=None) -> int:
     ap.add_argument("--grid", default="ddim,dpm++2m,unipc", help="samplers crossed with --steps")
     ap.add_argument("--steps", default="10,15,25")
     ap.add_argument("--tolerance", type=float, default=0.05, help="paired specificity ratio allowed above 1")
+    ap.add_argument("--frames-every", type=int, default=1,
+                    help="specificity on frames 0, F, 2F, ... only (a consistent-noise frame depends only on the "
+                         "shared noise, frame 0 and its own signal, so a subset samples those frames exactly as "
+                         "the full run does); the reference is then timed on the subset and scaled to K frames")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -112,19 +136,29 @@ def main(argv=None) -> int:
     specs = list(dict.fromkeys(specs))
     K, N = ds.deformations.shape[1:3]
     print(f"model: {model.path or 'shipped'}; K={K}, N={N}, {torch.get_num_threads()} thread(s); {len(items)} held-out "
-          f"animation(s) x {args.samples} sample(s); reference {args.reference}")
-    head = (f"{'sampler':<16} {'calls':>6} {'frame-evals':>11} {'s / animation':>13} {'specificity mm':>14} "
-            f"{'ratio to ref':>12}")
-    print(head)
-    print("-" * len(head))
+          f"animation(s) x {args.samples} sample(s), specificity on {len(range(0, K, args.frames_every))} frames each; "
+          f"reference {args.reference}")
     rows = {}
     for spec in specs:
-        r = rows[spec] = measure(model, ds, items, signals, spec, args.samples)
-        ref = rows[args.reference]
+        rows[spec] = measure(model, ds, items, signals, spec, args.samples, args.frames_every,
+                             time_full=spec != args.reference or args.frames_every == 1)
+        print(f"  measured {spec}", file=sys.stderr, flush=True)
+    per_call = [r["seconds"] / r["network_calls"] for r in rows.values() if not r["seconds_extrapolated"]]
+    ref = rows[args.reference]
+    if ref["seconds_extrapolated"] and per_call:  # calls x the median full-K seconds per call of the others
+        ref["seconds"] = ref["network_calls"] * float(np.median(per_call))
+    head = (f"{'sampler':<16} {'calls':>6} {'frame-evals':>11} {'s / animation':>14} {'specificity mm':>14} "
+            f"{'ratio to ref':>12} {'diversity mm':>12}")
+    print(head)
+    print("-" * len(head))
+    for spec, r in rows.items():
         r["ratio"] = r["specificity_mm"] / ref["specificity_mm"]
         r["speedup"] = ref["seconds"] / r["seconds"]
-        print(f"{spec:<16} {r['network_calls']:>6} {r['frame_evaluations']:>11} {r['seconds']:>13.2f} "
-              f"{r['specificity_mm']:>14.4f} {r['ratio']:>12.3f}", flush=True)
+        div = f"{r['diversity_mm']:>12.4f}" if r["diversity_mm"] is not None else f"{'-':>12}"
+        print(f"{spec:<16} {r['network_calls']:>6} {r['frame_evaluations']:>11} {r['seconds']:>13.2f}"
+              f"{'*' if r['seconds_extrapolated'] else ' '} {r['specificity_mm']:>14.4f} {r['ratio']:>12.3f} {div}")
+    if ref["seconds_extrapolated"]:
+        print(f"* {ref['network_calls']} calls x the median seconds per call of the other rows' full {K}-frame runs")
     keep = [s for s in rows if rows[s]["ratio"] <= 1.0 + args.tolerance]
     fastest = min(keep, key=lambda s: rows[s]["seconds"])
     r = rows[fastest]

@@ -120,7 +120,7 @@ def test_ddpm_recovers_known_x0_with_oracle():
 
 
 @pytest.mark.parametrize("sampler,kw", [("consistent", {"branch_step": 300}), ("ddim", {"steps": 20, "eta": 1.0}),
-                                        ("independent", {})])
+                                        ("independent", {}), ("dpm++2m-sde", {"steps": 12, "branch_step": 300})])
 def test_temperature_scales_the_output_of_a_linear_model(sampler, kw):
     """With an eps model linear in x and no other input, every sampler is a linear map of all its
     noise draws, so scaling the draws by the temperature scales the result by it exactly."""
@@ -159,7 +159,8 @@ def test_bad_arguments():
 # ----------------------------------------------------------------------------- one chain at t_s = T
 
 @pytest.mark.parametrize("sampler,kw", [("consistent", {}), ("ddim", {"steps": 20, "eta": 1.0}),
-                                        ("dpm++2m", {"steps": 8}), ("unipc", {"steps": 8})])
+                                        ("dpm++2m", {"steps": 8}), ("dpm++2m-sde", {"steps": 8}),
+                                        ("unipc", {"steps": 8})])
 def test_one_chain_at_ts_T_is_bit_identical_to_two_phase_and_shared(sampler, kw):
     sched = DiffusionSchedule(num_steps=200)
     T, S, K = sched.num_steps, 2, 5
@@ -254,7 +255,8 @@ def test_multistep_solvers_solve_the_gaussian_flow(sampler, std):
     assert e50 <= e10 and e50 < 0.005, (e10, e50)  # (floor: the final x_0 step from sigma ~ 0.01)
 
 
-@pytest.mark.parametrize("sampler,spacing", [("dpm++2m", "diffusers"), ("dpm++2m", "ours"), ("unipc", "diffusers")])
+@pytest.mark.parametrize("sampler,spacing", [("dpm++2m", "diffusers"), ("dpm++2m", "ours"), ("unipc", "diffusers"),
+                                             ("dpm++2m-sde", "ours")])
 def test_multistep_solvers_match_diffusers(sampler, spacing):
     """diffusers' schedulers as an oracle, configured as ours: epsilon prediction, no clipping /
     thresholding, order 2, a first-order final step to sigma = 0; on diffusers' "linspace"
@@ -275,8 +277,9 @@ def test_multistep_solvers_match_diffusers(sampler, spacing):
               prediction_type="epsilon", thresholding=False, final_sigmas_type="zero", lower_order_final=True,
               timestep_spacing="linspace")
     for n in (6, 12):
-        if sampler == "dpm++2m":
-            oracle = diffusers.DPMSolverMultistepScheduler(algorithm_type="dpmsolver++", solver_type="midpoint", **kw)
+        if sampler.startswith("dpm++2m"):
+            algo = "sde-dpmsolver++" if sampler.endswith("sde") else "dpmsolver++"
+            oracle = diffusers.DPMSolverMultistepScheduler(algorithm_type=algo, solver_type="midpoint", **kw)
         else:  # diffusers' UniPC takes no custom timesteps
             oracle = diffusers.UniPCMultistepScheduler(predict_x0=True, solver_type="bh2", **kw)
         if spacing == "ours":
@@ -285,9 +288,12 @@ def test_multistep_solvers_match_diffusers(sampler, spacing):
             oracle.set_timesteps(n)
         ts = [int(v) for v in oracle.timesteps]
         assert len(ts) == n and (spacing == "ours") == (ts[-1] == 0)
-        x = KeyedNoise(9, FRAME, "cpu", torch.float64).draw([0], [0], -1)
-        for t in oracle.timesteps:
-            x = oracle.step(eps2(x, torch.full((1,), int(t)), {"signal": cond["signal"][:, 0]}), t, x).prev_sample
+        keyed = KeyedNoise(9, FRAME, "cpu", torch.float64)
+        x = keyed.draw([0], [0], -1)
+        for t in oracle.timesteps:  # the SDE solver gets our keyed z_t as its variance noise
+            kw_noise = {"variance_noise": keyed.draw([0], [0], int(t))} if sampler.endswith("sde") else {}
+            x = oracle.step(eps2(x, torch.full((1,), int(t)), {"signal": cond["signal"][:, 0]}), t, x,
+                            **kw_noise).prev_sample
         st = SamplerStats()
         ours = sample(eps2, cond, FRAME, sampler=sampler, steps=n, seed=9, dtype=torch.float64, stats=st,
                       timesteps=None if spacing == "ours" else ts)
@@ -295,7 +301,7 @@ def test_multistep_solvers_match_diffusers(sampler, spacing):
         assert torch.allclose(ours[0, 0], x[0], rtol=1e-5, atol=1e-5), float((ours[0, 0] - x[0]).abs().max())
 
 
-@pytest.mark.parametrize("sampler", ["dpm++2m", "unipc"])
+@pytest.mark.parametrize("sampler", ["dpm++2m", "dpm++2m-sde", "unipc"])
 def test_multistep_branching_carries_the_solver_history(sampler):
     """Frames branched from frame 0 continue its multistep trajectory: with identical conditions
     they land exactly on frame 0; with their own conditions they differ."""
@@ -312,3 +318,21 @@ def test_multistep_branching_carries_the_solver_history(sampler):
     own = sample(mock_eps, signals(2, 4), FRAME, sampler=sampler, steps=10, seed=2, branch_step=400)
     assert not torch.allclose(own[:, 0], own[:, -1])
     assert torch.equal(sample(mock_eps, signals(2, 4), FRAME, sampler=sampler, steps=10, seed=2, branch_step=400), own)
+
+
+@pytest.mark.parametrize("steps", [10, 25])
+def test_sde_solver_samples_the_gaussian_data_distribution(steps):
+    """The SDE solver is stochastic: with the exact eps of N(mu, std^2) data its samples (over many
+    noise keys) have that mean and spread (the ODE solvers map noise to the same distribution;
+    DDIM-10's first-order error shrinks the spread)."""
+    sched = DiffusionSchedule()
+    mu, std = 0.7, 0.3
+    eps = gaussian_eps(sched, mu, std)
+    S = 300
+    out = sample(eps, signals(S, 1), FRAME, sampler="dpm++2m-sde", steps=steps, seed=5, dtype=torch.float64)
+    assert abs(float(out.mean()) - mu) < 0.03
+    assert abs(float(out.std()) / std - 1.0) < 0.06, float(out.std())
+    ode = sample(eps, signals(S, 1), FRAME, sampler="dpm++2m", steps=steps, seed=5, dtype=torch.float64)
+    assert abs(float(ode.std()) / std - 1.0) < 0.06
+    ddim = sample(eps, signals(S, 1), FRAME, sampler="ddim", steps=10, seed=5, dtype=torch.float64)
+    assert float(ddim.std()) < 0.9 * std

@@ -40,6 +40,10 @@ shared keyed initial noise of the animation (the ODE adds none). Frame 0 runs th
 at the branch position the other frames copy its state *and* its solver history (the previous
 x_0 estimate), so a branched frame continues the same multistep trajectory.
 
+``dpm++2m-sde``: SDE-DPM-Solver++(2M) (Lu et al. 2022; the "sde-dpmsolver++" of diffusers), the
+same multistep data prediction on the reverse SDE: every step adds the step's keyed noise z_t,
+shared by all frames of an animation as in the consistent DDPM sampler (so temperature scales it).
+
 ``unipc``: UniPC (Zhao et al. 2023), the B(h) = e^h - 1 ("bh2") predictor-corrector of order 2 in
 data prediction: each step's network output corrects the state it was evaluated at (no extra
 calls) before the order-2 predictor moves on. Consistent noise and branching as ``dpm++2m``.
@@ -71,11 +75,11 @@ from .schedule import DiffusionSchedule
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor, Mapping[str, torch.Tensor]], torch.Tensor]
 
-SAMPLERS = ("consistent", "independent", "shared", "ddim", "dpm++2m", "unipc")
+SAMPLERS = ("consistent", "independent", "shared", "ddim", "dpm++2m", "dpm++2m-sde", "unipc")
 # samplers that run a trajectory of ``steps`` network calls (the others run all T steps)
-FEW_STEP_SAMPLERS = ("ddim", "dpm++2m", "unipc")
-MULTISTEP_SAMPLERS = ("dpm++2m", "unipc")
-DEFAULT_STEPS = {"ddim": 50, "dpm++2m": 20, "unipc": 20}
+FEW_STEP_SAMPLERS = ("ddim", "dpm++2m", "dpm++2m-sde", "unipc")
+MULTISTEP_SAMPLERS = ("dpm++2m", "dpm++2m-sde", "unipc")
+DEFAULT_STEPS = {"ddim": 50, "dpm++2m": 20, "dpm++2m-sde": 20, "unipc": 20}
 
 _MASK64 = (1 << 64) - 1
 
@@ -257,11 +261,31 @@ class _Multistep:
         a, s = self.ab[i]
         return (x - s * eps) / a
 
-    def step(self, x: torch.Tensor, eps: torch.Tensor, i: int, state: dict):
+    def step(self, x: torch.Tensor, eps: torch.Tensor, i: int, state: dict, z: torch.Tensor | None = None):
         m = self.x0(x, eps, i)
         if self.kind == "dpm++2m":
             return self._dpm(x, m, i, state)
+        if self.kind == "dpm++2m-sde":
+            return self._dpm_sde(x, m, i, state, z)
         return self._unipc(x, m, i, state)
+
+    # SDE-DPM-Solver++(2M): x_t = (s_t/s_s) e^{-h} x + a_t (1 - e^{-2h}) D + s_t sqrt(1 - e^{-2h}) z,
+    # D as in the ODE solver (midpoint form), z the step's keyed noise.
+    def _dpm_sde(self, x, m, i, state, z):
+        if i == self.n - 1:
+            return m, {}
+        (a_t, s_t), (a_s, s_s) = self.ab[i + 1], self.ab[i]
+        h = self.lam[i + 1] - self.lam[i]
+        e2 = -np.expm1(-2.0 * h)
+        if "m" not in state:
+            d = m
+        else:
+            r = (self.lam[i] - self.lam[i - 1]) / h
+            d = (1.0 + 0.5 / r) * m - (0.5 / r) * state["m"]
+        out = (s_t / s_s * np.exp(-h)) * x + (a_t * e2) * d
+        if z is not None:
+            out = out + (s_t * np.sqrt(e2)) * z
+        return out, {"m": m}
 
     # DPM-Solver++(2M): x_t = (s_t/s_s) x - a_t (e^{-h} - 1) D, D = x0 (first / final step) or
     # (1 + 1/(2r)) x0_i - 1/(2r) x0_{i-1}, r = h_{i-1} / h_i.
@@ -402,14 +426,12 @@ def sample(
         ts = list(range(T - 1, -1, -1))
     total = len(ts)
     solver = _Multistep(sampler, sched, ts) if sampler in MULTISTEP_SAMPLERS else None
-    stoch = sampler not in FEW_STEP_SAMPLERS or (sampler == "ddim" and eta > 0)
+    stoch = sampler not in FEW_STEP_SAMPLERS or (sampler == "ddim" and eta > 0) or sampler == "dpm++2m-sde"
 
     def step(x, i, s_idx, k_idx, noise_frames, state, repeat=1):
         """Step trajectory position i; with ``repeat`` > 1 each noise draw serves that many rows."""
         t = ts[i]
         eps = call(x, t, s_idx, k_idx)
-        if solver is not None:
-            return solver.step(x, eps, i, state)
         last = i == total - 1
         z = None
         if stoch and not last:
@@ -417,6 +439,8 @@ def sample(
             z = noise.draw([sample_ids[s] for s in rows], noise_frames[::repeat], t)
             if repeat > 1:
                 z = z.repeat_interleave(repeat, dim=0)
+        if solver is not None:
+            return solver.step(x, eps, i, state, z)
         if sampler == "ddim":
             t_prev = ts[i + 1] if not last else -1
             return _ddim_step(sched, x, eps, t, t_prev, eta, z), state
