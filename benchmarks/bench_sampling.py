@@ -122,6 +122,9 @@ def main(argv=None) -> int:
                          "the full run does); the reference is then timed on the subset and scaled to K frames")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--reuse", default=None,
+                    help="a previous run's --json: take its rows (e.g. the expensive reference) instead of "
+                         "measuring them again, when its items, samples and frames match")
     args = ap.parse_args(argv)
     set_threads(args.threads)
 
@@ -139,7 +142,16 @@ def main(argv=None) -> int:
           f"animation(s) x {args.samples} sample(s), specificity on {len(range(0, K, args.frames_every))} frames each; "
           f"reference {args.reference}")
     rows = {}
+    if args.reuse:
+        old = json.loads(Path(args.reuse).read_text())
+        for spec, r in old["rows"].items():
+            if spec in specs and old["items"] == items and r["samples"] == args.samples and \
+                    r["frames"] == list(range(0, K, args.frames_every)):
+                rows[spec] = r
+                print(f"  reused {spec} from {args.reuse}", file=sys.stderr)
     for spec in specs:
+        if spec in rows:
+            continue
         rows[spec] = measure(model, ds, items, signals, spec, args.samples, args.frames_every,
                              time_full=spec != args.reference or args.frames_every == 1)
         print(f"  measured {spec}", file=sys.stderr, flush=True)
