@@ -1,16 +1,11 @@
 """Progress: rich bars on a terminal, a plain line per stage otherwise, nothing with --quiet."""
 import io
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+import torch
 
 from animateme.cli.progress import PlainReporter, progress_reporter
 from animateme.diffusion import DiffusionSchedule, sample
-
-SRC = str(Path(__file__).resolve().parents[1] / "src")
 
 
 class Clock:
@@ -79,26 +74,28 @@ def _mock(x, t, cond):
 @pytest.mark.parametrize("branch_step,expect", [(50, 50), (20, 70)])
 def test_sampler_announces_its_calls_then_counts_each(branch_step, expect):
     seen = []
-    sample(_mock, {"signal": __import__("torch").zeros(1, 3, 2)}, (4, 3), schedule=DiffusionSchedule(num_steps=50),
+    sample(_mock, {"signal": torch.zeros(1, 3, 2)}, (4, 3), schedule=DiffusionSchedule(num_steps=50),
            branch_step=branch_step, progress=lambda d, t: seen.append((d, t)))
     assert seen[0] == (0, expect) and seen[-1] == (expect, expect)
     assert [d for d, _ in seen] == list(range(expect + 1))
 
 
-def _run(*args, tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY",)}
-    env.update(PYTHONPATH=SRC, OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "animateme", "generate", "--sampler", "dpm++2m", "--steps", "3",
-                           "--frames", "3", "--no-video", *args], cwd=tmp_path, env=env, capture_output=True,
-                          text=True, check=True)
+def _run(capsys, *args):
+    from animateme.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["generate", "--sampler", "dpm++2m", "--steps", "3", "--frames", "3", "--no-video", "--threads", "1",
+              *args])
+    assert exc.value.code == 0
+    return capsys.readouterr()
 
 
-def test_generate_reports_stages_when_not_a_terminal_and_quiet_silences_them(tmp_path):
-    r = _run("-o", "a", tmp_path=tmp_path)
-    lines = r.stderr.splitlines()
+def test_generate_reports_stages_when_not_a_terminal_and_quiet_silences_them(tmp_path, capsys):
+    r = _run(capsys, "-o", str(tmp_path / "a"))
+    lines = r.err.splitlines()
     assert [ln.split(":")[0] for ln in lines] == ["sampling", "writing outputs"]
     assert lines[0].startswith("sampling: 3/3 done in ")
-    assert "3 network calls" in r.stdout
-    q = _run("-o", "b", "--quiet", tmp_path=tmp_path)
-    assert q.stderr == "" and "3 network calls" in q.stdout
+    assert "3 network calls" in r.out
+    q = _run(capsys, "-o", str(tmp_path / "b"), "--quiet")
+    assert q.err == "" and "3 network calls" in q.out
     assert (tmp_path / "b" / "animation.npz").is_file()

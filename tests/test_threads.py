@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from animateme.errors import AnimateMeError
-from animateme.threads import _threads_from_argv, check_threads, default_threads, set_threads
+from animateme.threads import _threads_from_argv, check_threads, default_threads, openmp_env, set_threads
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
@@ -46,23 +46,25 @@ def test_set_threads_applies_and_respects_the_environment(monkeypatch):
         torch.set_num_threads(n0)
 
 
+def test_openmp_env_from_the_command_line_and_the_environment():
+    d = str(default_threads())
+    assert openmp_env(["generate", "--threads", "1"], {"OMP_NUM_THREADS": "2"}) == \
+        {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    assert openmp_env(["generate"], {"OMP_NUM_THREADS": "1"}) == {"OMP_WAIT_POLICY": "PASSIVE"}  # the user's
+    assert openmp_env(["generate"], {}) == {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": d, "MKL_NUM_THREADS": d}
+    assert openmp_env(["train", "--threads", "2"], {"OMP_WAIT_POLICY": "ACTIVE"}) == \
+        {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
+
+
 CODE = ("import sys; from animateme.threads import early_configure; early_configure(sys.argv[1:]); import os, torch; "
         "print(torch.get_num_threads(), os.environ['OMP_NUM_THREADS'], os.environ['OMP_WAIT_POLICY'])")
 
 
-@pytest.mark.parametrize("argv,env,expect", [
-    (["generate", "--threads", "1"], {"OMP_NUM_THREADS": "2"}, (1, "PASSIVE")),
-    (["generate"], {"OMP_NUM_THREADS": "1"}, (1, "PASSIVE")),
-    (["generate", "--threads", "2"], {"OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "ACTIVE"}, (2, "ACTIVE")),
-    (["generate"], {}, (None, "PASSIVE")),
-])
-def test_early_configure_sets_openmp_before_torch(argv, env, expect):
-    out = subprocess.run([sys.executable, "-c", CODE, *argv], env=_env(**env), capture_output=True, text=True,
-                         check=True).stdout.split()
-    n, policy = expect
-    n = n or default_threads()
-    # torch's intra-op pool takes OMP_NUM_THREADS (capped at the cores)
-    assert out == [str(min(n, os.cpu_count())), str(n), policy]
+def test_early_configure_sets_openmp_before_torch():
+    """In a fresh process torch's intra-op pool takes the count (capped at the cores)."""
+    out = subprocess.run([sys.executable, "-c", CODE, "generate", "--threads", "2"], env=_env(OMP_NUM_THREADS="1"),
+                         capture_output=True, text=True, check=True).stdout.split()
+    assert out == [str(min(2, os.cpu_count())), "2", "PASSIVE"]
 
 
 @pytest.mark.parametrize("argv", [
@@ -74,11 +76,14 @@ def test_early_configure_sets_openmp_before_torch(argv, env, expect):
     ["train-texture", "--data", "missing", "--out", "o", "--threads", "0"],
     ["train", "--data", "missing.npz", "--out", "o", "--threads", "-1"],
 ])
-def test_every_computing_command_validates_threads_first(argv, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "animateme", *argv], env=_env(), capture_output=True, text=True,
-                       cwd=tmp_path)
-    assert r.returncode == 2, r.stderr
-    assert "error: --threads: expected an integer >= 1" in r.stderr
+def test_every_computing_command_validates_threads_first(argv, tmp_path, monkeypatch, capsys):
+    from animateme.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert "error: --threads: expected an integer >= 1" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing written
 
 

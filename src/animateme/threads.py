@@ -66,21 +66,28 @@ def _threads_from_argv(argv: Sequence[str]) -> int | None:
     return None
 
 
-def early_configure(argv: Sequence[str] | None = None) -> None:
-    """Set OpenMP's environment from ``argv`` before torch is imported (no-op once it is).
+def openmp_env(argv: Sequence[str], environ) -> dict:
+    """The OpenMP variables :func:`early_configure` sets for ``argv`` given the environment
+    ``environ``: OMP_WAIT_POLICY=PASSIVE unless set; ``--threads N`` -> OMP_NUM_THREADS =
+    MKL_NUM_THREADS = N, else the user's OMP_NUM_THREADS is kept, else :func:`default_threads`."""
+    out = {}
+    if not environ.get("OMP_WAIT_POLICY"):
+        out["OMP_WAIT_POLICY"] = "PASSIVE"
+    n = _threads_from_argv(argv)
+    if n is None and environ.get("OMP_NUM_THREADS"):
+        return out
+    n = n or default_threads()
+    out.update({k: str(n) for k in _ENV})
+    return out
 
-    ``--threads N`` (N >= 1) -> OMP_NUM_THREADS = MKL_NUM_THREADS = N; without it the user's
-    OMP_NUM_THREADS is kept, else :func:`default_threads`. OMP_WAIT_POLICY defaults to PASSIVE."""
+
+def early_configure(argv: Sequence[str] | None = None) -> None:
+    """Set OpenMP's environment (:func:`openmp_env`) from ``argv`` before torch is imported
+    (no-op once it is)."""
     if "torch" in sys.modules:
         return
     argv = sys.argv[1:] if argv is None else argv
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    n = _threads_from_argv(argv)
-    if n is None and os.environ.get("OMP_NUM_THREADS"):
-        return
-    n = n or default_threads()
-    for k in _ENV:
-        os.environ[k] = str(n)
+    os.environ.update(openmp_env(argv, os.environ))
 
 
 def _env_threads() -> int | None:
