@@ -59,9 +59,11 @@ there, shrinks the spread of data of std 0.3 by ~0.66 at 10 steps.
 
 Whenever the branch step leaves no shared trunk (t_s >= T for ``consistent`` and every
 few-step sampler, i.e. the branch position is the very start of the trajectory) all K frames of
-an animation run as one batched chain from the shared initial noise: ``steps`` (or T) calls and
-K per animation per call, with exactly the output of the two-phase form (frame 0 first, then the
-others) and of ``shared``.
+an animation run as one batched chain from the shared initial noise: ``steps`` (or T) calls of
+K rows per animation instead of twice as many (frame 0's chain, then the others'). The output is
+``shared``'s bit for bit and the two-phase form's up to the network's float rounding (CPU GEMMs
+round ~1 ulp differently by batch size; bit for bit with a row-wise eps), since every frame's
+chain reads only the shared noise and its own condition.
 """
 from __future__ import annotations
 
@@ -230,12 +232,12 @@ def _lam(sched: DiffusionSchedule, t: int) -> float:
 
 
 class _Multistep:
-    """DPM-Solver++(2M) and UniPC-bh2 (order 2) on a fixed descending trajectory ``ts``.
+    """DPM-Solver++(2M), its SDE form and UniPC-bh2 (order 2) on a fixed descending trajectory ``ts``.
 
-    ``step(x, eps, i, state)`` takes the state x at ``ts[i]`` and the network's eps there and
-    returns (x at ``ts[i+1]`` (the clean sample after the last), new state). The state holds the
-    previous x_0 estimates (and for UniPC the pre-corrector sample): tensors with the batch
-    dimension of x, so branched frames take a copy of frame 0's (:meth:`expand`)."""
+    ``step(x, eps, i, state, z)`` takes the state x at ``ts[i]``, the network's eps there (and the
+    SDE's noise z) and returns (x at ``ts[i+1]`` (the clean sample after the last), new state). The
+    state holds the previous x_0 estimates (and for UniPC the pre-corrector sample): tensors with
+    the batch dimension of x, so branched frames take a copy of frame 0's (:meth:`expand`)."""
 
     def __init__(self, kind: str, sched: DiffusionSchedule, ts: list[int]):
         self.kind = kind
