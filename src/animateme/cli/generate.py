@@ -32,9 +32,9 @@ def register(app: typer.Typer) -> None:
         progression: str = typer.Option("linear", help="linear | ease-in-out | FILE of values in [0, 1]."),
         samples: int = typer.Option(1, "--samples", "-s", help="Number of different animations."),
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
-        sampler: str = typer.Option("consistent", help="consistent (the paper's DDPM-1000) | ddim | dpm++2m | unipc | "
-                                                        "independent | shared."),
-        steps: Optional[int] = typer.Option(None, help="Network calls of ddim (default 50), dpm++2m or unipc "
+        sampler: str = typer.Option("consistent", help="consistent (the paper's DDPM-1000) | ddim | dpm++2m | "
+                                                        "dpm++2m-sde | unipc | independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim (default 50), dpm++2m(-sde) or unipc "
                                                        "(default 20)."),
         branch_step: Optional[int] = typer.Option(None, "--branch-step",
                                                   help="Branch step t_s of consistent noise sampling (default: "
@@ -97,8 +97,9 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
         samples: int = typer.Option(2, help="Samples per expression."),
-        sampler: str = typer.Option("ddim", help="consistent | ddim | dpm++2m | unipc | independent | shared."),
-        steps: int = typer.Option(50, help="Steps of ddim / dpm++2m / unipc."),
+        sampler: str = typer.Option("ddim", help="consistent | ddim | dpm++2m | dpm++2m-sde | unipc | independent | "
+                                                  "shared."),
+        steps: int = typer.Option(50, help="Steps of ddim / dpm++2m(-sde) / unipc."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
         texture: bool = typer.Option(True, "--texture/--no-texture", help="Add the textured animation."),
@@ -110,11 +111,12 @@ def register(app: typer.Typer) -> None:
         """Generate a handful of expressions on built-in synthetic faces with the shipped model
         (and one textured animation with the shipped texture model)."""
         from ..demo import run_demo
+        from ..diffusion.samplers import FEW_STEP_SAMPLERS
         from ..threads import set_threads
 
         set_threads(threads)
 
-        typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler in ('ddim', 'dpm++2m', 'unipc') else ''} "
+        typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler in FEW_STEP_SAMPLERS else ''} "
                    f"sampler with consistent noise, {samples} samples per expression")
         with progress_reporter(quiet) as report:
             summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,

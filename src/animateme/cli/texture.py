@@ -106,8 +106,9 @@ def register(app: typer.Typer) -> None:
         intensity: float = typer.Option(1.0, "--intensity", "-i"),
         frames: int = typer.Option(40, "--frames", "-k"),
         geometry_ckpt: Optional[Path] = typer.Option(None, "--geometry-ckpt", help="Geometry model (default: shipped)."),
-        sampler: str = typer.Option("consistent", help="consistent | ddim | dpm++2m | unipc | independent | shared."),
-        steps: Optional[int] = typer.Option(None, help="Network calls of ddim / dpm++2m / unipc."),
+        sampler: str = typer.Option("consistent", help="consistent | ddim | dpm++2m | dpm++2m-sde | unipc | "
+                                                        "independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim / dpm++2m(-sde) / unipc."),
         branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
         geometry_branch_step: Optional[int] = typer.Option(
             None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generation.DEFAULT_BRANCH_STEP)."),
