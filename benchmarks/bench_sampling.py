@@ -8,7 +8,8 @@ reference (default: the paper's DDPM-1000 consistent sampler), i.e. mean specifi
 mean specificity of the reference on the same held-out animations with the same noise keys
 (seed 1000 + item, sample s), and with ``--samples 2`` or more the diversity (mm between two
 samples of one condition: a sampler that collapses towards the mean gains specificity and loses
-diversity). Then the fastest spec within ``--tolerance`` (default 5%) of the reference.
+diversity). Then the fastest spec whose specificity is within ``--tolerance`` (default 5%, either
+way) of the reference's and, when measured, its diversity within ``--diversity-tolerance`` (10%).
 
 Specs: ``NAME[-STEPS][@BRANCH_STEP]``: ``consistent`` (DDPM, all T steps), ``ddim-25``,
 ``dpm++2m-15``, ``unipc-10``, ``independent``, ``shared``; ``@400`` sets t_s (default T, as
@@ -115,7 +116,9 @@ def main(argv=None) -> int:
     ap.add_argument("--samplers", default="", help="more specs, comma-separated")
     ap.add_argument("--grid", default="ddim,dpm++2m,unipc", help="samplers crossed with --steps")
     ap.add_argument("--steps", default="10,15,25")
-    ap.add_argument("--tolerance", type=float, default=0.05, help="paired specificity ratio allowed above 1")
+    ap.add_argument("--tolerance", type=float, default=0.05, help="|paired specificity ratio - 1| allowed")
+    ap.add_argument("--diversity-tolerance", type=float, default=0.10,
+                    help="|diversity ratio - 1| allowed (with --samples >= 2)")
     ap.add_argument("--frames-every", type=int, default=1,
                     help="specificity on frames 0, F, 2F, ... only (a consistent-noise frame depends only on the "
                          "shared noise, frame 0 and its own signal, so a subset samples those frames exactly as "
@@ -171,12 +174,23 @@ def main(argv=None) -> int:
               f"{'*' if r['seconds_extrapolated'] else ' '} {r['specificity_mm']:>14.4f} {r['ratio']:>12.3f} {div}")
     if ref["seconds_extrapolated"]:
         print(f"* {ref['network_calls']} calls x the median seconds per call of the other rows' full {K}-frame runs")
-    keep = [s for s in rows if rows[s]["ratio"] <= 1.0 + args.tolerance]
+    # "within x% of the reference": both ways (a sampler that pulls samples towards the mean beats
+    # the reference's specificity by losing diversity), and the diversity too when measured
+    def close(r) -> bool:
+        ok = abs(r["ratio"] - 1.0) <= args.tolerance
+        if r["diversity_mm"] is not None and ref["diversity_mm"]:
+            ok = ok and abs(r["diversity_mm"] / ref["diversity_mm"] - 1.0) <= args.diversity_tolerance
+        return ok
+
+    keep = [s for s in rows if close(rows[s])]
     fastest = min(keep, key=lambda s: rows[s]["seconds"])
     r = rows[fastest]
-    print(f"fastest within {args.tolerance:.0%} of {args.reference}'s specificity (paired, {len(items)} item(s)): "
-          f"{fastest}, {r['seconds']:.2f} s per {K}-frame animation ({r['speedup']:.0f}x faster, ratio "
-          f"{r['ratio']:.3f}) on {torch.get_num_threads()} thread(s) (target <= 1.0 s on the idle 2-core machine)")
+    div = "" if r["diversity_mm"] is None else f", diversity {r['diversity_mm'] / ref['diversity_mm']:.3f}x"
+    print(f"fastest within {args.tolerance:.0%} of {args.reference}'s specificity"
+          f"{'' if ref['diversity_mm'] is None else f' and {args.diversity_tolerance:.0%} of its diversity'} "
+          f"(paired, {len(items)} item(s)): {fastest}, {r['seconds']:.2f} s per {K}-frame animation "
+          f"({r['speedup']:.0f}x faster, specificity ratio {r['ratio']:.3f}{div}) on {torch.get_num_threads()} "
+          f"thread(s) (target <= 1.0 s on the idle 2-core machine)")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"items": items, "threads": torch.get_num_threads(), "rows": rows}, fh, indent=2)
