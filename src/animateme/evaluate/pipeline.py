@@ -185,7 +185,8 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
         ts = texture_sampler or DEFAULT_SAMPLER
         results["texture"] = evaluate_texture(
             tex_model, texture_data, samples=texture_samples, sampler=ts,
-            steps=(texture_steps or DEFAULT_STEPS) if ts == "ddim" else None, seed=seed,
+            steps=(texture_steps or DEFAULT_STEPS) if ts in ("ddim", "dpm++2m", "dpm++2m-sde", "unipc") else None,
+            seed=seed,
             max_items=texture_max_items, device=device, progress=progress)
         results["texture"]["checkpoint"] = ("animateme_texture.pt (shipped)" if str(texture_ckpt) == "shipped"
                                             else str(texture_ckpt))

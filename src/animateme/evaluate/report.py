@@ -99,7 +99,7 @@ def render_texture_markdown(tx: dict) -> list[str]:
     def flick(v):
         return fmt_num(None if v is None else v * 255.0, 3)
 
-    steps = f"-{tx['steps']}" if tx.get("sampler") == "ddim" else ""
+    steps = f"-{tx['steps']}" if tx.get("sampler") in ("ddim", "dpm++2m", "dpm++2m-sde", "unipc") else ""
     lines = ["", "## Textured faces", "",
              f"Texture model `{tx['checkpoint']}` ({tx['texture_size']}x{tx['texture_size']} UV textures) on "
              f"{tx['test_animations']} held-out animations of {', '.join(tx['test_subjects'])} ({tx['frames']} frames; "

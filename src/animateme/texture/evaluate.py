@@ -21,6 +21,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..diffusion.samplers import FEW_STEP_SAMPLERS
 from ..errors import AnimateMeError
 
 __all__ = ["evaluate_texture", "load_eval_texture_data", "DEFAULT_SAMPLER", "DEFAULT_STEPS"]
@@ -98,7 +99,7 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     t0 = time.perf_counter()
     for j in range(A):
         preds[j] = sample_textures(model, gt[j, 0], sig[j], lab[j], samples=samples, sampler=sampler,
-                                   steps=steps if sampler == "ddim" else None, branch_step=branch_step,
+                                   steps=steps if sampler in FEW_STEP_SAMPLERS else None, branch_step=branch_step,
                                    seed=seed + int(te[j]))
         if progress:
             progress("texture", j + 1, A)
@@ -124,7 +125,7 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
         "checkpoint": ck_name, "data": "given" if hasattr(data, "textures") else str(data),
         "test_animations": int(A), "test_subjects": sorted({n.split("/")[0] for n in np.asarray(td.names)[te]}),
         "frames": int(K), "texture_size": int(model.size), "samples_per_item": int(samples),
-        "sampler": sampler, "steps": int(steps) if sampler == "ddim" and steps else model.schedule.num_steps,
+        "sampler": sampler, "steps": int(steps) if sampler in FEW_STEP_SAMPLERS and steps else model.schedule.num_steps,
         "branch_step": int(branch_step), "seed": int(seed), "mask": "texels the mesh uses (face + mouth interior)",
         "psnr_frames": "1..K-1 (frame 0 is the given neutral texture)",
         "psnr_db": scores["psnr"], "psnr_per_frame_db": scores["psnr_per_frame"],
