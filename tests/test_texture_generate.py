@@ -297,9 +297,17 @@ def test_shipped_texture_model_and_textured_demo(tmp_path):
     geo_model = load_checkpoint(None)
     assert tm.size == 64 and set(geo_model.classes) <= set(tm.classes)
     tm.layout.check_faces(np.asarray(geo_model.template.faces), "shipped geometry model")
+    seen = []
     s = run_demo(tmp_path, expressions=("eyebrow",), samples=1, frames=3, steps=2, render_size=48,
-                 checkpoint=geo_model, log=lambda m: None)
+                 checkpoint=geo_model, log=lambda m: None, progress=lambda *a: seen.append(a))
     assert s["texture_skipped"] is None and s["rows"][-1]["textured"]
+    # progress: the demo's animations, and each one's stages (sampling restarts per animation)
+    assert seen[0] == ("demo", 0, 2) and seen[-1] == ("demo", 2, 2)
+    assert [a for a in seen if a[0] == "demo"] == [("demo", 0, 2), ("demo", 1, 2), ("demo", 2, 2)]
+    assert [a for a in seen if a[0] == "sampling"] == [("sampling", i, 2) for i in range(3)] * 2
+    tex = [a for a in seen if a[0] == "texture sampling"]  # (t_s = 800 of the texture model: two phases)
+    assert tex[0][1] == 0 and tex[-1][1] == tex[-1][2] > 0 and len(tex) == tex[-1][2] + 1
+    assert seen.count(("writing outputs", 1, 1)) == 2
     d = tmp_path / "high_smile_textured"
     assert (d / "preview_textured.mp4").exists() and (d / "animation_textured.glb").exists()
     assert len(list((d / "textured").glob("frame_*.png"))) == 3
