@@ -249,8 +249,8 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
         if hasattr(net, "prepare_neutral"):
             # the neutral's share of every pass (identity code, its input-conv response) once per
             # sample instead of at every step for every frame: the same eps to float rounding
-            shared = neutral_shared = np.asarray(neutral).ndim == 2
-            prep = net.prepare_neutral(neu[:1] if neutral_shared else neu)
+            shared = np.asarray(neutral).ndim == 2  # one neutral for all samples: prepare it once
+            prep = net.prepare_neutral(neu[:1] if shared else neu)
             keys = sorted(prep)
             cond = {"signal": cond["signal"],
                     **{k: (v.expand(samples, *v.shape[1:]) if shared else v)[:, None] for k, v in prep.items()}}
