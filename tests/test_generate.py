@@ -183,3 +183,28 @@ def test_top_level_api_works_twice_in_one_process(trained):
                                 checkpoint=model, seed=3)
     assert np.array_equal(first.animations, second.animations)
     assert first.animations.shape[:2] == (1, 4)
+
+
+@pytest.mark.parametrize("sampler", ["consistent", "dpm++2m-sde"])
+def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sampler):
+    """sample_deformations computes the neutral's share of each pass once per sample; a model
+    without that hook goes through LoadedModel.eps at every call: the same animation."""
+    from animateme.generation import sample_deformations
+
+    ds, _, m = trained
+
+    class Plain:  # the same model without Denoiser.prepare_neutral
+        model = object()
+
+        def __getattr__(self, k):
+            return getattr(m, k)
+
+    neu = _neutral(ds)
+    sig = np.zeros((4, len(m.classes)), np.float32)
+    sig[:, 0] = np.linspace(0, 1, 4)
+    kw = dict(samples=2, seed=3, sampler=sampler, branch_step=m.schedule.num_steps // 2,
+              steps=6 if sampler != "consistent" else None)
+    a = sample_deformations(m, neu.astype(np.float32), sig, **kw)
+    b = sample_deformations(Plain(), neu.astype(np.float32), sig, **kw)
+    assert np.abs(a).max() > 1e-4
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * np.abs(a).max() + 1e-9)
