@@ -346,7 +346,7 @@ def test_train_bad_inputs_table(env, tmp_path, capsys):
     bogus_dev = "cuda:99" if torch.cuda.is_available() else "cuda"
     base = ["train", "--data", data, "--steps", "2", "--quiet"]
     cases = [
-        (base + ["--out", out, "--threads", "-1"], ["threads: expected >= 0", "-1"]),
+        (base + ["--out", out, "--threads", "-1"], ["--threads: expected an integer >= 1", "-1"]),
         (base + ["--out", out, "--config", bad_cfg], [str(bad_cfg), "steps: expected an integer, found 'many'"]),
         (base + ["--out", out, "--config", nan_cfg], [str(nan_cfg), "lr: expected a number, found nan"]),
         (base + ["--out", out, "--config", model_cfg], [str(model_cfg), "time_dim: expected an integer, found 1.5"]),
@@ -410,7 +410,7 @@ def test_evaluate_opens_every_input_before_training_the_classifier(env, tmp_path
                                                                              "missing from mean"]),
         (base + ["--classifier", garbage], [str(garbage)]),
         (base + ["--device", "gpu"], ["--device: expected a device such as cpu"]),
-        (base + ["--threads", "-1"], ["--threads: expected 0..4096"]),
+        (base + ["--threads", "-1"], ["--threads: expected an integer >= 1"]),
         (base + ["--max-items", "0"], ["--max-items: expected >= 1"]),
     ]
     for argv, needles in cases:
@@ -508,7 +508,7 @@ def test_prepare_frame_gaps_use_frame_numbers_as_time(tmp_path, capsys):
     assert gap.apex_frame[i] == full.apex_frame[i] == 12 and naive.apex_frame == 7  # measured: 12, 12, 7
     assert err_gap < 0.2 * scale and err_naive > 2.5 * err_gap  # measured: 0.145 vs 0.503 of the apex
     code, out, err = run(["data", "prepare", root, "--out", tmp_path / "p.npz", "--frames", "12",
-                          "--on-degenerate", "error"], capsys)
+                          "--on-degenerate", "error", "--quiet"], capsys)
     assert_one_line(code, err, name, "frame numbers jump from 7 to 13", "--on-degenerate error")
     assert not (tmp_path / "p.npz").exists()
     code, out, err = run(["data", "prepare", root, "--out", tmp_path / "p.npz", "--frames", "12"], capsys)
@@ -520,7 +520,7 @@ def test_prepare_frame_gaps_use_frame_numbers_as_time(tmp_path, capsys):
 
         v, f = read_mesh(p)
         write_mesh(p, v * 1000.0, f)
-    code, out, err = run(["data", "prepare", mm, "--out", tmp_path / "m.npz"], capsys)
+    code, out, err = run(["data", "prepare", mm, "--out", tmp_path / "m.npz", "--quiet"], capsys)
     assert_one_line(code, err, "expected face meshes about 0.05-1.5 m across", "pass --units mm")
     assert not (tmp_path / "m.npz").exists()
 

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from .diffusion.samplers import FEW_STEP_SAMPLERS
 from .generation import generate, load_checkpoint
 
 DEMO_EXPRESSIONS = ("high_smile", "mouth_open", "eyebrow", "bareteeth", "mouth_side", "lips_up")
@@ -33,7 +34,8 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
              frames: int = 40, sampler: str = DEMO_SAMPLER, steps: int | None = DEMO_STEPS, seed: int = 0,
              checkpoint=None, device: str | None = None, render_size: int = 448, texture: bool = True,
              texture_checkpoint=None, timeline: str | None = DEMO_TIMELINE, formats=DEMO_FORMATS,
-             viewer: bool = True, log: Callable[[str], None] = print, overwrite: bool = False) -> dict:
+             viewer: bool = True, log: Callable[[str], None] = print, overwrite: bool = False,
+             progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Generate the demo animations under ``out``; returns a summary dict (paths, timings).
 
     ``texture``: add one textured animation (:data:`DEMO_TEXTURED`, one sample, DDIM with at most
@@ -43,7 +45,9 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
     explicit ``texture_checkpoint`` that cannot be used is an error. ``out`` must be new or empty
     unless ``overwrite`` (then it is replaced whole once the demo has finished).
     ``timeline``: add one timeline animation (None: none). ``formats``: per animation (see
-    :func:`animateme.generate`). ``viewer``: write each animation's ``viewer.html``."""
+    :func:`animateme.generate`). ``viewer``: write each animation's ``viewer.html``.
+    ``progress(stage, done, total)``: the stage "demo" (animations done) and each animation's
+    stages (see :func:`animateme.generation.generate`)."""
     from .generation import check_formats
     from .utils import check_output_dir, output_dir
 
@@ -63,7 +67,7 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
     with output_dir(final, overwrite=overwrite) as stage:
         summary = _run_demo(stage, final, model, expressions, samples, frames, sampler, steps, seed, checkpoint,
                             render_size, texture, texture_checkpoint, log, timeline, formats, gen_formats,
-                            npz_for_viewer, viewer)
+                            npz_for_viewer, viewer, progress)
     summary["index"] = str(final / Path(summary["index"]).name)
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     return summary
@@ -71,30 +75,36 @@ def run_demo(out: str | Path = "demo_out", *, expressions: Sequence[str] = DEMO_
 
 def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampler, steps, seed, checkpoint,
               render_size, texture, texture_checkpoint, log, timeline, formats, gen_formats, npz_for_viewer,
-              viewer) -> dict:
+              viewer, progress) -> dict:
     from .export.html import write_index
 
     t0 = time.perf_counter()
     entries, rows = [], []
+    n_items = len(expressions) + (1 if texture else 0) + (1 if timeline else 0)
+    if progress:
+        progress("demo", 0, n_items)
     for i, expr in enumerate(expressions):
         subject = i % 2
         t1 = time.perf_counter()
         res = generate(None, expr, 1.0, frames=frames, samples=samples, seed=seed + i, sampler=sampler,
-                       steps=steps if sampler == "ddim" else None, checkpoint=model, builtin_seed=subject,
-                       out=out / expr, render_size=render_size, formats=gen_formats)
+                       steps=steps if sampler in FEW_STEP_SAMPLERS else None, checkpoint=model,
+                       builtin_seed=subject, out=out / expr, render_size=render_size, formats=gen_formats,
+                       progress=progress)
         entries.append(_entry(out, expr, f"{expr} (built-in subject {subject}, {samples} samples)",
-                              f"{sampler}{'-' + str(steps) if sampler == 'ddim' else ''}, K={frames}, "
+                              f"{sampler}{'-' + str(steps) if sampler in FEW_STEP_SAMPLERS else ''}, K={frames}, "
                               f"sampled in {res.metadata['sampling_seconds']:.1f} s", res.files, viewer))
         dt = time.perf_counter() - t1
         rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),
                      "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / expr)})
         log(f"  {expr:<14} {dt:6.1f} s  -> {final / expr}")
+        if progress:
+            progress("demo", i + 1, n_items)
     timeline_entry = None
     if timeline:
         t1 = time.perf_counter()
         res = generate(None, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
-                       steps=steps if sampler == "ddim" else None, checkpoint=model, builtin_seed=0,
-                       out=out / "timeline", render_size=render_size, formats=gen_formats)
+                       steps=steps if sampler in FEW_STEP_SAMPLERS else None, checkpoint=model, builtin_seed=0,
+                       out=out / "timeline", render_size=render_size, formats=gen_formats, progress=progress)
         timeline_entry = _entry(out, "timeline", f"timeline: {timeline} (built-in subject 0, {samples} samples)",
                                 f"one animation of {res.metadata['frames']} frames: the signal blends smoothly "
                                 f"between the keys; consistent noise for every frame; sampled in "
@@ -104,6 +114,8 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
         rows.append({"expression": "timeline", "timeline": timeline, "subject": "builtin:0", "seconds": round(dt, 2),
                      "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / "timeline")})
         log(f"  {'timeline':<14} {dt:6.1f} s  -> {final / 'timeline'}")
+        if progress:
+            progress("demo", len(expressions) + 1, n_items)
     skipped = None
     if texture:
         from .errors import AnimateMeError
@@ -111,12 +123,13 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
         expr, subject, skin = DEMO_TEXTURED
         name = f"{expr}_textured"
         t1 = time.perf_counter()
-        tsteps = min(int(steps or DEMO_TEXTURED_STEPS), DEMO_TEXTURED_STEPS) if sampler == "ddim" else None
+        tsteps = min(int(steps or DEMO_TEXTURED_STEPS), DEMO_TEXTURED_STEPS) if sampler in FEW_STEP_SAMPLERS else None
         try:
             res = generate(None, expr, 1.0, frames=frames, samples=1, seed=seed, sampler=sampler,
                            steps=tsteps, checkpoint=model, builtin_seed=subject,
                            out=out / name, render_size=render_size, formats=("glb", "mp4", "png"),
-                           texture=True, texture_checkpoint=texture_checkpoint, neutral_texture=skin)
+                           texture=True, texture_checkpoint=texture_checkpoint, neutral_texture=skin,
+                           progress=progress)
         except AnimateMeError as exc:
             if texture_checkpoint is not None or checkpoint is None:
                 raise          # an explicit texture model must work; the shipped models must work together
@@ -129,7 +142,7 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
                          "sampling_seconds": res.metadata["sampling_seconds"], "dir": str(final / name),
                          "texture_sampling_seconds": tm["sampling_seconds"], "textured": True})
             e = _entry(out, name, f"{expr}, textured (built-in subject {subject}, skin {skin}, 1 sample)",
-                       f"{sampler}{'-' + str(tsteps) if sampler == 'ddim' else ''} geometry + "
+                       f"{sampler}{'-' + str(tsteps) if sampler in FEW_STEP_SAMPLERS else ''} geometry + "
                        f"texture model ({tm['texture_size']}px UV, t_s={tm['branch_step']}), "
                        f"K={frames}, textures sampled in {tm['sampling_seconds']:.1f} s "
                        "(`animateme generate --texture` also writes textured OBJ+MTL+PNG per frame)",
@@ -137,6 +150,8 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
             e.update(video=f"{name}/preview_textured.mp4", glb=f"{name}/animation_textured.glb")
             entries.append(e)
             log(f"  {name:<14} {dt:6.1f} s  -> {final / name}")
+        if progress:
+            progress("demo", n_items, n_items)
     embed = None
     if viewer and entries:
         first = timeline_entry or entries[0]

@@ -20,7 +20,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from .diffusion.samplers import SAMPLERS, SamplerStats, sample
+from .diffusion.samplers import DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
 from .errors import AnimateMeError
 from .utils import dumps_json, staged_dir
 
@@ -478,11 +478,13 @@ def resolve_branch_step(model, branch_step: int | None) -> int:
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
                         sampler: str = "consistent", steps: int | None = None,
                         branch_step: int | None = DEFAULT_BRANCH_STEP, eta: float = 0.0, temperature: float = 1.0,
-                        sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None) -> np.ndarray:
+                        sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None,
+                        progress=None) -> np.ndarray:
     """Batched sampling: deformations float32 [S, K, N, 3] metres.
 
     ``neutral`` is [N, 3] (shared) or [S, N, 3] (one per sample); ``signal`` is [K, M] (shared) or
-    [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``.
+    [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``. ``progress``:
+    the sampler's ``progress(network calls done, total)`` callback.
     """
     if sampler not in SAMPLERS:
         raise AnimateMeError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
@@ -497,7 +499,7 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     frame_shape = tuple(neu.shape[1:])
     T = model.schedule.num_steps
     branch_step = resolve_branch_step(model, branch_step)
-    if steps is not None and sampler != "ddim" and steps != T:
+    if steps is not None and sampler not in FEW_STEP_SAMPLERS and steps != T:
         raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
     if steps is not None and not 1 <= steps <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
@@ -506,13 +508,26 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
 
     eta = check_number(eta, "eta", 0.0, 1.0)
     with torch.inference_mode():
-        def eps_fn(x, t, c):
-            return model.eps(x, t, c["signal"], c["neutral"])
+        net = getattr(model, "model", None)
+        if hasattr(net, "prepare_neutral"):
+            # the neutral's share of every pass (identity code, its input-conv response) once per
+            # sample instead of at every step for every frame: the same eps to float rounding
+            shared = np.asarray(neutral).ndim == 2  # one neutral for all samples: prepare it once
+            prep = net.prepare_neutral(neu[:1] if shared else neu)
+            keys = sorted(prep)
+            cond = {"signal": cond["signal"],
+                    **{k: (v.expand(samples, *v.shape[1:]) if shared else v)[:, None] for k, v in prep.items()}}
+
+            def eps_fn(x, t, c):
+                return net(x, t, c["signal"], prepared={k: c[k] for k in keys})
+        else:
+            def eps_fn(x, t, c):
+                return model.eps(x, t, c["signal"], c["neutral"])
 
         x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
                    branch_step=branch_step, steps=steps, eta=eta, temperature=temperature,
                    sample_ids=sample_ids, device=dev,
-                   max_batch=max_batch, stats=stats)
+                   max_batch=max_batch, stats=stats, progress=progress)
         d = model.denormalise(x)
     return d.float().cpu().numpy()
 
@@ -545,7 +560,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
              formats: Sequence[str] | str = DEFAULT_FORMATS, render_size: int = DEFAULT_RENDER_SIZE,
              fps: float = DEFAULT_FPS, quantize: bool = False, supersample: int = DEFAULT_SUPERSAMPLE,
              texture: bool = False, texture_checkpoint=None, neutral_texture=None,
-             texture_branch_step: int | None = None, units: str = "m", overwrite: bool = False) -> GenerationResult:
+             texture_branch_step: int | None = None, units: str = "m", overwrite: bool = False,
+             progress=None) -> GenerationResult:
     """Animate a neutral face performing an expression.
 
     Args:
@@ -593,6 +609,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     A neutral rotated against the model's template (by more than :data:`ALIGN_MIN_DEG`) is rigidly
     aligned to it for sampling and the deformations rotated back, so the animation sits on the
     given neutral (``metadata["alignment"]`` gives the rotation).
+        progress: ``progress(stage, done, total)``, called for the stages "sampling" (network
+            calls), "texture sampling" and "writing outputs" (e.g. the CLI's progress bars).
     """
     from .utils import check_number, check_output_dir, resolve_device
 
@@ -644,7 +662,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     stats = SamplerStats()
     t0 = time.perf_counter()
     d = sample_deformations(model, neu_model, signal, samples=samples, seed=seed, sampler=sampler, steps=steps,
-                            branch_step=branch_step, eta=eta, temperature=temperature, stats=stats)
+                            branch_step=branch_step, eta=eta, temperature=temperature, stats=stats,
+                            progress=_stage(progress, "sampling"))
     elapsed = time.perf_counter() - t0
     if not np.all(np.isfinite(d)):
         where = checkpoint if isinstance(checkpoint, (str, os.PathLike)) else (
@@ -662,7 +681,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
            if keys is not None else {}),
         "fps": fps, "formats": list(formats) if out is not None else [], "quantized_glb": bool(quantize),
         "samples": int(samples), "seed": int(seed), "sampler": sampler,
-        "steps": steps if sampler == "ddim" else model.schedule.num_steps,
+        "steps": (steps or DEFAULT_STEPS[sampler]) if sampler in FEW_STEP_SAMPLERS else model.schedule.num_steps,
         "branch_step": int(branch_step), "eta": float(eta), "temperature": float(temperature),
         "neutral": neutral_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
@@ -679,7 +698,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         tm, nt_img, nt_source, tex_ckpt = tex
         res.texture = generate_textured(res, neutral_texture=nt_img, checkpoint=tm, seed=seed, sampler=sampler,
                                         steps=steps, eta=eta, branch_step=default_texture_branch_step(tm)
-                                        if texture_branch_step is None else int(texture_branch_step))
+                                        if texture_branch_step is None else int(texture_branch_step),
+                                        progress=_stage(progress, "texture sampling"))
         res.texture.metadata.update(neutral_texture=nt_source, checkpoint=tex_ckpt)
         metadata["texture"] = {k: res.texture.metadata[k] for k in (
             "checkpoint", "texture_size", "sampler", "steps", "branch_step", "neutral_texture",
@@ -687,6 +707,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     if out is not None:
         from .utils import output_dir
 
+        if progress:
+            progress("writing outputs", 0, 1)
         with output_dir(out, overwrite=overwrite) as stage:  # the folder ends up holding exactly this run's outputs
             res.files = write_outputs(res, stage, formats=formats, render_size=render_size, fps=fps,
                                       quantize=quantize, supersample=supersample)
@@ -699,7 +721,16 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
                                                  formats=tuple(dict.fromkeys(tf)), render_size=render_size, fps=fps,
                                                  quantize=quantize, supersample=supersample)
                 res.files.update({f"textured_{k}": v for k, v in written.items()})
+        if progress:
+            progress("writing outputs", 1, 1)
     return res
+
+
+def _stage(progress, stage: str):
+    """``progress(stage, done, total)`` -> the samplers' ``progress(done, total)`` (or None)."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(stage, done, total)
 
 
 def _prepare_texture(checkpoint, neutral_texture, neutral: np.ndarray, model, device):

@@ -6,6 +6,9 @@ from typing import Optional
 
 import typer
 
+from ..threads import THREADS_HELP
+from .progress import progress_reporter
+
 
 def echo_files(files: dict) -> None:
     """Print the written outputs, one line per kind (the first path and how many more)."""
@@ -35,8 +38,10 @@ def register(app: typer.Typer) -> None:
                                                     "them (one per line, or a JSON list)."),
         samples: int = typer.Option(1, "--samples", "-s", help="Number of different animations."),
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
-        sampler: str = typer.Option("consistent", help="consistent | independent | shared | ddim."),
-        steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler; default 50)."),
+        sampler: str = typer.Option("consistent", help="consistent (the paper's DDPM-1000) | ddim | dpm++2m | "
+                                                        "dpm++2m-sde | unipc | independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim (default 50), dpm++2m(-sde) or unipc "
+                                                       "(default 20)."),
         branch_step: Optional[int] = typer.Option(None, "--branch-step",
                                                   help="Branch step t_s of consistent noise sampling (default: "
                                                        "T, every frame from the shared initial noise; the "
@@ -77,12 +82,16 @@ def register(app: typer.Typer) -> None:
                                   "in metres)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder whole "
                                        "(default: refuse it, so no stale files of an earlier run remain)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Animate a neutral face: per-frame meshes, animation.npz, animation.glb, preview.mp4/.gif
         (and with --texture the textured OBJ/GLB/MP4)."""
         from ..errors import AnimateMeError
         from ..generation import generate
+        from ..threads import set_threads
 
+        set_threads(threads)
         from ..generation import check_formats
 
         if mesh_format not in ("ply", "obj"):
@@ -91,17 +100,19 @@ def register(app: typer.Typer) -> None:
             kinds = check_formats(formats, "--formats")
         else:
             kinds = (mesh_format, "npz", "glb") + (() if no_video else ("mp4", "gif", "png"))
-        res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
-                       progression=progression, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
-                       steps=steps, fps=fps, quantize=quantize, render_size=render_size,
-                       branch_step=branch_step, eta=eta, temperature=temperature,
-                       checkpoint=str(ckpt) if ckpt else None,
-                       subject=subject, data=str(data) if data else None, builtin_seed=builtin,
-                       device=device, out=out, formats=kinds,
-                       texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),
-                       texture_checkpoint=str(texture_ckpt) if texture_ckpt else None,
-                       neutral_texture=str(neutral_texture) if neutral_texture else skin,
-                       texture_branch_step=texture_branch_step, units=units, overwrite=overwrite)
+        with progress_reporter(quiet) as report:
+            res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
+                           progression=progression, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
+                           steps=steps, fps=fps, quantize=quantize, render_size=render_size,
+                           branch_step=branch_step, eta=eta, temperature=temperature,
+                           checkpoint=str(ckpt) if ckpt else None,
+                           subject=subject, data=str(data) if data else None, builtin_seed=builtin,
+                           device=device, out=out, formats=kinds,
+                           texture=bool(texture) if texture is not None else bool(texture_ckpt or neutral_texture),
+                           texture_checkpoint=str(texture_ckpt) if texture_ckpt else None,
+                           neutral_texture=str(neutral_texture) if neutral_texture else skin,
+                           texture_branch_step=texture_branch_step, units=units, overwrite=overwrite,
+                           progress=report)
         m = res.metadata
         if units != "m":
             typer.echo(f"neutral read in {units}; outputs are in metres")
@@ -116,22 +127,31 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
         samples: int = typer.Option(2, help="Samples per expression."),
-        sampler: str = typer.Option("ddim", help="consistent | ddim | independent | shared."),
-        steps: int = typer.Option(50, help="DDIM steps."),
+        sampler: str = typer.Option("ddim", help="consistent | ddim | dpm++2m | dpm++2m-sde | unipc | independent | "
+                                                  "shared."),
+        steps: int = typer.Option(50, help="Steps of ddim / dpm++2m(-sde) / unipc."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
         texture: bool = typer.Option(True, "--texture/--no-texture", help="Add the textured animation."),
         texture_ckpt: Optional[Path] = typer.Option(None, "--texture-ckpt",
                                                     help="Texture model (default: the shipped texture model)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder whole."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Generate a handful of expressions on built-in synthetic faces with the shipped model
         (and one textured animation with the shipped texture model)."""
         from ..demo import run_demo
+        from ..diffusion.samplers import FEW_STEP_SAMPLERS
+        from ..threads import set_threads
 
-        typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler == 'ddim' else ''} "
+        set_threads(threads)
+
+        typer.echo(f"animateme demo: shipped model, {sampler}{'-' + str(steps) if sampler in FEW_STEP_SAMPLERS else ''} "
                    f"sampler with consistent noise, {samples} samples per expression")
-        summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
-                           checkpoint=str(ckpt) if ckpt else None, device=device, texture=texture,
-                           texture_checkpoint=str(texture_ckpt) if texture_ckpt else None, overwrite=overwrite)
+        with progress_reporter(quiet) as report:
+            summary = run_demo(out, samples=samples, sampler=sampler, steps=steps,
+                               checkpoint=str(ckpt) if ckpt else None, device=device, texture=texture,
+                               texture_checkpoint=str(texture_ckpt) if texture_ckpt else None, overwrite=overwrite,
+                               progress=report)
         typer.echo(f"done in {summary['seconds']:.1f} s. Open {summary['index']} to see the previews.")

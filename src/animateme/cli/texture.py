@@ -7,7 +7,9 @@ from typing import Optional
 
 import typer
 
+from ..threads import THREADS_HELP
 from .generate import echo_files
+from .progress import progress_reporter
 
 
 def register(app: typer.Typer) -> None:
@@ -50,21 +52,15 @@ def register(app: typer.Typer) -> None:
         resume: bool = typer.Option(False, "--resume", help="Reuse OUT/autoencoder.pt and continue the LDM "
                                     "from OUT/ldm_state.pt (same settings)."),
         device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda when present)."),
-        threads: Optional[int] = typer.Option(None, "--threads", help="CPU threads for torch."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
         seed: Optional[int] = typer.Option(None, "--seed"),
         quiet: bool = typer.Option(False, "--quiet", help="No progress lines."),
     ) -> None:
         """Train the texture model: the autoencoder on all textures, then the LDM one frame at a time."""
         from ..texture.train import TextureTrainConfig, train_texture
+        from ..threads import set_threads
 
-        from ..utils import check_number
-
-        if threads is not None:
-            check_number(threads, "--threads", 0, 4096, integer=True)
-        if threads:
-            import torch
-
-            torch.set_num_threads(int(threads))
+        set_threads(threads)
         kw = dict(size=size, frames=frames, residual=residual, device=device, seed=seed,
                   test_subjects=test_subjects, checkpoint_every=checkpoint_every, ldm_batch=batch_size,
                   ldm_lr=lr)
@@ -110,8 +106,9 @@ def register(app: typer.Typer) -> None:
         intensity: float = typer.Option(1.0, "--intensity", "-i"),
         frames: int = typer.Option(40, "--frames", "-k"),
         geometry_ckpt: Optional[Path] = typer.Option(None, "--geometry-ckpt", help="Geometry model (default: shipped)."),
-        sampler: str = typer.Option("consistent", help="consistent | ddim | independent | shared."),
-        steps: Optional[int] = typer.Option(None, help="DDIM steps (ddim sampler)."),
+        sampler: str = typer.Option("consistent", help="consistent | ddim | dpm++2m | dpm++2m-sde | unipc | "
+                                                        "independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim / dpm++2m(-sde) / unipc."),
         branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
         geometry_branch_step: Optional[int] = typer.Option(
             None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generation.DEFAULT_BRANCH_STEP)."),
@@ -121,12 +118,17 @@ def register(app: typer.Typer) -> None:
         no_video: bool = typer.Option(False, "--no-video"),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder whole."),
+        threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
         import numpy as np
 
         from ..errors import AnimateMeError
         from ..texture.generate import generate_textured
+        from ..threads import set_threads
+
+        set_threads(threads)
 
         formats = ["obj", "glb", "png"] + ([] if no_video else ["mp4"])
         from ..utils import check_output_dir, resolve_device
@@ -161,13 +163,16 @@ def register(app: typer.Typer) -> None:
             from ..generation import generate
 
             kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
-            geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
-                           checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device, **kw)
+            with progress_reporter(quiet) as report:
+                geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
+                               checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device,
+                               progress=report, **kw)
         nt = str(neutral_texture) if neutral_texture else skin
-        res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
-                                steps=steps,
-                                branch_step=branch_step, seed=seed, device=device, out=out, formats=formats,
-                                render_size=size, overwrite=overwrite)
+        with progress_reporter(quiet) as report:
+            res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
+                                    steps=steps, branch_step=branch_step, seed=seed, device=device, out=out,
+                                    formats=formats, render_size=size, overwrite=overwrite,
+                                    progress=lambda d, t: report("texture sampling", d, t))
         m = res.metadata
         typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
                    f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")

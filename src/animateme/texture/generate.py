@@ -20,7 +20,7 @@ from ..utils import staged_dir
 import numpy as np
 import torch
 
-from ..diffusion.samplers import SAMPLERS, SamplerStats, sample
+from ..diffusion.samplers import DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
 from ..errors import AnimateMeError
 
 __all__ = ["TexturedResult", "sample_textures", "generate_textured", "write_textured_outputs",
@@ -81,7 +81,7 @@ def _load_model(checkpoint, device=None):
 def sample_textures(model, neutral_texture, signal, label=None, *, samples: int | None = None, seed: int = 0,
                     sampler: str = "consistent", steps: int | None = None,
                     branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0, sample_ids=None, max_batch: int = 64,
-                    stats: SamplerStats | None = None, return_latents: bool = False):
+                    stats: SamplerStats | None = None, return_latents: bool = False, progress=None):
     """Sample texture sequences.
 
     Args:
@@ -101,7 +101,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
     T = model.schedule.num_steps
     if not 0 <= int(branch_step) <= T:
         raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
-    if steps is not None and sampler != "ddim" and steps != T:
+    if steps is not None and sampler not in FEW_STEP_SAMPLERS and steps != T:
         raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
     if steps is not None and not 1 <= int(steps) <= T:
         raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
@@ -149,7 +149,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
         frame_shape = tuple(z0.shape[1:])
         y = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
                    branch_step=int(branch_step), steps=steps, eta=eta, sample_ids=sample_ids, device=dev,
-                   max_batch=max_batch, stats=stats)                                # [S,K,C,h,w]
+                   max_batch=max_batch, stats=stats, progress=progress)             # [S,K,C,h,w]
         K = y.shape[1]
         z = den.from_target(y.reshape(S * K, *frame_shape), z0.repeat_interleave(K, 0))
         imgs = model.autoencoder.decode_latents(z).reshape(S, K, size, size, 3)
@@ -217,7 +217,8 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
                       steps: int | None = None, branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0,
                       device: str | None = None, out: str | os.PathLike | None = None,
                       formats: Sequence[str] = ("obj", "glb", "mp4"), render_size: int = 256,
-                      fps: float = 24, mouth_fill: bool = True, overwrite: bool = False) -> TexturedResult:
+                      fps: float = 24, mouth_fill: bool = True, overwrite: bool = False,
+                      progress=None) -> TexturedResult:
     """Textures for a geometry animation, and textured outputs.
 
     Args:
@@ -235,6 +236,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
             animated flipbook), ``mp4`` / ``gif`` (textured preview), ``png`` (the textures).
         mouth_fill: close the mouth slit with the textured mouth-interior fill in the outputs.
         overwrite: ``out`` may be non-empty: it is replaced whole (else a non-empty ``out`` is refused).
+        progress: the sampler's ``progress(network calls done, total)`` callback.
     """
     from ..utils import check_number, check_output_dir
 
@@ -285,11 +287,12 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     stats = SamplerStats()
     t0 = time.perf_counter()
     textures = sample_textures(model, nt, signal, samples=S, seed=seed, sampler=sampler, steps=steps,
-                               branch_step=branch_step, eta=eta, stats=stats)
+                               branch_step=branch_step, eta=eta, stats=stats, progress=progress)
     elapsed = time.perf_counter() - t0
     metadata = {
         "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
-        "sampler": sampler, "steps": steps if sampler == "ddim" else model.schedule.num_steps,
+        "sampler": sampler, "steps": (steps or DEFAULT_STEPS[sampler]) if sampler in FEW_STEP_SAMPLERS
+        else model.schedule.num_steps,
         "branch_step": int(branch_step), "eta": float(eta), "neutral_texture": nt_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         ("animateme_texture.pt" if checkpoint is None else "object"),
