@@ -75,14 +75,21 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
 
 
 def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, scaling) -> dict:
+    """Every row for ``items``; on a training animation the class mean leaves that animation out
+    (leave-one-out), so mean interpolation is not scored on its own input."""
     own = ds.expression_signal(scaling)
     rows = {k: [] for k in ("mean", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div", "gt_spread")}
+    tr = ds.train_indices
     for j, a in enumerate(items):
         a = int(a)
         gt = ds.deformations[a]
         lab = int(ds.label[a])
-        rows["mean"].append(spec_mm(means[lab], gt))
-        rows["gt_spread"].append(spec_mm(means[lab], gt))
+        mean = means[lab]
+        if not ds.is_test[a]:
+            others = tr[(ds.label[tr] == lab) & (tr != a)]
+            mean = ds.deformations[others].mean(0)
+        rows["mean"].append(spec_mm(mean, gt))
+        rows["gt_spread"].append(spec_mm(mean, gt))
         neu = ds.neutral[a]
         kw = dict(sampler="ddim", steps=steps, seed=seed + a, branch_step=None)
         x = sample_deformations(model, neu, tm_signal[lab], samples=samples, **kw)
@@ -106,7 +113,7 @@ def summarise(rows: dict) -> dict:
     return out
 
 
-LABELS = {"mean": "per-class mean interpolation", "tm_t1": "Ours (training-mean signal), τ = 1",
+LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subjects)", "tm_t1": "Ours (training-mean signal), τ = 1",
           "tm_mean": "Ours (training-mean signal), mean of the takes", "tm_t0": "Ours (training-mean signal), τ = 0",
           "own_t1": "Ours (own signal = Ours-Varying), τ = 1", "own_mean": "Ours (own signal), mean of the takes",
           "div": "diversity (mean pairwise distance of the takes)",

@@ -108,7 +108,8 @@ def test_default_branch_step_is_T_every_frame_from_the_shared_noise(trained):
 def test_consistent_sampler_identical_conditions_identical_frames(trained):
     ds, _, model = trained
     # intensity 0: every frame gets the same (zero) expression signal
-    res = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, branch_step=100)
+    res = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, branch_step=100,
+                   sampler="consistent")
     d = res.deformations[0]
     scale = np.abs(d).max() + 1e-9
     for k in range(1, 4):

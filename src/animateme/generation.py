@@ -20,7 +20,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from .diffusion.samplers import DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
+from .diffusion.samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
 from .errors import AnimateMeError
 from .utils import dumps_json, staged_dir
 
@@ -554,7 +554,7 @@ def check_fps(fps, flag: str = "fps") -> float:
 
 def generate(neutral=None, expression: str | Mapping[str, float] | None = None, intensity: float = 1.0, *,
              frames: int | None = None, progression="linear", timeline=None, samples: int = 1, seed: int = 0,
-             sampler: str = "consistent", steps: int | None = None, branch_step: int | None = DEFAULT_BRANCH_STEP,
+             sampler: str = DEFAULT_SAMPLER, steps: int | None = None, branch_step: int | None = DEFAULT_BRANCH_STEP,
              eta: float = 0.0, temperature: float = 1.0, checkpoint=None, subject: str | None = None, data=None, builtin_seed: int = 0,
              device: str | None = None, out: str | os.PathLike | None = None,
              formats: Sequence[str] | str = DEFAULT_FORMATS, render_size: int = DEFAULT_RENDER_SIZE,

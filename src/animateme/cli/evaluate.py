@@ -121,9 +121,9 @@ def register(app: typer.Typer) -> None:
                                     help="Comma list of methods."),
         baseline_ckpt: Optional[str] = typer.Option(None, "--baseline-ckpt", help="KIND=PATH[,KIND=PATH] (lstm, mo3dgan, mean)."),
         samples: int = typer.Option(50, "--samples", help="Animations per test subject & expression (stochastic methods)."),
-        sampler: str = typer.Option("consistent", "--sampler",
-                                     help="consistent | ddim | dpm++2m | dpm++2m-sde | unipc | independent | "
-                                          "shared."),
+        sampler: str = typer.Option("dpm++2m-sde", "--sampler",
+                                     help="dpm++2m-sde (default, 15 steps) | consistent (the paper's DDPM-1000) | "
+                                          "ddim | dpm++2m | unipc | independent | shared."),
         steps: Optional[int] = typer.Option(None, "--steps", help="Network calls of ddim / dpm++2m(-sde) / unipc."),
         temperature: float = typer.Option(1.0, "--temperature",
                                           help="Sampling temperature of the Ours rows (1 = the learned distribution)."),

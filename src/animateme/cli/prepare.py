@@ -35,6 +35,12 @@ def register_data(data_app: typer.Typer) -> None:
         on_degenerate: str = typer.Option(
             "skip", "--on-degenerate", help="'skip' (warn) or 'error' for sequences without a "
                                             "neutral->apex rise."),
+        resample: str = typer.Option("distinct", "--resample",
+                                     help="'distinct' (the paper's: keep the most distinct frames / insert where "
+                                          "frames differ most) or 'linear' (K frames evenly spaced in time)."),
+        neutral_hold: float = typer.Option(0.05, "--neutral-hold",
+                                           help="The neutral is the mean of the leading frames with progression "
+                                                "below this (0 = frame 0 alone)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Align, cut neutral->apex, resample to K frames, label and split a 4D dataset."""
@@ -53,7 +59,7 @@ def register_data(data_app: typer.Typer) -> None:
             frames=frames, align=align, test_subjects=names,
             test_fraction=0.25 if test_fraction is None else test_fraction, seed=seed,
             units=units, spiral_length=spiral_length, smoothing_sigma=smoothing_sigma,
-            on_degenerate=on_degenerate)
+            on_degenerate=on_degenerate, resample=resample, neutral_hold=neutral_hold)
         from ..utils import check_number, check_output_location
 
         check_output_location(out, "--out", folder=False)

@@ -73,7 +73,7 @@ def from_baseline(baseline, key: str | None = None) -> Method:
                   intensity="extreme" if baseline.kind == "lstm" else "ignored", sampler="—", notes=notes)
 
 
-def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = None, sampler: str = "consistent",
+def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = None, sampler: str = "dpm++2m-sde",
                 steps: int | None = None, branch_step: int | None = None, device=None,
                 temperature: float = 1.0) -> Method:
     """"Ours" through :func:`animateme.generation.generate`, with the model loaded once.

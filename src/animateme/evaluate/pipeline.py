@@ -85,7 +85,7 @@ def _training_gap(data, methods, clf, samples, seed, max_items, results) -> dict
 
 
 def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts=None, samples: int = 50,
-             sampler: str = "consistent", steps: int | None = None, seed: int = 0, classifier=None,
+             sampler: str = "dpm++2m-sde", steps: int | None = None, seed: int = 0, classifier=None,
              classifier_config: ClassifierConfig | None = None, train_baselines: bool = False,
              baseline_steps: int | None = None, max_items: int | None = None, device=None,
              extra_methods: Sequence[Method] = (), landmarks=None, progress: Callable[[str, int, int], None] | None = None,
