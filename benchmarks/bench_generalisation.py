@@ -21,7 +21,6 @@ animations, the interval from the same resamples).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 

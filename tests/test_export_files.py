@@ -1,10 +1,6 @@
 """Export files: animated GLB round trip (+ optional Khronos validator), per-frame meshes, HTML."""
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import subprocess
 
 import numpy as np
 import pytest

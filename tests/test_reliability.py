@@ -92,7 +92,6 @@ def _dead_pid() -> int:
 
 # ----------------------------------------------------------------------------- generate: table
 def test_generate_bad_inputs_table(env, tmp_path, capsys):
-    root = env["root"]
     mm = tmp_path / "neutral_mm.ply"
     write_mesh(mm, env["neutral"] * 1000.0, env["faces"])
     merged = tmp_path / "merged.ply"  # a tool merged duplicate vertices: fewer vertices

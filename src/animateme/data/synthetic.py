@@ -24,7 +24,6 @@ import numpy as np
 from ..errors import AnimateMeError
 from ..utils import write_json_atomic
 from .synthetic_expressions import (
-    AU_NAMES,
     EXPRESSION_AUS,
     EXPRESSIONS,
     ExpressionModel,

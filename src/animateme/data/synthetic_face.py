@@ -22,7 +22,7 @@ forehead) and add a smooth random displacement field; topology never changes.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 

@@ -279,7 +279,7 @@ class _Multistep:
     def _dpm_sde(self, x, m, i, state, z):
         if i == self.n - 1:
             return m, {}
-        (a_t, s_t), (a_s, s_s) = self.ab[i + 1], self.ab[i]
+        (a_t, s_t), (_, s_s) = self.ab[i + 1], self.ab[i]
         h = self.lam[i + 1] - self.lam[i]
         e2 = -np.expm1(-2.0 * h)
         if "m" not in state:
@@ -297,7 +297,7 @@ class _Multistep:
     def _dpm(self, x, m, i, state):
         if i == self.n - 1:  # the final step to sigma = 0 is first order: the x_0 estimate
             return m, {}
-        (a_t, s_t), (a_s, s_s) = self.ab[i + 1], self.ab[i]
+        (a_t, s_t), (_, s_s) = self.ab[i + 1], self.ab[i]
         h = self.lam[i + 1] - self.lam[i]
         c = -np.expm1(-h) * a_t
         if "m" not in state:
@@ -329,7 +329,7 @@ class _Multistep:
         if "last" in state:  # corrector: the new output m at ts[i] corrects the predicted x there
             order = state["order"]
             m0 = state["m"][-1]
-            (a_t, s_t), (a_s, s_s) = self.ab[i], self.ab[i - 1]
+            (a_t, s_t), (_, s_s) = self.ab[i], self.ab[i - 1]
             h, h_phi_1, b_h, rk, R, b = self._coefs(i - 1, i, order, i - 2 if order > 1 else None)
             xc = (s_t / s_s) * state["last"] - (a_t * h_phi_1) * m0
             if order == 1:
@@ -344,7 +344,7 @@ class _Multistep:
         new = {"m": ms, "last": x, "order": order, "done": min(done + 1, 2)}
         if i == self.n - 1:
             return m, new  # the final predictor to sigma = 0 is first order: the x_0 estimate
-        (a_t, s_t), (a_s, s_s) = self.ab[i + 1], self.ab[i]
+        (a_t, s_t), (_, s_s) = self.ab[i + 1], self.ab[i]
         h, h_phi_1, b_h, rk, R, b = self._coefs(i, i + 1, order, i - 1 if order > 1 else None)
         xp = (s_t / s_s) * x - (a_t * h_phi_1) * m
         if order > 1:

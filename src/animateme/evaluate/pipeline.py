@@ -61,7 +61,6 @@ def _training_gap(data, methods, clf, samples, seed, max_items, results) -> dict
     """Score the Ours rows and mean interpolation on training subjects (as many as held out)."""
     from dataclasses import replace as dc_replace
 
-    from .run import bootstrap_ci
 
     test_subj = sorted({int(data.subject[a]) for a in data.test_indices})
     train_subj = sorted({int(data.subject[a]) for a in data.train_indices})[: len(test_subj)]

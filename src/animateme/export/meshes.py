@@ -101,7 +101,7 @@ def write_textured_obj(path, vertices, faces, uv, texture, normals: bool = True,
     else:
         lines += [f"usemtl {material}", "s 1"]
         lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in fi]
-    mtl = "\n".join([f"# animateme material", f"newmtl {material}", "Ka 1.000 1.000 1.000",
+    mtl = "\n".join(["# animateme material", f"newmtl {material}", "Ka 1.000 1.000 1.000",
                      "Kd 1.000 1.000 1.000", "Ks 0.050 0.050 0.050", "Ns 20", "d 1.0", "illum 2",
                      f"map_Kd {png_path.name}", ""])
     path.parent.mkdir(parents=True, exist_ok=True)

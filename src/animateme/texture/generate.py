@@ -8,7 +8,6 @@ textured OBJ + MTL + PNG, a textured animated GLB and a textured MP4 preview.
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
