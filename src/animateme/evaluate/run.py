@@ -231,16 +231,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
         try:
             fd_floor = M.frechet_distance(train_feat, gt_feat)
         except AnimateMeError:
-            gt_ok = (gt_pred == data.label[test]).astype(float) * 100
-    rows[0]["accuracy_ci95"] = bootstrap_ci(gt_ok)
-    if "mean" in per_item:
-        ref = per_item["mean"]["specificity"]
-        for r in rows[1:]:
-            if r["key"] in per_item and r["key"] != "mean":
-                r["specificity_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["specificity"], ref)
-                r["sample_mean_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["sample_mean"], ref)
-
-    fd_floor = None
+            fd_floor = None
     results = {
         "format": "animateme.evaluation/1",
         "dataset": {"classes": data.classes, "frames": k, "vertices": n, "train_animations": int(data.train_indices.size),
