@@ -539,3 +539,20 @@ def test_full_disk_during_a_checkpoint_write_is_named_and_leaves_nothing(env, tm
     code, _, err = run(["export-model", env["ckpt"], tmp_path / "m.pt"], capsys)
     assert_one_line(code, err, f"{tmp_path / 'm.pt'}: cannot write (No space left on device: 0 KB free)")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_flags_typer_cannot_parse_are_one_line(capsys, tmp_path):
+    """Usage errors of the argument parser itself (a non-number, an unknown flag, a missing required
+    option) read like every other bad input: one line, exit 2, the command named."""
+    cases = [
+        (["generate", "--frames", "x", "--out", tmp_path / "o"], ["animateme generate", "'--frames'"]),
+        (["generate", "--bogus"], ["No such option: --bogus"]),
+        (["train"], ["animateme train", "Missing option '--data'"]),
+        (["data", "prepare", tmp_path, "--frames", "1.5"], ["'--frames'"]),
+    ]
+    for argv, needles in cases:
+        code, _, err = run(argv, capsys)
+        assert_one_line(code, err, *needles)
+    assert not (tmp_path / "o").exists()
+    code, out, _ = run(["--help"], capsys)
+    assert code == 0 and "generate" in out

@@ -27,13 +27,41 @@ for _mod in (_data, _train, _generate, _evaluate, _texture, _template, _view):
     _mod.register(app)
 
 
+def _click_errors() -> tuple[tuple, tuple]:
+    """Usage-error and abort classes of click and of the click copy newer typers carry."""
+    import click
+
+    usage, abort = {click.exceptions.UsageError}, {click.exceptions.Abort}
+    try:
+        from typer._click import exceptions as tce  # typer >= 0.25 vendors click
+    except ImportError:
+        pass
+    else:
+        usage.add(tce.UsageError)
+        if hasattr(tce, "Abort"):
+            abort.add(tce.Abort)
+    return tuple(usage), tuple(abort)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: bad input becomes one line on stderr and exit status 2."""
     from ..threads import early_configure
 
     early_configure(sys.argv[1:] if argv is None else argv)  # before anything imports torch
+    usage_errors, aborts = _click_errors()
     try:
-        app(args=argv)
+        rc = app(args=argv, standalone_mode=False, prog_name="animateme")
+    except usage_errors as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":   # `animateme` / `animateme data` alone: the help
+            exc.show()
+            sys.exit(exc.exit_code)
+        # a flag typer could not parse (`--frames x`, an unknown option): one line, like our own errors
+        cmd = exc.ctx.command_path if exc.ctx is not None else "animateme"
+        print(f"error: {cmd}: {exc.format_message()} (see {cmd} --help)", file=sys.stderr)
+        sys.exit(2)
+    except aborts:
+        print("error: interrupted (Ctrl-C); outputs of this run were not written", file=sys.stderr)
+        sys.exit(130)
     except AnimateMeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -44,6 +72,8 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         print("error: interrupted (Ctrl-C); outputs of this run were not written", file=sys.stderr)
         sys.exit(130)
+    if isinstance(rc, int) and rc:
+        sys.exit(rc)
 
 
 @app.callback()
