@@ -72,8 +72,7 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         print("error: interrupted (Ctrl-C); outputs of this run were not written", file=sys.stderr)
         sys.exit(130)
-    if isinstance(rc, int) and rc:
-        sys.exit(rc)
+    sys.exit(rc if isinstance(rc, int) else 0)   # as click's standalone mode: SystemExit on success too
 
 
 @app.callback()
