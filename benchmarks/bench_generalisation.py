@@ -9,7 +9,12 @@ compare a checkpoint with per-class mean interpolation, using only what a user h
 - **Ours (own signal)**: the held-out animation's own progression and extremeness (Ours-Varying);
 - **mean interpolation**: the per-class mean training deformation curve;
 - **diversity** (mean pairwise distance between the takes) against the ground truth's spread
-  around its class mean (the mean interpolation's error on the same animations).
+  around its class mean (the mean interpolation's error on the same animations);
+- **shrunk mean interpolation**: the class mean times the factor alpha (0.3-1.0) that scores best
+  on the training subjects (leave-one-out). Specificity is a mean *Euclidean* distance, which an
+  under-expressed prediction can win when performances spread widely (on the default data 0.6x
+  the class mean scores 20% better than the mean itself), so a model must also beat this row, and
+  the apex magnitude ratio (generated / ground truth at the last frame) shows under-expression.
 
 Every number is the report's specificity (mean vertex distance over frames and vertices, mm)
 with a bootstrap 95% interval over animations; ratios to mean interpolation are paired (same
@@ -67,6 +72,19 @@ def training_mean_signals(ds: PreparedDataset, scaling: str = "global") -> np.nd
     return out
 
 
+def fit_shrinkage(ds: PreparedDataset, grid=np.round(np.arange(0.3, 1.001, 0.05), 2)) -> float:
+    """The factor alpha for which alpha x (leave-one-out class mean) scores best on the training
+    animations (no held-out data is used)."""
+    tr = ds.train_indices
+    err = np.zeros(len(grid))
+    for a in tr:
+        others = tr[(ds.label[tr] == ds.label[a]) & (tr != a)]
+        m = ds.deformations[others].mean(0)
+        gt = ds.deformations[a]
+        err += [spec_mm(g * m, gt) for g in grid]
+    return float(grid[int(np.argmin(err))])
+
+
 def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
     tr = ds.train_indices
     subj = sorted({int(ds.subject[a]) for a in tr})[:n_subjects]
@@ -77,7 +95,8 @@ def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, sca
     """Every row for ``items``; on a training animation the class mean leaves that animation out
     (leave-one-out), so mean interpolation is not scored on its own input."""
     own = ds.expression_signal(scaling)
-    rows = {k: [] for k in ("mean", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div", "gt_spread")}
+    rows = {k: [] for k in ("mean", "shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div",
+                            "gt_spread", "apex_t0", "apex_t1")}
     tr = ds.train_indices
     for j, a in enumerate(items):
         a = int(a)
@@ -88,7 +107,9 @@ def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, sca
             others = tr[(ds.label[tr] == lab) & (tr != a)]
             mean = ds.deformations[others].mean(0)
         rows["mean"].append(spec_mm(mean, gt))
+        rows["shrunk"].append(spec_mm(ALPHA[0] * mean, gt))
         rows["gt_spread"].append(spec_mm(mean, gt))
+        gt_apex = float(np.linalg.norm(gt[-1], axis=-1).mean())
         neu = ds.neutral[a]
         kw = dict(sampler="ddim", steps=steps, seed=seed + a, branch_step=None)
         x = sample_deformations(model, neu, tm_signal[lab], samples=samples, **kw)
@@ -97,6 +118,8 @@ def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, sca
         rows["div"].append(diversity(x))
         x0 = sample_deformations(model, neu, tm_signal[lab], samples=1, temperature=0.0, **kw)
         rows["tm_t0"].append(spec_mm(x0[0], gt))
+        rows["apex_t0"].append(float(np.linalg.norm(x0[0, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
+        rows["apex_t1"].append(float(np.linalg.norm(x[:, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
         xo = sample_deformations(model, neu, own[a], samples=samples, **kw)
         rows["own_t1"].append(float(np.mean([spec_mm(s, gt) for s in xo])))
         rows["own_mean"].append(spec_mm(xo.mean(0), gt))
@@ -105,18 +128,25 @@ def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, sca
 
 def summarise(rows: dict) -> dict:
     out = {k: bootstrap(v) for k, v in rows.items()}
-    for k in ("tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean"):
+    for k in ("shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean"):
         out[f"{k}/mean"] = ratio_ci(rows[k], rows["mean"])
+    for k in ("tm_t1", "tm_mean", "tm_t0"):
+        out[f"{k}/shrunk"] = ratio_ci(rows[k], rows["shrunk"])
     out["div/gt_spread"] = ratio_ci(rows["div"], rows["gt_spread"])
     out["n"] = len(rows["mean"])
     return out
 
 
-LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subjects)", "tm_t1": "Ours (training-mean signal), τ = 1",
+ALPHA = [1.0]   # the shrinkage of the "shrunk" row, fitted in main()
+
+LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subjects)",
+          "shrunk": "shrunk mean interpolation (alpha fitted on training subjects)", "tm_t1": "Ours (training-mean signal), τ = 1",
           "tm_mean": "Ours (training-mean signal), mean of the takes", "tm_t0": "Ours (training-mean signal), τ = 0",
           "own_t1": "Ours (own signal = Ours-Varying), τ = 1", "own_mean": "Ours (own signal), mean of the takes",
           "div": "diversity (mean pairwise distance of the takes)",
-          "gt_spread": "ground truth's spread around its class mean"}
+          "gt_spread": "ground truth's spread around its class mean",
+          "apex_t0": "apex magnitude / ground truth, τ = 0 (ratio, not mm)",
+          "apex_t1": "apex magnitude / ground truth, τ = 1 (ratio, not mm)"}
 
 
 def main(argv=None) -> int:
@@ -139,6 +169,8 @@ def main(argv=None) -> int:
     tr = ds.train_indices
     means = np.stack([ds.deformations[tr[ds.label[tr] == c]].mean(0) for c in range(ds.num_classes)])
     tm = training_mean_signals(ds, scaling)
+    ALPHA[0] = fit_shrinkage(ds)
+    print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
     n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
     splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj)}
     result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"ddim-{args.steps}, t_s = T"}
@@ -154,6 +186,8 @@ def main(argv=None) -> int:
             m, lo, hi = s[k]
             r = s.get(f"{k}/mean")
             rtxt = f"   ×{r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]" if r else ""
+            r2 = s.get(f"{k}/shrunk")
+            rtxt += f"   vs shrunk ×{r2[0]:.3f} [{r2[1]:.3f}, {r2[2]:.3f}]" if r2 else ""
             print(f"  {label:52s} {m:.3f} [{lo:.3f}, {hi:.3f}]{rtxt}")
         r = s["div/gt_spread"]
         print(f"  {'diversity / ground-truth spread':52s} {r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]")
