@@ -47,21 +47,7 @@ def reference_forward(net, x_t, t, signal, neutral):
     h = net.input_conv(torch.cat([x_vm, nvm], dim=2))
     h = h + net.index_conv(net.index_embedding[:, None, :])
     h = net.act0(torch.addcmul(net.input_hbias(c), h, torch.sigmoid(net.input_gate(c))))
-    skips = []
-    for l in range(net.num_levels):
-        if l > 0:
-            h = net.pooling.pool_down(l - 1, h)
-        for blk in net.enc[l]:
-            h = blk(h, c)
-        skips.append(h)
-    for blk in net.mid:
-        h = blk(h, c)
-    for l in range(net.num_levels - 2, -1, -1):
-        h = net.pooling.pool_up(l, h)
-        h = torch.cat([h, skips[l]], dim=2)
-        for blk in net.dec[l]:
-            h = blk(h, c)
-    out = net.output_conv(h).transpose(0, 1)
+    out = net.trunk(h, c)   # the U-Net itself is shared: the savings are all before it
     return out + net.prior_coef[t.long()].view(-1, 1, 1) * x_t
 
 

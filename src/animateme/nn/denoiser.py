@@ -392,6 +392,25 @@ class Denoiser(nn.Module):
         out["neutral_h"] = h.transpose(0, 1).contiguous()
         return out
 
+    def trunk(self, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """The U-Net from the conditioned input features h [N, B, C0] (vertex-major) and the
+        condition c [B, D] to the output conv's eps part [B, N, 3] (before the prior skip)."""
+        skips = []
+        for l in range(self.num_levels):
+            if l > 0:
+                h = self.pooling.pool_down(l - 1, h)
+            for blk in self.enc[l]:
+                h = blk(h, c)
+            skips.append(h)
+        for blk in self.mid:
+            h = blk(h, c)
+        for l in range(self.num_levels - 2, -1, -1):
+            h = self.pooling.pool_up(l, h)
+            h = torch.cat([h, skips[l]], dim=2)
+            for blk in self.dec[l]:
+                h = blk(h, c)
+        return self.output_conv(h).transpose(0, 1)
+
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, signal: torch.Tensor,
                 neutral: torch.Tensor | None = None, prepared: dict | None = None) -> torch.Tensor:
         b, n, _ = x_t.shape
@@ -415,22 +434,7 @@ class Denoiser(nn.Module):
             if self.index_embedding is not None:
                 h = h + self.index_conv(self.index_embedding[:, None, :])
         h = self.act0(torch.addcmul(self.input_hbias(c), h, torch.sigmoid(self.input_gate(c))))
-
-        skips = []
-        for l in range(self.num_levels):
-            if l > 0:
-                h = self.pooling.pool_down(l - 1, h)
-            for blk in self.enc[l]:
-                h = blk(h, c)
-            skips.append(h)
-        for blk in self.mid:
-            h = blk(h, c)
-        for l in range(self.num_levels - 2, -1, -1):
-            h = self.pooling.pool_up(l, h)
-            h = torch.cat([h, skips[l]], dim=2)
-            for blk in self.dec[l]:
-                h = blk(h, c)
-        out = self.output_conv(h).transpose(0, 1)  # [B, N, 3]
+        out = self.trunk(h, c)  # [B, N, 3]
         if self.config.prior_skip:
             out = out + self.prior_coef[t.long()].view(-1, 1, 1).to(out.dtype) * x_t
         return out
