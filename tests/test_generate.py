@@ -186,7 +186,7 @@ def test_top_level_api_works_twice_in_one_process(trained):
     assert first.animations.shape[:2] == (1, 4)
 
 
-@pytest.mark.parametrize("sampler", ["consistent", "dpm++2m-sde"])
+@pytest.mark.parametrize("sampler", ["ddim", "dpm++2m-sde"])   # (consistent: the same passes, 1,500 of them)
 def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sampler):
     """sample_deformations computes the neutral's share of each pass once per sample; a model
     without that hook goes through LoadedModel.eps at every call: the same animation."""
@@ -204,7 +204,7 @@ def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sam
     sig = np.zeros((4, len(m.classes)), np.float32)
     sig[:, 0] = np.linspace(0, 1, 4)
     kw = dict(samples=2, seed=3, sampler=sampler, branch_step=m.schedule.num_steps // 2,
-              steps=6 if sampler != "consistent" else None)
+              steps=6)
     a = sample_deformations(m, neu.astype(np.float32), sig, **kw)
     b = sample_deformations(Plain(), neu.astype(np.float32), sig, **kw)
     assert np.abs(a).max() > 1e-4
