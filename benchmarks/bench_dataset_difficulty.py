@@ -20,12 +20,13 @@ import torch
 
 from animateme.data.prepare import PreparedDataset
 from animateme.evaluate.classifier import ClassifierConfig, train_classifier
+from animateme.evaluate.run import bootstrap_ci
 
 
-def boot(v, n=2000, seed=0):
-    v = np.asarray(v, float)
-    m = v[np.random.default_rng(seed).integers(0, len(v), (n, len(v)))].mean(1)
-    return v.mean(), np.percentile(m, 2.5), np.percentile(m, 97.5)
+def boot(v):
+    """(mean, 95% interval) with the evaluation report's bootstrap."""
+    lo, hi = bootstrap_ci(v)
+    return float(np.mean(v)), lo, hi
 
 
 def main(argv=None) -> int:

@@ -34,6 +34,7 @@ import torch
 
 from animateme.data.prepare import PreparedDataset, expression_signal
 from animateme.evaluate.metrics import diversity
+from animateme.evaluate.run import bootstrap_ci, paired_ratio, training_mean_signal
 from animateme.generation import load_checkpoint, sample_deformations
 
 
@@ -42,34 +43,26 @@ def spec_mm(gen: np.ndarray, gt: np.ndarray) -> float:
     return float(np.linalg.norm(gen - gt, axis=-1).mean() * 1e3)
 
 
-def bootstrap(values, n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    v = np.asarray(values, dtype=np.float64)
-    idx = np.random.default_rng(seed).integers(0, len(v), size=(n, len(v)))
-    m = v[idx].mean(1)
-    return float(v.mean()), float(np.percentile(m, 2.5)), float(np.percentile(m, 97.5))
+def bootstrap(values) -> tuple[float, float, float]:
+    """(mean, 95% interval) over animations, the evaluation report's resampling."""
+    lo, hi = bootstrap_ci(values)
+    return float(np.mean(values)), lo, hi
 
 
-def ratio_ci(num, den, n: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    a, b = np.asarray(num, float), np.asarray(den, float)
-    idx = np.random.default_rng(seed).integers(0, len(a), size=(n, len(a)))
-    r = a[idx].mean(1) / b[idx].mean(1)
-    return float(a.mean() / b.mean()), float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))
+def ratio_ci(num, den) -> tuple[float, float, float]:
+    """Paired ratio of means and its interval, as the report's."""
+    r = paired_ratio(num, den)
+    return r["ratio"], r["ci95"][0], r["ci95"][1]
 
 
 def training_mean_signals(ds: PreparedDataset, scaling: str = "global") -> np.ndarray:
-    """Per class the training animations' mean progression [K] times their mean extremeness
-    (global scaling): float32 [C,K,M]."""
-    tr = ds.train_indices
+    """Per class the signal of the training animations' mean progression and mean extremeness
+    (the report's "training-mean" row): float32 [C,K,M]."""
+    prog, ext = training_mean_signal(ds)
+    if scaling != "global":
+        ext = np.ones_like(ext)
     c = ds.num_classes
-    out = np.zeros((c, ds.num_frames, c), np.float32)
-    for k in range(c):
-        idx = tr[ds.label[tr] == k]
-        if idx.size == 0:
-            continue
-        prog = ds.progression[idx].mean(0)
-        ext = float(ds.extremeness[idx].mean()) if scaling == "global" else 1.0
-        out[k] = expression_signal([k], prog[None], [ext], c, "global")[0]
-    return out
+    return np.stack([expression_signal([k], prog[k][None], [ext[k]], c, "global")[0] for k in range(c)])
 
 
 def fit_shrinkage(ds: PreparedDataset, grid=np.round(np.arange(0.3, 1.001, 0.05), 2)) -> float:

@@ -474,11 +474,9 @@ def prepare_sequence(frames: np.ndarray, config: PrepareConfig, name: str = "seq
         times = resample_times(apex + 1, config.frames)
     res = resample_at(sub, times)                                      # [K,N,3] float64
     pc = progression_curve(smoothed, apex)
-    hold = 1
+    hold = 1   # leading frames below neutral_hold progression, at most half the rise
     if config.neutral_hold > 0:
-        above = np.nonzero(pc >= float(config.neutral_hold))[0]
-        hold = int(min(above[0] if above.size else 1, max(1, (apex + 1) // 2)))
-        hold = max(hold, 1)
+        hold = int(np.clip(np.argmax(pc >= float(config.neutral_hold)), 1, max(1, (apex + 1) // 2)))
     neutral = np.asarray(sub[:hold], dtype=np.float64).mean(0)
     deformations = (res - neutral).astype(np.float32)
     deformations[0] = 0.0

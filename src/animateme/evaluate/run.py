@@ -135,9 +135,9 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
                     "final_vertex_mm": {}, "examples_mm": {}, "example_labels": [data.classes[data.label[a]] for a in examples]}
 
     tm_prog, tm_ext = training_mean_signal(data)
-    tr = data.train_indices
-    class_mean = np.stack([data.deformations[tr[data.label[tr] == i]].mean(0) if np.any(data.label[tr] == i)
-                           else np.zeros((k, n, 3), np.float32) for i in range(c)])
+    from .baselines.mean import fit_mean
+
+    class_mean = fit_mean(data).means   # [C,K,N,3], what mean interpolation generates
     gt_spread = [float(M.per_frame_error(class_mean[data.label[a]], data.deformations[a]).mean()) for a in test]
     per_item: dict[str, dict[str, list]] = {}
 
