@@ -99,6 +99,9 @@ def test_time_embeddings(kind, dim):
     DenoiserConfig(channels=(8, 16, 16), identity_encoder=True),
     DenoiserConfig(channels=(4, 8, 8), time_embedding="luo", identity_encoder=False, neutral_input=False,
                    index_embedding_dim=0, encoder_convs=(2, 2, 1), decoder_convs=(1, 2, 1), bottleneck_convs=0),
+    DenoiserConfig(architecture="scn", scn_channels=(8, 16, 16), scn_lengths=(9, 12, 16), identity_encoder=False,
+                   neutral_input=False, time_embedding="learned", time_dim=32),
+    DenoiserConfig(architecture="scn", scn_channels=(8, 8), identity_encoder=True),
 ])
 def test_denoiser_shapes_and_conditioning(template, cfg):
     torch.manual_seed(0)
@@ -196,6 +199,7 @@ def test_prior_skip_is_the_gaussian_posterior_mean_of_eps(template):
     DenoiserConfig(channels=(8, 16, 16), identity_encoder=True),
     DenoiserConfig(channels=(8, 16, 16), identity_encoder=True, neutral_input=False, index_embedding_dim=0),
     DenoiserConfig(channels=(4, 8, 8), identity_encoder=False, neutral_input=True, index_embedding_dim=4),
+    DenoiserConfig(architecture="scn", scn_channels=(8, 16), scn_lengths=(12, 16), identity_encoder=True),
 ])
 def test_prepared_neutral_pass_equals_the_plain_pass(template, cfg):
     """Sampling reuses the neutral's share of the pass (identity code, input-conv response, index
@@ -209,7 +213,8 @@ def test_prepared_neutral_pass_equals_the_plain_pass(template, cfg):
     with torch.no_grad():
         m.output_conv.weight.normal_()
         prep = m.prepare_neutral(nu)  # two neutrals, each serving two rows
-        assert prep["neutral_h"].shape == (2, n, cfg.channels[0])
+        c0 = cfg.scn_channels[0] if cfg.architecture == "scn" else cfg.channels[0]
+        assert prep["neutral_h"].shape == (2, n, c0)
         assert ("identity" in prep) == cfg.identity_encoder
         rows = torch.tensor([0, 0, 1, 1])
         y = m(x, t, s, prepared={k: v[rows] for k, v in prep.items()})
@@ -229,3 +234,59 @@ def test_spiral_conv_of_channel_parts_sums_to_the_conv(template, cin, cout):
     parts = conv.forward_channels(x[:, :, :k].contiguous(), 0) + \
         conv.forward_channels(x[:, :, k:].contiguous(), k, bias=False)
     torch.testing.assert_close(parts, conv(x), rtol=1e-5, atol=1e-5)
+
+
+def test_scn_is_full_resolution_with_growing_spirals_and_a_local_receptive_field(template):
+    """The paper's network: no pooling, spiral length and width growing with depth, so an input
+    change reaches only vertices within the stacked spirals' reach (the U-Net's coarse levels
+    carry it across the whole mesh)."""
+    from animateme.mesh.spirals import extend_spirals
+
+    torch.manual_seed(3)
+    cfg = DenoiserConfig(architecture="scn", scn_channels=(8, 16, 16), scn_lengths=(9, 9, 12), signal_dim=2,
+                         identity_encoder=False, neutral_input=False, index_embedding_dim=0, prior_skip=False)
+    m = Denoiser(template, cfg).eval()
+    assert [b.conv.length for b in m.layers] == [9, 12] and m.output_conv.length == 12
+    assert [b.conv.out_ch for b in m.layers] == [16, 16] and m.input_conv.length == 9
+    n = template.vertices.shape[0]
+    # every vertex the stack can read from vertex 0: union of spirals applied layer by layer
+    reach = {0}
+    for L in (12, 12, 9):  # output conv, block 2, input conv (block 1 is at length 9)
+        sp = extend_spirals(template.spirals[0], L)
+        reach = set(np.unique(sp[sorted(reach)]).tolist())
+    sp9 = template.spirals[0]
+    reach = set(np.unique(sp9[sorted(reach)]).tolist())
+    far = [v for v in range(n) if v not in reach]
+    assert far, "the tiny mesh is too small for the test"
+    x, t, s = torch.randn(1, n, 3), torch.tensor([300]), torch.rand(1, 2)
+    with torch.no_grad():
+        m.output_conv.weight.normal_()
+        y = m(x, t, s)
+        x2 = x.clone()
+        x2[0, far] += 5.0
+        y2 = m(x2, t, s)
+        assert (y2[0, 0] - y[0, 0]).abs().max() < 1e-5  # vertex 0 cannot see the far vertices
+        assert (y2 - y).abs().max() > 1e-2  # ... but they do change their own outputs
+        u = Denoiser(template, DenoiserConfig(channels=(8, 16, 16), signal_dim=2, identity_encoder=False,
+                                              neutral_input=False, prior_skip=False)).eval()
+        u.output_conv.weight.normal_()
+        assert (u(x2, t, s)[0, 0] - u(x, t, s)[0, 0]).abs().max() > 1e-5  # the U-Net's do reach it
+    with pytest.raises(ValueError, match="architecture"):
+        Denoiser(template, DenoiserConfig(architecture="transformer"))
+
+
+def test_extend_spirals_keeps_the_spiral_and_grows_outwards(template):
+    from animateme.mesh.spirals import extend_spirals
+
+    sp = np.asarray(template.spirals[0])
+    ext = extend_spirals(sp, 20)
+    assert ext.shape == (sp.shape[0], 20) and ext.dtype == np.int64
+    np.testing.assert_array_equal(ext[:, :sp.shape[1]], sp)
+    np.testing.assert_array_equal(extend_spirals(sp, 5), sp[:, :5])
+    # interior rows have no repeats, and every new entry is in some first-spiral entry's spiral
+    n_unique = np.array([len(set(r)) for r in ext.tolist()])
+    assert (n_unique == 20).mean() > 0.8
+    for v in range(0, sp.shape[0], 7):
+        two_ring = set(np.unique(sp[sp[v]]).tolist())
+        four_ring = set(np.unique(sp[sorted(two_ring)]).tolist())
+        assert set(ext[v].tolist()) <= four_ring

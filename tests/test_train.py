@@ -272,3 +272,50 @@ def test_identity_swap_is_validated():
 
     with pytest.raises(AnimateMeError, match="identity_swap"):
         TrainConfig(identity_swap=1.5).validate()
+
+
+def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_samples_at_0_4_t(
+        dataset, dataset_path, tmp_path, capsys):
+    """`train --preset paper`: the SCN, no identity inputs, a learned timestep embedding, the
+    face-scale deformation normalisation (saved); `generate --preset paper`: DDPM over all T steps
+    with t_s = 0.4 T. A TOML and flags still override the preset."""
+    import json
+
+    from animateme.cli import main
+
+    toml = tmp_path / "small.toml"
+    toml.write_text("[model]\nscn_channels = [4, 8]\nscn_lengths = [9, 12]\ntime_dim = 16\n")
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as ok:
+        main(["train", "--data", str(dataset_path), "--out", str(out), "--preset", "paper", "--config", str(toml),
+              "--steps", "3", "--batch-size", "4", "--threads", "1", "--quiet", "--export", str(tmp_path / "m.pt")])
+    assert ok.value.code in (0, None)
+    lm = load_model(tmp_path / "m.pt")
+    c = lm.config
+    assert (c.architecture, c.identity_encoder, c.neutral_input, c.time_embedding, c.time_dim) == \
+        ("scn", False, False, "learned", 16)
+    assert c.scn_channels == (4, 8) and c.scn_lengths == (9, 12)
+    assert lm.normalisation.kind == "face"
+    train_neutral = np.asarray(dataset.neutral)[~np.asarray(dataset.is_test)].astype(np.float64)
+    train_neutral -= train_neutral.mean(axis=1, keepdims=True)
+    assert float(lm.normalisation.d_std[0, 0]) == pytest.approx(float(np.sqrt(np.mean(train_neutral ** 2))), rel=1e-5)
+    # a deformation of a few millimetres is a few hundredths of a unit at the face's scale
+    assert float(lm.normalisation.d_std[0, 0]) > 10 * float(np.sqrt(np.mean(np.asarray(dataset.deformations) ** 2)))
+    cfgj = json.loads((out / "config.json").read_text())
+    assert cfgj["normalisation"] == "face" and cfgj["model"]["architecture"] == "scn"
+    capsys.readouterr()
+    gen = tmp_path / "gen"
+    with pytest.raises(SystemExit) as ok:
+        main(["generate", "--ckpt", str(tmp_path / "m.pt"), "--data", str(dataset_path), "--subject", "S0",
+              "--expression", dataset.classes[0], "--frames", "3", "--preset", "paper", "--formats", "npz",
+              "--threads", "1", "--quiet", "--out", str(gen)])
+    assert ok.value.code in (0, None)
+    meta = json.loads((gen / "metadata.json").read_text())
+    assert meta["sampler"] == "consistent" and meta["branch_step"] == 400 and meta["network_calls"] > 1000
+    with pytest.raises(SystemExit) as bad:
+        main(["generate", "--ckpt", str(tmp_path / "m.pt"), "--preset", "paper", "--sampler", "ddim",
+              "--out", str(tmp_path / "g2")])
+    assert bad.value.code == 2 and "--preset" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as bad:
+        main(["train", "--data", str(dataset_path), "--out", str(tmp_path / "r2"), "--preset", "fast"])
+    assert bad.value.code == 2 and "--preset" in capsys.readouterr().err

@@ -48,7 +48,11 @@ FORMAT_VERSION = 1
 class Normalisation:
     """Normalisation of deformations and neutrals (metres -> network units).
 
-    kind: "global" (d_mean = 0, d_std = one scalar RMS of all training deformations, broadcast) or
+    kind: "global" (d_mean = 0, d_std = one scalar RMS of all training deformations, broadcast:
+    unit-variance deformations), "face" (d_mean = 0, d_std = the RMS of the centred training
+    neutrals' coordinates: the face-scale normalisation of Luo & Hu's point clouds, under which a
+    few-millimetre deformation is a few hundredths of the noise's scale, so the same branch step
+    keeps far less of frame 0) or
     "per_vertex" (per-vertex-coordinate mean and std over training frames, std floored at
     10% of the global RMS). d_mean, d_std: float32 [N,3]. neutral_mean float32 [N,3] (mean centred
     training neutral), neutral_std: float scalar.
@@ -82,10 +86,13 @@ class Normalisation:
         elif kind == "per_vertex":
             mean = s1 / cnt
             std = np.maximum(np.sqrt(np.maximum(s2 / cnt - mean ** 2, 0.0)), 0.1 * rms)
-        else:
-            raise AnimateMeError(f"normalisation: expected global|per_vertex, found {kind!r}")
+        elif kind != "face":
+            raise AnimateMeError(f"normalisation: expected global|per_vertex|face, found {kind!r}")
         nc = np.asarray(neutral, dtype=np.float64)[idx]
         nc = nc - nc.mean(axis=1, keepdims=True)
+        if kind == "face":  # the face's own size: RMS of the centred neutral coordinates
+            mean = np.zeros((n_vert, 3))
+            std = np.full((n_vert, 3), max(float(np.sqrt(np.mean(nc ** 2))), 1e-8))
         nmean = nc.mean(0)
         nstd = float(np.sqrt(np.mean((nc - nmean) ** 2)))
         nstd = max(nstd, 1e-4)

@@ -465,11 +465,18 @@ def check_temperature(temperature: float, flag: str = "temperature") -> float:
     return t
 
 
-def resolve_branch_step(model, branch_step: int | None) -> int:
-    """The branch step t_s to use: ``None`` = the model's T (every frame from the shared initial noise)."""
+PAPER_BRANCH_FRACTION = 0.4  # the paper's t_s = 400 of T = 1,000
+
+
+def resolve_branch_step(model, branch_step: int | str | None) -> int:
+    """The branch step t_s to use: ``None`` = the model's T (every frame from the shared initial
+    noise, no shared trunk: the paper's "shared noise" ablation); ``"paper"`` = 0.4 T (the paper's
+    400 of 1,000)."""
     T = model.schedule.num_steps
     if branch_step is None:
         return T
+    if branch_step == "paper":
+        return int(round(PAPER_BRANCH_FRACTION * T))
     if not 0 <= int(branch_step) <= T:
         raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
     return int(branch_step)

@@ -64,7 +64,8 @@ class TrainConfig:
     the topology), which decouples identity and motion so the model cannot key a subject's
     performance style to its face; scaling: expression-signal scaling
     ("global" = onehot*progression*extremeness, "local" = without extremeness);
-    normalisation: "global" (one scalar RMS) | "per_vertex" deformation normalisation;
+    normalisation: the deformation scale, saved with the model: "global" (one scalar RMS: unit
+    variance) | "per_vertex" | "face" (the neutral face's RMS size, the paper's scale);
     frame_sampling: "progression" | "uniform" (see module doc); eval_every: held-out denoising loss
     every N steps (0 = off), on ``eval_frames`` fixed test frames; threads: torch CPU threads
     (0 = auto: re-measures every 1000 steps whether 1 thread or all cores / local ranks is faster —
@@ -120,8 +121,10 @@ class TrainConfig:
             bad("identity_swap", "a probability in [0, 1]", self.identity_swap)
         if self.scaling not in ("global", "local"):
             bad("scaling", "global|local", self.scaling)
-        if self.normalisation not in ("global", "per_vertex"):
-            bad("normalisation", "global|per_vertex", self.normalisation)
+        if self.normalisation not in ("global", "per_vertex", "face"):
+            bad("normalisation", "global|per_vertex|face", self.normalisation)
+        if self.model.architecture not in ("unet", "scn"):
+            bad("model.architecture", "unet|scn", self.model.architecture)
         if self.frame_sampling not in ("progression", "uniform"):
             bad("frame_sampling", "progression|uniform", self.frame_sampling)
         if self.checkpoint_every < 0 or self.log_every < 1:
@@ -157,13 +160,29 @@ class TrainConfig:
         return cls(model=mc, **d)
 
     @classmethod
-    def from_toml(cls, path: str | os.PathLike, overrides: dict | None = None) -> "TrainConfig":
-        """Read a TOML file (top-level TrainConfig keys, a [model] table for DenoiserConfig);
-        ``overrides`` (non-None values) win. Unknown keys are errors."""
+    def preset(cls, name: str | None) -> "TrainConfig":
+        """The defaults (``None``) or a named preset: ``"paper"`` is the paper's configuration
+        (its full-resolution network without identity inputs, a learned 128-d timestep embedding,
+        the face-scale normalisation); sample it with ``--preset paper`` too (DDPM-1000
+        consistent noise, t_s = 400)."""
+        if name is None:
+            return cls()
+        if name not in TRAIN_PRESETS:
+            raise AnimateMeError(f"--preset: expected one of {sorted(TRAIN_PRESETS)}, found {name!r}")
+        return cls().replace(**TRAIN_PRESETS[name])
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike, overrides: dict | None = None,
+                  base: "TrainConfig | None" = None) -> "TrainConfig":
+        """Read a TOML file (top-level TrainConfig keys, a [model] table for DenoiserConfig) over
+        ``base`` (default: the defaults); ``overrides`` (non-None values) win. Unknown keys are errors."""
         from .utils import read_toml
 
         p = Path(path)
         d = read_toml(p, table="train")  # a [train] table is allowed too
+        if base is not None:
+            b = base.to_dict()
+            d = {**b, **d, "model": {**b["model"], **(d.get("model") or {})}}
         from .utils import check_field_types
 
         try:
@@ -186,6 +205,13 @@ class TrainConfig:
             else:
                 d[k] = v
         return TrainConfig.from_dict(d)
+
+
+TRAIN_PRESETS = {
+    "paper": dict(normalisation="face",
+                  model=dict(architecture="scn", identity_encoder=False, neutral_input=False,
+                             time_embedding="learned", time_dim=128)),
+}
 
 
 # --------------------------------------------------------------------------------------------

@@ -48,6 +48,10 @@ def register(app: typer.Typer) -> None:
                                                        "T, every frame from the shared initial noise; the "
                                                        "paper's 400 under-expresses with our normalisation; "
                                                        "see README)."),
+        preset: Optional[str] = typer.Option(None, "--preset",
+                                             help="paper: the paper's sampler, DDPM over all T steps with "
+                                                  "consistent noise and t_s = 0.4 T (400 of 1,000); for a "
+                                                  "model trained with `train --preset paper`."),
         eta: float = typer.Option(0.0, help="DDIM stochasticity (0 = deterministic)."),
         temperature: float = typer.Option(1.0, "--temperature", "-t",
                                           help="Noise scale in [0, 2]: 1 = the learned variety of takes, lower = "
@@ -94,6 +98,15 @@ def register(app: typer.Typer) -> None:
 
         set_threads(threads)
         from ..generation import check_formats
+
+        if preset is not None:
+            if preset != "paper":
+                raise AnimateMeError(f"--preset: expected paper, found {preset!r}")
+            if sampler not in ("dpm++2m-sde", "consistent") or steps is not None:
+                raise AnimateMeError("--preset paper: sets --sampler consistent (all T steps); "
+                                     f"found --sampler {sampler} --steps {steps}")
+            sampler = "consistent"
+            branch_step = branch_step if branch_step is not None else "paper"
 
         if mesh_format not in ("ply", "obj"):
             raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")

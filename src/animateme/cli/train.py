@@ -23,7 +23,16 @@ def register(app: typer.Typer) -> None:
                                     "unless --config is given; flags override)."),
         device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:1 (default: cuda if present)."),
         scaling: Optional[str] = typer.Option(None, "--scaling", help="Expression-signal scaling: global|local."),
-        normalisation: Optional[str] = typer.Option(None, "--normalisation", help="global|per_vertex."),
+        normalisation: Optional[str] = typer.Option(
+            None, "--normalisation", help="The deformation scale, saved with the model: global (unit variance, "
+                                          "the default) | per_vertex | face (the face's size, the paper's)."),
+        preset: Optional[str] = typer.Option(
+            None, "--preset", help="paper: the paper's network (--architecture scn, no identity inputs, a learned "
+                                   "128-d timestep embedding) and face-scale deformations; --config and flags "
+                                   "override it. Sample with `generate --preset paper`."),
+        architecture: Optional[str] = typer.Option(
+            None, "--architecture", help="unet (multi-resolution spiral U-Net, the default) | scn (the paper's "
+                                         "full-resolution network)."),
         seed: Optional[int] = typer.Option(None, "--seed"),
         checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every"),
         log_every: Optional[int] = typer.Option(None, "--log-every"),
@@ -50,12 +59,14 @@ def register(app: typer.Typer) -> None:
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
                     threads=threads, identity_swap=identity_swap, weight_decay=weight_decay)
-        model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder).items()
+        model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder,
+                                       architecture=architecture).items()
                  if v is not None}
         if model:
             over["model"] = model
+        base = TrainConfig.preset(preset)
         if config:
-            cfg = TrainConfig.from_toml(config, over)
+            cfg = TrainConfig.from_toml(config, over, base=base)
         elif resume and (out / "config.json").is_file():
             # resume with the run's own config (defaults may have changed since); flags still win
             import json
@@ -68,7 +79,7 @@ def register(app: typer.Typer) -> None:
                 raise AnimateMeError(f"{out / 'config.json'}: expected the run's JSON config, found {exc}") from exc
             cfg = TrainConfig.from_dict(stored).replace(**over)
         else:
-            cfg = TrainConfig().replace(**over)
+            cfg = base.replace(**over)
         import os
 
         from ..train import TrainingInterrupted

@@ -209,3 +209,47 @@ def _complete_short(
                 spiral.append(base[i % len(base)])
                 i += 1
         out[v] = spiral[:full]
+
+
+def extend_spirals(spirals: np.ndarray, length: int) -> np.ndarray:
+    """Longer spirals derived from existing ones alone (no faces needed, so a model rebuilt from a
+    checkpoint's stored level-0 spirals gets the same indices).
+
+    ``spirals`` int [N, L0] (row ``v`` starts with ``v``); returns int64 [N, length]. Row ``v`` is
+    ``spirals[v]``, then, for each entry ``u = spirals[v][j]`` in order (j = 1, 2, ...), the entries
+    of ``spirals[u]`` not yet in the row, then the same one level further out, until ``length``
+    entries; the order is as consistent between vertices as the input spirals' own (centre, the
+    ordered first ring, then outwards). Rows that cannot be filled (a tiny component) cycle their
+    entries. ``length <= L0`` truncates.
+    """
+    sp = np.asarray(spirals, dtype=np.int64)
+    if sp.ndim != 2 or sp.shape[1] < 1:
+        raise AnimateMeError(f"spirals: expected an int array [N, L], found shape {sp.shape}")
+    length = int(length)
+    if length < 1:
+        raise AnimateMeError(f"spiral length: expected an integer >= 1, found {length}")
+    n, l0 = sp.shape
+    if length <= l0:
+        return np.ascontiguousarray(sp[:, :length])
+    rows = sp.tolist()
+    out = np.empty((n, length), dtype=np.int64)
+    for v in range(n):
+        seq = list(dict.fromkeys(rows[v]))
+        seen = set(seq)
+        frontier = seq[1:]
+        while len(seq) < length and frontier:
+            nxt = []
+            for u in frontier:
+                for w in rows[u][1:]:
+                    if w not in seen:
+                        seen.add(w)
+                        seq.append(w)
+                        nxt.append(w)
+            frontier = nxt
+        base = list(seq)
+        i = 0
+        while len(seq) < length:
+            seq.append(base[i % len(base)])
+            i += 1
+        out[v] = seq[:length]
+    return out

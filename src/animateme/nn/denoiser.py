@@ -120,6 +120,13 @@ class DenoiserConfig:
         path at high t, where any error is amplified by 1/sqrt(alpha_bar_t) (~150x at t = T-1) into
         the clean estimate; on the synthetic face that left a few low-degree boundary vertices
         diverging by centimetres during sampling.
+    architecture: "unet" (the multi-resolution spiral U-Net above, the default) or "scn" (the
+        paper's network: full resolution throughout, no down-sampling; ``scn_channels[i]`` filters
+        and spirals of ``scn_lengths[i]`` vertices at layer i, both growing with depth; the first
+        layer is the conditioned input conv, then one conditioned block per further entry, then the
+        output spiral conv on the last length). The longer spirals are derived from the stored
+        level-0 ones (:func:`animateme.mesh.spirals.extend_spirals`). The identity encoder, when on,
+        still reads the template's coarse levels.
     index_embedding_dim: learnable per-vertex embedding (level 0) added as input features (0 = off);
         it is concatenated to the input channels, evaluated as its own batch-free spiral conv whose
         [N, C0] result is added to the input conv's output (identical maths, B times cheaper).
@@ -138,6 +145,9 @@ class DenoiserConfig:
     identity_channels: tuple = (32, 64, 64)
     neutral_input: bool = True
     index_embedding_dim: int = 8
+    architecture: str = "unet"
+    scn_channels: tuple = (16, 32, 32, 64)
+    scn_lengths: tuple = (9, 9, 12, 16)
     activation: str = "silu"
     prior_skip: bool = True
     diffusion_steps: int = 1000
@@ -295,7 +305,21 @@ class Denoiser(nn.Module):
         self.level_sizes = hier.level_sizes
         nl = hier.num_levels
         self.num_levels = nl
+        if cfg.architecture not in ("unet", "scn"):
+            raise ValueError(f"architecture: expected unet|scn, found {cfg.architecture!r}")
+        self.scn = cfg.architecture == "scn"
         ch = _per_level(cfg.channels, nl)
+        sp = hier.spirals
+        if self.scn:
+            from ..mesh.spirals import extend_spirals
+
+            scn_ch = [int(c) for c in cfg.scn_channels]
+            scn_len = _per_level(cfg.scn_lengths, len(scn_ch))
+            if not scn_ch or min(scn_ch) < 1 or min(scn_len) < 1:
+                raise ValueError("scn_channels / scn_lengths: expected positive integers")
+            scn_sp = {L: extend_spirals(sp[0], L) for L in sorted(set(scn_len))}
+            ch = [scn_ch[0]] + ch[1:]
+            sp = [scn_sp[scn_len[0]]] + list(sp[1:])
         enc_n = _per_level(cfg.encoder_convs, nl)
         dec_n = _per_level(cfg.decoder_convs, nl)
         act = cfg.activation
@@ -308,7 +332,6 @@ class Denoiser(nn.Module):
         cond = self.time_embed.dim + cfg.signal_dim + (cfg.identity_dim if cfg.identity_encoder else 0)
         self.cond_dim = cond
 
-        sp = hier.spirals
         in0 = 3 + (3 if cfg.neutral_input else 0)
         # level-0 input conv; the per-vertex index embedding goes through its own (batch-free) conv
         self.input_conv = SpiralConv(in0, ch[0], sp[0])
@@ -323,7 +346,14 @@ class Denoiser(nn.Module):
         self.act0 = _activation(act)
 
         self.enc = nn.ModuleList()
-        for l in range(nl):
+        self.mid = nn.ModuleList()
+        self.dec = nn.ModuleList()
+        self.layers = nn.ModuleList()
+        if self.scn:  # the paper's full-resolution stack
+            for i in range(1, len(scn_ch)):
+                self.layers.append(ConditionedSpiralBlock(scn_ch[i - 1], scn_ch[i], scn_sp[scn_len[i]], cond, act))
+            self.output_conv = SpiralConv(scn_ch[-1], 3, scn_sp[scn_len[-1]])
+        for l in range(nl if not self.scn else 0):
             blocks = nn.ModuleList()
             cin = ch[l - 1] if l > 0 else ch[0]
             for _ in range(enc_n[l] if l > 0 else enc_n[0] - 1):
@@ -332,10 +362,10 @@ class Denoiser(nn.Module):
             if l > 0 and enc_n[l] == 0:
                 raise ValueError("encoder_convs: expected >= 1 per level above 0")
             self.enc.append(blocks)
-        self.mid = nn.ModuleList([ConditionedSpiralBlock(ch[-1], ch[-1], sp[-1], cond, act)
-                                  for _ in range(cfg.bottleneck_convs)])
-        self.dec = nn.ModuleList()
-        for l in range(nl - 1):
+        if not self.scn:
+            self.mid.extend([ConditionedSpiralBlock(ch[-1], ch[-1], sp[-1], cond, act)
+                             for _ in range(cfg.bottleneck_convs)])
+        for l in range(nl - 1 if not self.scn else 0):
             blocks = nn.ModuleList()
             cin = ch[l + 1] + ch[l]
             # decoder_convs[0] = 0: the output conv reads [upsampled ; skip] at level 0 directly
@@ -344,8 +374,9 @@ class Denoiser(nn.Module):
                 blocks.append(ConditionedSpiralBlock(cin, ch[l], sp[l], cond, act))
                 cin = ch[l]
             self.dec.append(blocks)
-        out_in = ch[0] if (nl == 1 or dec_n[0] > 0) else ch[1] + ch[0]
-        self.output_conv = SpiralConv(out_in, 3, sp[0])
+        if not self.scn:
+            out_in = ch[0] if (nl == 1 or dec_n[0] > 0) else ch[1] + ch[0]
+            self.output_conv = SpiralConv(out_in, 3, sp[0])
         with torch.no_grad():
             self.output_conv.weight.mul_(0.1)
             self.output_conv.bias.zero_()
@@ -394,7 +425,12 @@ class Denoiser(nn.Module):
 
     def trunk(self, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """The U-Net from the conditioned input features h [N, B, C0] (vertex-major) and the
-        condition c [B, D] to the output conv's eps part [B, N, 3] (before the prior skip)."""
+        condition c [B, D] to the output conv's eps part [B, N, 3] (before the prior skip).
+        With ``architecture="scn"`` the full-resolution stack instead."""
+        if self.scn:
+            for blk in self.layers:
+                h = blk(h, c)
+            return self.output_conv(h).transpose(0, 1)
         skips = []
         for l in range(self.num_levels):
             if l > 0:
