@@ -148,6 +148,25 @@ def sample_identities(n: int, seed: int = 0, variation: str = "varied") -> list[
     return [_identity(seed, _STREAM_DATASET, i, variation) for i in range(n)]
 
 
+def identity_clones(identity: Identity, n: int, seed: int = 777) -> list[Identity]:
+    """``n`` subjects with ``identity``'s exact face (shape, hence neutral, anatomy-linked gains and
+    surface normals) and everything the generator draws independently of the face redrawn: the
+    expression style, the extremeness, the per-subject variation and (through a new index) every
+    performance. Their mean animation per expression is E[deformation | neutral, expression], the
+    best any model can predict from the neutral (``benchmarks/bench_oracle.py``)."""
+    out = []
+    for c in range(int(n)):
+        rng = np.random.default_rng([int(seed), int(identity.index), c])
+        style = random_style(rng)
+        var = None
+        if identity.variation is not None:
+            style.extremeness = float(rng.uniform(0.35, 1.0))
+            var = random_variation(rng)
+        out.append(Identity(name=f"Clone_{identity.index:03d}_{c:03d}", index=100000 + 1000 * int(identity.index) + c,
+                            shape=identity.shape, style=style, variation=var))
+    return out
+
+
 def _varied_context(template: FaceTemplate, identity: Identity, neutral: np.ndarray) -> dict | None:
     """What the "varied" performances of ``identity`` need (None for an easy identity)."""
     if identity.variation is None:
@@ -205,8 +224,9 @@ def synthesize_dataset(out_dir: str | os.PathLike, subjects: int = 12, seed: int
                        expressions: Sequence[str] | None = None, noise_mm: float = 0.1,
                        frames: int | None = None, rot_deg: float = 1.0, trans_mm: float = 3.0,
                        progress: Callable[[int, int, str], None] | None = None,
-                       variation: str = "varied") -> dict:
-    """Write a synthetic CoMA-layout dataset.
+                       variation: str = "varied", identities: Sequence[Identity] | None = None) -> dict:
+    """Write a synthetic CoMA-layout dataset (of ``subjects`` identities from ``seed``, or of the
+    given ``identities``, e.g. :func:`identity_clones`).
 
     Layout: ``<out_dir>/<subject>/<expression>/<expression>.<frame:06d>.ply`` (binary PLY,
     metres, frames from 000001) and ``<out_dir>/meta.json`` (format, seed, config, landmarks,
@@ -236,7 +256,7 @@ def synthesize_dataset(out_dir: str | os.PathLike, subjects: int = 12, seed: int
     model = _model(tpl)
     from ..mesh.io import write_mesh
 
-    ids = sample_identities(cfg.subjects, cfg.seed, cfg.variation)
+    ids = list(identities) if identities is not None else sample_identities(cfg.subjects, cfg.seed, cfg.variation)
     seq_meta = []
     total = len(ids) * len(cfg.expressions)
     done = 0
