@@ -51,14 +51,14 @@ def worker(args) -> dict:
         from animateme.threads import set_threads
 
         set_threads(None)
-    from animateme.generation import expression_signal, load_checkpoint, load_neutral, progression_curve, \
-        sample_deformations
+    from animateme.expression import animation_signal, progression_curve
+    from animateme.generation import load_checkpoint, load_neutral, sample_deformations
 
     model = load_checkpoint(None)
     neu, _ = load_neutral(None, model.template)
     w = np.zeros(len(model.classes), np.float32)
     w[0] = 1.0
-    sig = expression_signal(w, progression_curve("linear", args.frames), 1.0)
+    sig = animation_signal(w, progression_curve("linear", args.frames), 1.0)
 
     def run() -> float:
         t0 = time.perf_counter()

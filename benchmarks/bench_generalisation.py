@@ -32,7 +32,8 @@ import time
 import numpy as np
 import torch
 
-from animateme.data.prepare import PreparedDataset, expression_signal
+from animateme.data.prepare import PreparedDataset
+from animateme.expression import dataset_signal
 from animateme.evaluate.metrics import diversity
 from animateme.evaluate.run import bootstrap_ci, paired_ratio, training_mean_signal
 from animateme.generation import load_checkpoint, sample_deformations
@@ -62,7 +63,7 @@ def training_mean_signals(ds: PreparedDataset, scaling: str = "global") -> np.nd
     if scaling != "global":
         ext = np.ones_like(ext)
     c = ds.num_classes
-    return np.stack([expression_signal([k], prog[k][None], [ext[k]], c, "global")[0] for k in range(c)])
+    return np.stack([dataset_signal([k], prog[k][None], [ext[k]], c, "global")[0] for k in range(c)])
 
 
 def fit_shrinkage(ds: PreparedDataset, grid=np.round(np.arange(0.3, 1.001, 0.05), 2)) -> float:

@@ -1,8 +1,8 @@
 """The package dependency rule (docs/ARCHITECTURE.md "Layers") and the linter, checked on every run.
 
 Every import inside ``animateme`` (top level or inside a function) goes from a unit to a unit of
-the same or a lower layer; the one same-layer cycle that remains (generation <-> texture, issue
-#14) is listed explicitly, so a new one fails here.
+a lower layer, or of the same layer only where listed in SAME_LAYER_ALLOWED (no cycle between
+packages: the generation <-> texture one went with the expression signal's own module, #14).
 """
 from __future__ import annotations
 
@@ -19,18 +19,18 @@ PKG = ROOT / "src" / "animateme"
 
 LAYERS = [
     {"errors"},
-    {"utils", "threads"},
+    {"utils", "threads", "expression"},
     {"mesh", "diffusion", "nn"},
     {"export", "checkpoint"},
     {"data"},
     {"train"},
-    {"generation", "texture"},
+    {"texture"},
+    {"generation"},
     {"evaluate", "demo"},
     {"cli", "__main__", "__init__"},
 ]
 LAYER = {u: i for i, units in enumerate(LAYERS) for u in units}
-SAME_LAYER_ALLOWED = {("generation", "texture"), ("texture", "generation"), ("cli", "__init__"),
-                      ("__main__", "cli"), ("evaluate", "demo")}
+SAME_LAYER_ALLOWED = {("cli", "__init__"), ("__main__", "cli"), ("evaluate", "demo")}
 
 
 def imports() -> dict[str, set[str]]:

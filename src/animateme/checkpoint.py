@@ -35,6 +35,7 @@ import torch
 
 from .diffusion.schedule import DiffusionSchedule
 from .errors import AnimateMeError
+from .expression import class_signal
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy
 from .utils import load_torch_safe, resolve_device, save_torch_atomic
 
@@ -220,10 +221,7 @@ class LoadedModel:
             if expression not in self.classes:
                 raise AnimateMeError(f"expression: expected one of {self.classes}, found {expression!r}")
             expression = self.classes.index(expression)
-        p = torch.as_tensor(np.asarray(progression, dtype=np.float32)).reshape(-1)
-        s = torch.zeros(p.shape[0], len(self.classes))
-        s[:, int(expression)] = p * float(intensity)
-        return s
+        return torch.from_numpy(class_signal(int(expression), progression, intensity, len(self.classes)))
 
     @property
     def num_vertices(self) -> int:

@@ -9,7 +9,6 @@ same sampler and condition) and writes the textured outputs (``textured/frame_XX
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -22,9 +21,12 @@ import torch
 
 from .diffusion.samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
 from .errors import AnimateMeError
+# the expression signal lives in animateme.expression; these names stay importable from here
+from .expression import (NEUTRAL, PROGRESSIONS, animation_signal, parse_expression, parse_timeline,  # noqa: F401
+                         progression_curve, timeline_signal)
+from .expression import animation_signal as expression_signal  # noqa: F401  (the old name)
 from .utils import dumps_json, staged_dir
 
-PROGRESSIONS = ("linear", "ease-in-out")
 SHIPPED_MODEL = "animateme_synthetic.pt"
 # The paper branches at t_s = 400. Our deformations are normalised to unit variance, so at
 # t = 400 x_t still holds sqrt(alpha_bar_400) ~ 0.44 of frame 0's (neutral) deformation and the
@@ -81,194 +83,6 @@ def shipped_checkpoint() -> Path:
     if not p.exists():
         raise AnimateMeError(f"{p}: the shipped model is missing from this installation; pass --ckpt")
     return p
-
-
-def parse_expression(spec: str | Mapping[str, float], classes: Sequence[str]) -> np.ndarray:
-    """'high_smile' or 'high_smile=0.8,eyebrow=0.4' (or a dict) -> class weights float32 [M]."""
-    classes = list(classes)
-    if isinstance(spec, str):
-        items: dict[str, float] = {}
-        for part in [p.strip() for p in spec.split(",") if p.strip()]:
-            name, eq, w = part.partition("=")
-            name = name.strip()
-            if eq and not w.strip():
-                raise AnimateMeError(f"expression: expected a weight after '{name}=' (e.g. {name}=0.5), found nothing")
-            try:
-                val = float(w) if eq else 1.0
-            except ValueError:
-                raise AnimateMeError(f"expression: weight of {name!r} must be a number, found {w!r}") from None
-            if name in items:
-                raise AnimateMeError(f"expression: expected each class once, found {name!r} twice")
-            items[name] = val
-    else:
-        items = {}
-        for k, v in dict(spec).items():
-            try:
-                items[str(k)] = float(v)
-            except (TypeError, ValueError):
-                raise AnimateMeError(f"expression: weight of {str(k)!r} must be a number, found {v!r}") from None
-    if not items:
-        raise AnimateMeError(f"expression: expected one of {', '.join(classes)}, found nothing")
-    weights = np.zeros(len(classes), np.float32)
-    for name, w in items.items():
-        if name not in classes:
-            raise AnimateMeError(f"expression: unknown {name!r}; valid: {', '.join(classes)}")
-        if not (0.0 <= w <= 1.0) or not np.isfinite(w):
-            raise AnimateMeError(f"expression: weight of {name!r} must be in [0, 1], found {w}")
-        weights[classes.index(name)] = w
-    if not weights.any():
-        raise AnimateMeError(f"expression: expected at least one weight above 0, found all zero ({spec}); "
-                             "for no expression use --intensity 0")
-    return weights
-
-
-def progression_curve(spec: str | os.PathLike | Sequence[float] | np.ndarray, frames: int) -> np.ndarray:
-    """The progression p_i in [0, 1] of K frames, float32 [K].
-
-    'linear' (p = i / (K-1)), 'ease-in-out' (smoothstep), a text/CSV/.npy file of values, or an
-    array. Values of another length are resampled linearly to K frames.
-    """
-    if isinstance(spec, str) and spec in PROGRESSIONS:
-        u = np.linspace(0.0, 1.0, frames)
-        p = u if spec == "linear" else u * u * (3.0 - 2.0 * u)
-        return p.astype(np.float32)
-    if isinstance(spec, (str, os.PathLike)):
-        path = Path(spec)
-        if not path.exists():
-            raise AnimateMeError(f"progression: expected {', '.join(PROGRESSIONS)} or a file, found {str(spec)!r}")
-        try:
-            values = np.load(path, allow_pickle=False) if path.suffix == ".npy" else \
-                np.loadtxt(path, delimiter="," if path.suffix == ".csv" else None, dtype=np.float64)
-        except Exception as exc:  # noqa: BLE001
-            raise AnimateMeError(f"{path}: cannot read progression values ({exc})") from None
-        source = str(path)
-    else:
-        values, source = spec, "progression"
-    values = np.asarray(values, np.float64).reshape(-1)
-    if values.size < 2 or not np.all(np.isfinite(values)):
-        raise AnimateMeError(f"{source}: expected at least 2 finite progression values, found {values.size}")
-    if values.min() < 0 or values.max() > 1:
-        raise AnimateMeError(f"{source}: progression values must be in [0, 1], found [{values.min():.3g}, {values.max():.3g}]")
-    if values.size != frames:
-        values = np.interp(np.linspace(0, 1, frames), np.linspace(0, 1, values.size), values)
-    return values.astype(np.float32)
-
-
-NEUTRAL = "neutral"
-
-
-def _timeline_items(spec) -> tuple[list, str]:
-    """The raw (frame, expression) pairs of a timeline spec and its source name."""
-    def _is_file(x: str) -> bool:
-        try:
-            return Path(x).is_file()
-        except (OSError, ValueError):
-            return False
-
-    if isinstance(spec, os.PathLike) or (isinstance(spec, str) and (":" not in spec or _is_file(spec))):
-        path = Path(spec)
-        if not path.is_file():
-            raise AnimateMeError(f"timeline: expected 'FRAME:EXPRESSION, ...' or a file, found {str(spec)!r}")
-        try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise AnimateMeError(f"{path}: cannot read the timeline ({exc})") from None
-        if text.lstrip().startswith("["):
-            try:
-                items = json.loads(text)
-            except json.JSONDecodeError as exc:
-                raise AnimateMeError(f"{path}: expected a JSON list of [frame, expression], found invalid JSON "
-                                     f"({exc.msg} at line {exc.lineno})") from None
-            return list(items) if isinstance(items, list) else [items], str(path)
-        lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
-        spec, source = ",".join(ln for ln in lines if ln), str(path)
-    else:
-        source = "timeline"
-    if isinstance(spec, str):
-        items: list = []
-        for part in (p.strip() for p in spec.replace(";", ",").split(",")):
-            if not part:
-                continue
-            if ":" in part:
-                frame, _, expr = part.partition(":")
-                items.append([frame.strip(), expr.strip()])
-            elif items:            # 'high_smile=0.8,eyebrow=0.4': a mix continues the key
-                items[-1][1] += "," + part
-            else:
-                raise AnimateMeError(f"{source}: expected FRAME:EXPRESSION, found {part!r}")
-        return items, source
-    try:
-        return list(spec), source
-    except TypeError:
-        raise AnimateMeError(f"timeline: expected a string, a file or a list of (frame, expression), "
-                             f"found {type(spec).__name__}") from None
-
-
-def parse_timeline(spec, classes: Sequence[str]) -> list[tuple[int, np.ndarray]]:
-    """Key frames of an expression timeline: [(frame, class weights float32 [M]), ...].
-
-    ``spec``: ``"0:neutral, 15:high_smile=1, 35:high_smile=1, 50:mouth_open=0.8, 70:neutral"``
-    (a key's expression is ``neutral``, a class, or a weighted mix ``high_smile=0.8+eyebrow=0.4`` /
-    ``high_smile=0.8,eyebrow=0.4``, as ``--expression``); a file of that text (one key per line
-    allowed, ``#`` comments) or of a JSON list ``[[0, "neutral"], [15, {"high_smile": 1}], ...]``;
-    or a Python list of ``(frame, expression)`` with expression a string or a dict. Frames are
-    integers, the first 0, strictly increasing; the animation has last frame + 1 frames.
-    """
-    items, source = _timeline_items(spec)
-    keys: list[tuple[int, np.ndarray]] = []
-    for i, item in enumerate(items):
-        try:
-            frame, expr = item
-        except (TypeError, ValueError):
-            raise AnimateMeError(f"{source}: key {i}: expected (frame, expression), found {item!r}") from None
-        try:
-            f = float(frame)
-        except (TypeError, ValueError):
-            raise AnimateMeError(f"{source}: key {i}: frame must be an integer, found {frame!r}") from None
-        if not f.is_integer() or f < 0:
-            raise AnimateMeError(f"{source}: key {i}: frame must be an integer >= 0, found {frame!r}")
-        if isinstance(expr, str) and expr.strip().lower() in (NEUTRAL, ""):
-            w = np.zeros(len(classes), np.float32)
-        else:
-            if isinstance(expr, str):
-                expr = expr.replace("+", ",")
-            try:
-                w = parse_expression(expr, classes)
-            except AnimateMeError as exc:
-                raise AnimateMeError(f"{source}: key {i} (frame {int(f)}): {exc}") from None
-        keys.append((int(f), w))
-    if len(keys) < 2:
-        raise AnimateMeError(f"{source}: expected at least 2 keys (FRAME:EXPRESSION), found {len(keys)}")
-    frames = [k for k, _ in keys]
-    if frames[0] != 0:
-        raise AnimateMeError(f"{source}: expected the first key at frame 0, found {frames[0]}")
-    bad = [b for a, b in zip(frames, frames[1:]) if b <= a]
-    if bad:
-        raise AnimateMeError(f"{source}: expected strictly increasing frames, found {frames}")
-    if frames[-1] + 1 > 1000:
-        raise AnimateMeError(f"{source}: expected at most 1000 frames, found {frames[-1] + 1}")
-    return keys
-
-
-def timeline_signal(keys: Sequence[tuple[int, np.ndarray]], intensity: float = 1.0) -> np.ndarray:
-    """The expression signal float32 [K, M] of timeline keys (:func:`parse_timeline`): at a key,
-    the key's class weights x intensity (a mix is a weighted sum of one-hot classes); between two
-    keys, a smoothstep blend of the two (zero speed at every key, so rises, holds and changes join
-    without a kink). K = last key frame + 1."""
-    frames = np.array([k for k, _ in keys], np.float64)
-    w = np.stack([np.asarray(v, np.float64) for _, v in keys])
-    K = int(frames[-1]) + 1
-    t = np.arange(K, dtype=np.float64)
-    j = np.clip(np.searchsorted(frames, t, side="right") - 1, 0, len(frames) - 2)
-    u = (t - frames[j]) / (frames[j + 1] - frames[j])
-    s = u * u * (3.0 - 2.0 * u)
-    sig = w[j] * (1.0 - s)[:, None] + w[j + 1] * s[:, None]
-    return (sig * float(intensity)).astype(np.float32)
-
-
-def expression_signal(weights: np.ndarray, progression: np.ndarray, intensity: float) -> np.ndarray:
-    """e_i = weights (the one-hot class, or a mix) * p_i * intensity: float32 [K, M]."""
-    return (progression[:, None] * weights[None, :] * float(intensity)).astype(np.float32)
 
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -652,7 +466,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             expression = "high_smile" if "high_smile" in model.classes else model.classes[0]
         weights = parse_expression(expression, model.classes)
         prog = progression_curve(progression, frames)
-        signal = expression_signal(weights, prog, intensity)
+        signal = animation_signal(weights, prog, intensity)
     neu, neutral_source = load_neutral(neutral, model.template, subject=subject, data=data,
                                        builtin_seed=builtin_seed, units=units)
     tex = _prepare_texture(texture_checkpoint, neutral_texture, neu, model, device) if texture else None

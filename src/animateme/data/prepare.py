@@ -57,12 +57,13 @@ import numpy as np
 from ..utils import dumps_json
 
 from ..errors import AnimateMeError
+from ..expression import dataset_signal, ordered_classes
+from ..expression import dataset_signal as expression_signal  # noqa: F401  (the old name)
 from ..utils import from_known_fields, save_npz_atomic, write_json_atomic
 from .align import align_sequence, weighted_kabsch
 
 FORMAT_NAME = "animateme.prepared"
 FORMAT_VERSION = 1
-SCALINGS = ("global", "local")
 SMOOTHINGS = ("gaussian", "savgol", "none")
 
 
@@ -506,20 +507,6 @@ _ARRAY_KEYS = ("neutral", "deformations", "progression", "extremeness", "label",
 _REQUIRED_KEYS = ("format", "format_version", "config_json", "stats_json") + _ARRAY_KEYS
 
 
-def expression_signal(label, progression, extremeness, num_classes: int, scaling: str = "global") -> np.ndarray:
-    """The paper's e_i for every frame, float32 [A,K,M]: onehot(label [A]) * progression [A,K], times
-    the per-animation extremeness [A] for ``scaling="global"`` and without it for ``"local"``."""
-    if scaling not in SCALINGS:
-        raise AnimateMeError(f"scaling: expected 'global' or 'local', found {scaling!r}")
-    label = np.asarray(label, dtype=np.int64).reshape(-1)
-    onehot = np.zeros((label.shape[0], int(num_classes)), dtype=np.float32)
-    onehot[np.arange(label.shape[0]), label] = 1.0
-    amp = np.asarray(progression, dtype=np.float32)
-    if scaling == "global":
-        amp = amp * np.asarray(extremeness, dtype=np.float32).reshape(-1)[:, None]
-    return (onehot[:, None, :] * amp[:, :, None]).astype(np.float32)
-
-
 @dataclass(eq=False)
 class PreparedDataset:
     """Prepared animations, A of them, each K frames of N vertices (metres).
@@ -612,7 +599,7 @@ class PreparedDataset:
         ``scaling="global"`` multiplies by the per-class extremeness (paper's global scaling);
         ``"local"`` leaves it out, so every animation reaches 1 at its apex.
         """
-        return expression_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
+        return dataset_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
 
     # -- persistence
     @staticmethod
@@ -760,14 +747,10 @@ def _json_default(o: Any) -> Any:
 # ----------------------------------------------------------------------------- the pipeline
 
 def _ordered_classes(raw: Any, present: set[str]) -> list[str]:
-    order = list(getattr(raw, "expressions", None) or [])
-    try:
-        from . import EXPRESSIONS  # CoMA order, when the package defines it
-        order += [e for e in EXPRESSIONS if e not in order]
-    except ImportError:
-        pass
-    out = [e for e in order if e in present]
-    return out + sorted(present - set(out))
+    """The dataset's own class order, then CoMA's, then the rest sorted."""
+    from . import EXPRESSIONS
+
+    return ordered_classes(present, list(getattr(raw, "expressions", None) or []) + list(EXPRESSIONS))
 
 
 def _ordered_subjects(raw: Any, seqs: Sequence[Any]) -> list[str]:

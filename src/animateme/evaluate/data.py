@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import AnimateMeError
+from ..expression import class_signal, dataset_signal
 
 __all__ = ["EvalData", "as_eval_data", "load_eval_data"]
 
@@ -93,16 +94,11 @@ class EvalData:
     def expression_signal(self, scaling: str = "global") -> np.ndarray:
         """float32 [A,K,M]: onehot(class) * progression * extremeness ("global") or without the
         extremeness ("local"), as in the paper's e_i."""
-        from ..data.prepare import expression_signal
-
-        return expression_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
+        return dataset_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
 
     def signal_for(self, label: int, progression, intensity: float) -> np.ndarray:
         """float32 [K,M]: the expression signal for one requested animation."""
-        p = np.asarray(progression, dtype=np.float32).reshape(-1)
-        s = np.zeros((p.shape[0], self.num_classes), dtype=np.float32)
-        s[:, int(label)] = p * float(intensity)
-        return s
+        return class_signal(label, progression, intensity, self.num_classes)
 
     def to_prepared(self):
         """A :class:`animateme.data.prepare.PreparedDataset` with these arrays (needs a template)."""

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..diffusion.samplers import FEW_STEP_SAMPLERS
 from ..errors import AnimateMeError
+from ..expression import reorder_classes
 
 __all__ = ["evaluate_texture", "load_eval_texture_data", "DEFAULT_SAMPLER", "DEFAULT_STEPS"]
 
@@ -48,13 +49,6 @@ def load_eval_texture_data(model, data_root, texture_root=None):
         raise AnimateMeError(f"{root}: expected the texture model's expression classes, found also "
                              f"{', '.join(missing)}")
     return td
-
-
-def _reorder(x: np.ndarray, src, dst) -> np.ndarray:
-    out = np.zeros(x.shape[:-1] + (len(dst),), np.float32)
-    for i, c in enumerate(src):
-        out[..., list(dst).index(c)] = x[..., i]
-    return out
 
 
 def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, sampler: str = DEFAULT_SAMPLER,
@@ -92,8 +86,8 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
         raise AnimateMeError("texture data: expected held-out animations, found none")
     gt = td.textures[te]                                              # [A,K,H,W,3]
     A, K = gt.shape[:2]
-    sig = _reorder(td.signal[te], td.classes, model.classes)
-    lab = _reorder(td.label[te], td.classes, model.classes)
+    sig = reorder_classes(td.signal[te], td.classes, model.classes)
+    lab = reorder_classes(td.label[te], td.classes, model.classes)
     used = UVRaster(model.layout, model.size).covered                 # face + mouth interior
     preds = np.empty((A, samples) + gt.shape[1:], np.uint8)
     t0 = time.perf_counter()

@@ -21,6 +21,7 @@ import torch
 
 from ..diffusion.samplers import DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
 from ..errors import AnimateMeError
+from ..expression import animation_signal, parse_expression, progression_curve, reorder_classes
 
 __all__ = ["TexturedResult", "sample_textures", "generate_textured", "write_textured_outputs",
            "label_from_signal", "load_neutral_texture", "default_texture_branch_step", "TEXTURE_BRANCH_STEP"]
@@ -189,25 +190,9 @@ def load_neutral_texture(spec, size: int, neutral_vertices=None, faces=None, lay
 
 
 def _signal_for(model, expression, intensity, progression, frames):
-    from ..generation import expression_signal, parse_expression, progression_curve
-
     weights = parse_expression(expression, model.classes)
     prog = progression_curve(progression, frames)
-    return expression_signal(weights, prog, intensity), weights
-
-
-def _reorder_signal(signal: np.ndarray, src_classes, dst_classes) -> np.ndarray:
-    src, dst = list(src_classes), list(dst_classes)
-    if src == dst:
-        return signal
-    missing = [c for c in src if c not in dst]
-    if missing:
-        raise AnimateMeError(f"expression classes: the texture model lacks {', '.join(missing)} "
-                             f"(it knows {', '.join(dst)})")
-    out = np.zeros(signal.shape[:-1] + (len(dst),), np.float32)
-    for i, c in enumerate(src):
-        out[..., dst.index(c)] = signal[..., i]
-    return out
+    return animation_signal(weights, prog, intensity), weights
 
 
 def generate_textured(animation=None, faces=None, neutral_texture=None, *, checkpoint=None,
@@ -259,7 +244,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
         faces = np.asarray(animation.faces, np.int64)
         meta_geo = dict(getattr(animation, "metadata", {}) or {})
         if signal is None and getattr(animation, "signal", None) is not None:
-            signal = _reorder_signal(np.asarray(animation.signal, np.float32),
+            signal = reorder_classes(np.asarray(animation.signal, np.float32),
                                      meta_geo.get("classes", model.classes), model.classes)
     else:
         anims = np.asarray(animation, np.float32)

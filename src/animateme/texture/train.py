@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from ..errors import AnimateMeError
+from ..expression import dataset_signal, ordered_classes
 from ..utils import dumps_json, from_known_fields
 
 __all__ = ["TextureTrainConfig", "TextureData", "load_texture_data", "train_texture", "train_denoiser"]
@@ -212,12 +213,9 @@ def load_texture_data(data_root, config: TextureTrainConfig | None = None, textu
     pcfg = PrepareConfig(frames=int(config.frames), align=bool(config.align),
                          test_subjects=config.test_subjects, test_fraction=float(config.test_fraction),
                          seed=int(config.seed))
-    try:
-        from ..data import EXPRESSIONS as ORDER  # CoMA order when defined
-    except ImportError:  # pragma: no cover
-        ORDER = []
-    present = sorted({s.expression for s in raw.sequences})
-    classes = [e for e in ORDER if e in present] + [e for e in present if e not in ORDER]
+    from ..data import EXPRESSIONS
+
+    classes = ordered_classes({s.expression for s in raw.sequences}, EXPRESSIONS)  # CoMA order, then sorted
     subjects = sorted({s.subject for s in raw.sequences})
     test = set(split_subjects(subjects, pcfg.test_subjects, pcfg.test_fraction, pcfg.seed))
     K = int(config.frames)
@@ -265,8 +263,7 @@ def load_texture_data(data_root, config: TextureTrainConfig | None = None, textu
     ext = class_extremeness(np.asarray(mags), lab)
     prog = np.stack(prog)
     onehot = np.eye(len(classes), dtype=np.float32)[lab]
-    scale = ext if config.scaling == "global" else np.ones_like(ext)
-    signal = (onehot[:, None, :] * prog[:, :, None] * scale[:, None, None]).astype(np.float32)
+    signal = dataset_signal(lab, prog, ext, len(classes), config.scaling)
     is_test = np.asarray(is_test, bool)
     if (~is_test).sum() == 0:
         raise AnimateMeError("test_subjects: expected at least one training animation, found none")

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from ...errors import AnimateMeError
+from ...expression import class_signal
 from ...utils import from_known_fields, resolve_device
 from ..data import EvalData, as_eval_data
 from .common import (Baseline, SpiralDecoder, SpiralEncoder, blob_array, check_template, module_state,
@@ -87,9 +88,7 @@ class LSTMBaseline(Baseline):
     @torch.no_grad()
     def generate(self, neutral, label, progression, intensity, n_samples=1, seed=0) -> np.ndarray:
         """Deformations float32 [n_samples,K,N,3] (identical copies: deterministic)."""
-        p = np.asarray(progression, dtype=np.float32).reshape(-1)
-        sig = np.zeros((1, p.shape[0], len(self.classes)), np.float32)
-        sig[0, :, int(label)] = p * float(intensity)
+        sig = class_signal(label, progression, intensity, len(self.classes))[None]
         self.seq.eval(); self.decoder.eval()
         z = self.seq(torch.from_numpy(sig).to(self.device))[0]  # [K,latent]
         d = self.decoder(z).cpu().numpy() * self.scale  # [K,N,3]

@@ -1,0 +1,95 @@
+"""The sampling settings, validated in one place (issue #14).
+
+:class:`SamplingSettings` is what geometry and texture sampling take: the sampler (noise plan x
+trajectory, see :mod:`animateme.diffusion.samplers`), its number of network calls, the branch step
+t_s, eta and the temperature. The object checks what it can on its own when built
+(:meth:`SamplingSettings.__post_init__`) and what depends on the model's schedule in
+:meth:`SamplingSettings.for_schedule`; every failure is one :class:`animateme.errors.AnimateMeError`
+naming the flag. The public functions (``animateme.generate``, ``generate_textured``, the CLI) keep
+their loose keyword arguments and build one of these.
+
+The branch step is relative to the schedule: ``branch_step=None`` means the caller's default for a
+schedule of T steps -- T for the geometry (every frame from the shared initial noise), 0.8 T for
+textures (``texture.generate.default_texture_branch_step``) -- so a model with a 50-step schedule
+gets 50 / 40, not an absolute 1000 / 800 it does not have.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+from ..errors import AnimateMeError
+from .samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS
+
+__all__ = ["SamplingSettings", "check_temperature"]
+
+
+def check_temperature(temperature: float, flag: str = "temperature") -> float:
+    """A sampling temperature in [0, 2] as float, else a one-line user error naming ``flag``."""
+    try:
+        t = float(temperature)
+    except (TypeError, ValueError):
+        raise AnimateMeError(f"{flag}: expected a value in [0, 2], found {temperature!r}") from None
+    if not 0.0 <= t <= 2.0:
+        raise AnimateMeError(f"{flag}: expected a value in [0, 2], found {temperature:g}")
+    return t
+
+
+@dataclass(frozen=True)
+class SamplingSettings:
+    """How to sample: ``sampler`` (one of ``SAMPLERS``), ``steps`` (network calls of a few-step
+    sampler; None = its ``DEFAULT_STEPS``; the others run all T), ``branch_step`` (t_s; None = the
+    caller's default for the schedule, see the module docstring), ``eta`` (DDIM stochasticity,
+    [0, 1]), ``temperature`` (noise scale, [0, 2])."""
+
+    sampler: str = DEFAULT_SAMPLER
+    steps: int | None = None
+    branch_step: int | None = None
+    eta: float = 0.0
+    temperature: float = 1.0
+
+    def __post_init__(self):
+        from ..utils import check_number
+
+        if self.sampler not in SAMPLERS:
+            raise AnimateMeError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {self.sampler!r}")
+        if self.steps is not None:
+            object.__setattr__(self, "steps", check_number(self.steps, "steps", 1, None, integer=True))
+        if self.branch_step is not None:
+            b = self.branch_step
+            if isinstance(b, bool) or not float(b).is_integer() or int(b) < 0:
+                raise AnimateMeError(f"branch-step: expected an integer >= 0, found {b}")
+            object.__setattr__(self, "branch_step", int(b))
+        object.__setattr__(self, "eta", check_number(self.eta, "eta", 0.0, 1.0))
+        object.__setattr__(self, "temperature", check_temperature(self.temperature))
+
+    def for_schedule(self, num_steps: int, default_branch_step: int | None = None) -> "SamplingSettings":
+        """These settings checked against a schedule of T = ``num_steps`` steps, with the branch step
+        resolved (None -> ``default_branch_step``, itself None = T). Raises AnimateMeError."""
+        T = int(num_steps)
+        b = self.branch_step
+        if b is None:
+            b = T if default_branch_step is None else int(default_branch_step)
+        if not 0 <= b <= T:
+            raise AnimateMeError(f"branch-step: expected 0..{T}, found {b}")
+        if self.steps is not None and self.sampler not in FEW_STEP_SAMPLERS and self.steps != T:
+            raise AnimateMeError(f"steps: the {self.sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
+        if self.steps is not None and not 1 <= self.steps <= T:
+            raise AnimateMeError(f"steps: expected 1..{T}, found {self.steps}")
+        return replace(self, branch_step=b)
+
+    def network_steps(self, num_steps: int) -> int:
+        """Trajectory length: ``steps`` (or the sampler's default) of a few-step sampler, else T."""
+        if self.sampler in FEW_STEP_SAMPLERS:
+            return int(self.steps or DEFAULT_STEPS[self.sampler])
+        return int(num_steps)
+
+    def sample_kwargs(self) -> dict:
+        """The keyword arguments of :func:`animateme.diffusion.samplers.sample` (after
+        :meth:`for_schedule`, so ``branch_step`` is an int)."""
+        if self.branch_step is None:
+            raise AnimateMeError("branch-step: resolve the settings for the model's schedule first (for_schedule)")
+        return asdict(self)
+
+    def replace(self, **changes) -> "SamplingSettings":
+        """A copy with ``changes`` (validated again)."""
+        return replace(self, **changes)
