@@ -138,7 +138,8 @@ def main() -> None:
     for name, kw in (("consistent", {}), ("ddim", {"steps": 50})):
         st = SamplerStats()
         sig = torch.zeros(1, k, 12)
-        sample(lambda x, t, c: torch.zeros_like(x), {"signal": sig}, (4, 3), sampler=name, seed=0, stats=st, **kw)
+        sample(lambda x, t, c: torch.zeros_like(x), {"signal": sig}, (4, 3), sampler=name, seed=0, stats=st,
+               branch_step=400, **kw)
         evals[name] = st.frame_evaluations
     den = Denoiser(tpl, DenoiserConfig()).eval()
     b = 16 if args.quick else 32

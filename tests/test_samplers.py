@@ -2,7 +2,15 @@
 import pytest
 import torch
 
-from animateme.diffusion import DiffusionSchedule, SamplerStats, ddim_timesteps, sample
+from animateme.diffusion import DiffusionSchedule, SamplerStats, ddim_timesteps
+from animateme.diffusion import sample as _sample
+from animateme.errors import AnimateMeError
+
+
+def sample(*args, branch_step=400, **kw):
+    """These tests were written at the paper's t_s = 400 (of T = 1000); ``sample``'s own default is
+    None = T (every frame from the shared initial noise, as generate's)."""
+    return _sample(*args, branch_step=branch_step, **kw)
 
 N = 7
 FRAME = (N, 3)
@@ -146,14 +154,20 @@ def test_temperature_zero_is_one_deterministic_take():
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="temperature"):
+    with pytest.raises(AnimateMeError, match="temperature"):
         sample(mock_eps, signals(1, 2), FRAME, temperature=-0.1)
-    with pytest.raises(ValueError, match="sampler"):
+    with pytest.raises(AnimateMeError, match="sampler"):
         sample(mock_eps, signals(1, 2), FRAME, sampler="nope")
-    with pytest.raises(ValueError, match="steps"):
+    with pytest.raises(AnimateMeError, match="steps"):
         sample(mock_eps, signals(1, 2), FRAME, steps=50)
-    with pytest.raises(ValueError, match="branch_step"):
+    with pytest.raises(AnimateMeError, match="branch-step"):
         sample(mock_eps, signals(1, 2), FRAME, branch_step=2000)
+    with pytest.raises(AnimateMeError, match="eta"):
+        sample(mock_eps, signals(1, 2), FRAME, sampler="ddim", eta=1.5)
+    # None = T: no shared trunk, one batched chain of all frames (T calls)
+    st = SamplerStats()
+    _sample(mock_eps, signals(1, 3), FRAME, schedule=DiffusionSchedule(num_steps=50), stats=st)
+    assert st.network_calls == 50 and st.frame_evaluations == 3 * 50
 
 
 # ----------------------------------------------------------------------------- one chain at t_s = T

@@ -19,7 +19,8 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from .diffusion.samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
+from .diffusion.samplers import DEFAULT_SAMPLER, SamplerStats, sample
+from .diffusion.settings import SamplingSettings, check_temperature  # noqa: F401  (check_temperature: re-export)
 from .errors import AnimateMeError
 # the expression signal lives in animateme.expression; these names stay importable from here
 from .expression import (NEUTRAL, PROGRESSIONS, animation_signal, parse_expression, parse_timeline,  # noqa: F401
@@ -268,40 +269,26 @@ def load_checkpoint(checkpoint=None, device=None):
 
 # ----------------------------------------------------------------------------- sampling
 
-def check_temperature(temperature: float, flag: str = "temperature") -> float:
-    """A sampling temperature in [0, 2] as float, else a one-line user error naming ``flag``."""
-    try:
-        t = float(temperature)
-    except (TypeError, ValueError):
-        raise AnimateMeError(f"{flag}: expected a value in [0, 2], found {temperature!r}") from None
-    if not 0.0 <= t <= 2.0:
-        raise AnimateMeError(f"{flag}: expected a value in [0, 2], found {temperature:g}")
-    return t
-
-
 def resolve_branch_step(model, branch_step: int | None) -> int:
     """The branch step t_s to use: ``None`` = the model's T (every frame from the shared initial noise)."""
-    T = model.schedule.num_steps
-    if branch_step is None:
-        return T
-    if not 0 <= int(branch_step) <= T:
-        raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
-    return int(branch_step)
+    return SamplingSettings(branch_step=branch_step).for_schedule(model.schedule.num_steps).branch_step
 
 
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
                         sampler: str = "consistent", steps: int | None = None,
                         branch_step: int | None = DEFAULT_BRANCH_STEP, eta: float = 0.0, temperature: float = 1.0,
                         sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None,
-                        progress=None) -> np.ndarray:
+                        progress=None, settings: SamplingSettings | None = None) -> np.ndarray:
     """Batched sampling: deformations float32 [S, K, N, 3] metres.
 
     ``neutral`` is [N, 3] (shared) or [S, N, 3] (one per sample); ``signal`` is [K, M] (shared) or
     [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``. ``progress``:
-    the sampler's ``progress(network calls done, total)`` callback.
+    the sampler's ``progress(network calls done, total)`` callback. ``settings``: a
+    :class:`SamplingSettings` instead of sampler / steps / branch_step / eta / temperature.
     """
-    if sampler not in SAMPLERS:
-        raise AnimateMeError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
+    if settings is None:
+        settings = SamplingSettings(sampler, steps, branch_step, eta, temperature)
+    settings = settings.for_schedule(model.schedule.num_steps)
     dev = model.device
     neu = model.normalise_neutral(np.asarray(neutral, np.float32)).to(dev)
     sig = torch.as_tensor(np.asarray(signal, np.float32), device=dev)
@@ -311,16 +298,6 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
         sig = sig.expand(samples, *sig.shape)
     cond = {"signal": sig.contiguous(), "neutral": neu[:, None].contiguous()}
     frame_shape = tuple(neu.shape[1:])
-    T = model.schedule.num_steps
-    branch_step = resolve_branch_step(model, branch_step)
-    if steps is not None and sampler not in FEW_STEP_SAMPLERS and steps != T:
-        raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
-    if steps is not None and not 1 <= steps <= T:
-        raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
-    temperature = check_temperature(temperature)
-    from .utils import check_number
-
-    eta = check_number(eta, "eta", 0.0, 1.0)
     with torch.inference_mode():
         net = getattr(model, "model", None)
         if hasattr(net, "prepare_neutral"):
@@ -338,8 +315,7 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
             def eps_fn(x, t, c):
                 return model.eps(x, t, c["signal"], c["neutral"])
 
-        x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
-                   branch_step=branch_step, steps=steps, eta=eta, temperature=temperature,
+        x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, seed=seed, **settings.sample_kwargs(),
                    sample_ids=sample_ids, device=dev,
                    max_batch=max_batch, stats=stats, progress=progress)
         d = model.denormalise(x)
@@ -434,8 +410,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     intensity = check_number(intensity, "intensity", 0.0, 1.0)
     samples = check_number(samples, "samples", 1, 10000, integer=True)
     seed = check_number(seed, "seed", 0, None, integer=True)
-    eta = check_number(eta, "eta", 0.0, 1.0)
-    check_temperature(temperature)
+    settings = SamplingSettings(sampler, steps, branch_step, eta, temperature)  # every sampling check
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
     formats = check_formats(formats)
     fps = check_fps(fps)
@@ -450,7 +425,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     if not hasattr(checkpoint, "model"):
         resolve_device(device)
     model = load_checkpoint(checkpoint, device)
-    branch_step = resolve_branch_step(model, branch_step)
+    geo = settings.for_schedule(model.schedule.num_steps)  # branch step None -> the model's T
     keys = None
     if timeline is not None:
         keys = parse_timeline(timeline, model.classes)
@@ -470,13 +445,17 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     neu, neutral_source = load_neutral(neutral, model.template, subject=subject, data=data,
                                        builtin_seed=builtin_seed, units=units)
     tex = _prepare_texture(texture_checkpoint, neutral_texture, neu, model, device) if texture else None
+    if tex is not None:  # the same sampler, steps and eta; its own branch step; no temperature (as before)
+        from .texture.generate import default_texture_branch_step
+
+        tex_settings = settings.replace(branch_step=texture_branch_step, temperature=1.0).for_schedule(
+            tex[0].schedule.num_steps, default_texture_branch_step(tex[0]))
     R, _, angle = rigid_fit(neu, model.template.vertices)
     aligned = angle > ALIGN_MIN_DEG
     neu_model = (neu.astype(np.float64) @ R.T).astype(np.float32) if aligned else neu
     stats = SamplerStats()
     t0 = time.perf_counter()
-    d = sample_deformations(model, neu_model, signal, samples=samples, seed=seed, sampler=sampler, steps=steps,
-                            branch_step=branch_step, eta=eta, temperature=temperature, stats=stats,
+    d = sample_deformations(model, neu_model, signal, samples=samples, seed=seed, settings=geo, stats=stats,
                             progress=_stage(progress, "sampling"))
     elapsed = time.perf_counter() - t0
     if not np.all(np.isfinite(d)):
@@ -494,9 +473,9 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         **({"timeline": [[int(k), {c: float(w) for c, w in zip(model.classes, v) if w > 0}] for k, v in keys]}
            if keys is not None else {}),
         "fps": fps, "formats": list(formats) if out is not None else [], "quantized_glb": bool(quantize),
-        "samples": int(samples), "seed": int(seed), "sampler": sampler,
-        "steps": (steps or DEFAULT_STEPS[sampler]) if sampler in FEW_STEP_SAMPLERS else model.schedule.num_steps,
-        "branch_step": int(branch_step), "eta": float(eta), "temperature": float(temperature),
+        "samples": int(samples), "seed": int(seed), "sampler": geo.sampler,
+        "steps": geo.network_steps(model.schedule.num_steps),
+        "branch_step": int(geo.branch_step), "eta": float(geo.eta), "temperature": float(geo.temperature),
         "neutral": neutral_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         (SHIPPED_MODEL if checkpoint is None else "object"),
@@ -507,12 +486,10 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     }
     res = GenerationResult(anims, d, neu, np.asarray(model.template.faces, np.int64), signal, metadata)
     if tex is not None:
-        from .texture.generate import default_texture_branch_step, generate_textured
+        from .texture.generate import generate_textured
 
         tm, nt_img, nt_source, tex_ckpt = tex
-        res.texture = generate_textured(res, neutral_texture=nt_img, checkpoint=tm, seed=seed, sampler=sampler,
-                                        steps=steps, eta=eta, branch_step=default_texture_branch_step(tm)
-                                        if texture_branch_step is None else int(texture_branch_step),
+        res.texture = generate_textured(res, neutral_texture=nt_img, checkpoint=tm, seed=seed, settings=tex_settings,
                                         progress=_stage(progress, "texture sampling"))
         res.texture.metadata.update(neutral_texture=nt_source, checkpoint=tex_ckpt)
         metadata["texture"] = {k: res.texture.metadata[k] for k in (

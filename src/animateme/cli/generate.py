@@ -78,7 +78,7 @@ def register(app: typer.Typer) -> None:
         neutral_texture: Optional[Path] = typer.Option(None, "--neutral-texture",
                                                        help="Neutral UV texture image (PNG/JPEG) instead of --skin."),
         texture_branch_step: Optional[int] = typer.Option(None, "--texture-branch-step",
-                                                          help="Texture branch step t_s (default 800)."),
+                                                          help="Texture branch step t_s (default 0.8 T: 800 of 1000)."),
         units: str = typer.Option("m", "--units", help="Units of the neutral mesh: m | cm | mm (outputs are "
                                   "in metres)."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder whole "

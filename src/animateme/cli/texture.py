@@ -109,7 +109,8 @@ def register(app: typer.Typer) -> None:
         sampler: str = typer.Option("consistent", help="consistent | ddim | dpm++2m | dpm++2m-sde | unipc | "
                                                         "independent | shared."),
         steps: Optional[int] = typer.Option(None, help="Network calls of ddim / dpm++2m(-sde) / unipc."),
-        branch_step: int = typer.Option(800, help="Texture branch step t_s of consistent noise sampling."),
+        branch_step: Optional[int] = typer.Option(None, help="Texture branch step t_s of consistent noise sampling "
+                                                             "(default 0.8 T: 800 of the shipped model's 1000)."),
         geometry_branch_step: Optional[int] = typer.Option(
             None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generation.DEFAULT_BRANCH_STEP)."),
         seed: int = typer.Option(0, help="Noise seed."),

@@ -73,6 +73,7 @@ from typing import Callable, Mapping
 import numpy as np
 import torch
 
+from ..errors import AnimateMeError
 from .schedule import DiffusionSchedule
 
 EpsFn = Callable[[torch.Tensor, torch.Tensor, Mapping[str, torch.Tensor]], torch.Tensor]
@@ -362,7 +363,7 @@ def sample(
     schedule: DiffusionSchedule | None = None,
     sampler: str = "consistent",
     seed: int = 0,
-    branch_step: int = 400,
+    branch_step: int | None = None,
     steps: int | None = None,
     eta: float = 0.0,
     temperature: float = 1.0,
@@ -385,7 +386,8 @@ def sample(
         frame_shape: the shape of one frame, e.g. (N, 3).
         sampler: one of ``SAMPLERS``.
         seed: noise seed; sample s of a call with ``seed`` always gets the same noise.
-        branch_step: t_s, the number of final steps that frames 1..K-1 are denoised over.
+        branch_step: t_s, the number of final steps that frames 1..K-1 are denoised over (None = T:
+            every frame from the shared initial noise; the paper's setting is 400 of 1000).
         steps: network calls of a few-step sampler (``ddim`` default 50, ``dpm++2m`` / ``unipc``
             default 20); the other samplers run all T steps.
         eta: DDIM stochasticity (0 deterministic, 1 DDPM-like).
@@ -401,14 +403,13 @@ def sample(
         ``[S, K, *frame_shape]`` denoised frames (in the model's normalised space), and with
         ``return_branch_state`` also the frame-0 state at the branch step ``[S, *frame_shape]``.
     """
-    if sampler not in SAMPLERS:
-        raise ValueError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
-    if not 0.0 <= float(temperature) <= 2.0:
-        raise ValueError(f"temperature: expected a value in [0, 2], found {temperature}")
+    from .settings import SamplingSettings
+
     sched = schedule or DiffusionSchedule()
     T = sched.num_steps
-    if not 0 <= branch_step <= T:
-        raise ValueError(f"branch_step: expected 0..{T}, found {branch_step}")
+    # every check of the sampling arguments is SamplingSettings' (one AnimateMeError naming the flag)
+    st = SamplingSettings(sampler, steps, branch_step, eta, temperature).for_schedule(T)
+    branch_step, steps, eta, temperature = st.branch_step, st.steps, st.eta, st.temperature
     S, K = _cond_dims(cond)
     device = device or next(iter(cond.values())).device
     cond = {k: v.to(device) for k, v in cond.items() if not k.startswith("_")}
@@ -426,8 +427,9 @@ def sample(
         else:
             ts = ddim_timesteps(T, n) if sampler == "ddim" else logsnr_timesteps(sched, n)
     else:
-        if steps not in (None, T) or timesteps is not None:
-            raise ValueError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
+        if timesteps is not None:
+            raise AnimateMeError(f"timesteps: the {sampler} sampler runs all {T} steps; use --sampler ddim for "
+                                 "an explicit trajectory")
         ts = list(range(T - 1, -1, -1))
     total = len(ts)
     solver = _Multistep(sampler, sched, ts) if sampler in MULTISTEP_SAMPLERS else None

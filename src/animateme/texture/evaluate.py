@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from ..diffusion.samplers import FEW_STEP_SAMPLERS
+from ..diffusion.settings import SamplingSettings
 from ..errors import AnimateMeError
 from ..expression import reorder_classes
 
@@ -71,8 +72,9 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     if samples < 1:
         raise AnimateMeError(f"texture samples: expected >= 1, found {samples}")
     model = _load_model(checkpoint, device)
-    if branch_step is None:
-        branch_step = default_texture_branch_step(model)
+    settings = SamplingSettings(sampler, steps if sampler in FEW_STEP_SAMPLERS else None, branch_step).for_schedule(
+        model.schedule.num_steps, default_texture_branch_step(model))  # before any sampling
+    branch_step = settings.branch_step
     ck_name = (str(checkpoint) if isinstance(checkpoint, (str, Path)) else
                SHIPPED_TEXTURE_MODEL if checkpoint is None else "object")
     td = data if hasattr(data, "textures") else load_eval_texture_data(model, data, texture_root)
@@ -92,8 +94,7 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     preds = np.empty((A, samples) + gt.shape[1:], np.uint8)
     t0 = time.perf_counter()
     for j in range(A):
-        preds[j] = sample_textures(model, gt[j, 0], sig[j], lab[j], samples=samples, sampler=sampler,
-                                   steps=steps if sampler in FEW_STEP_SAMPLERS else None, branch_step=branch_step,
+        preds[j] = sample_textures(model, gt[j, 0], sig[j], lab[j], samples=samples, settings=settings,
                                    seed=seed + int(te[j]))
         if progress:
             progress("texture", j + 1, A)

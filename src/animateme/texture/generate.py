@@ -19,7 +19,8 @@ from ..utils import staged_dir
 import numpy as np
 import torch
 
-from ..diffusion.samplers import DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS, SamplerStats, sample
+from ..diffusion.samplers import SamplerStats, sample
+from ..diffusion.settings import SamplingSettings
 from ..errors import AnimateMeError
 from ..expression import animation_signal, parse_expression, progression_curve, reorder_classes
 
@@ -80,8 +81,9 @@ def _load_model(checkpoint, device=None):
 
 def sample_textures(model, neutral_texture, signal, label=None, *, samples: int | None = None, seed: int = 0,
                     sampler: str = "consistent", steps: int | None = None,
-                    branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0, sample_ids=None, max_batch: int = 64,
-                    stats: SamplerStats | None = None, return_latents: bool = False, progress=None):
+                    branch_step: int | None = None, eta: float = 0.0, sample_ids=None, max_batch: int = 64,
+                    stats: SamplerStats | None = None, return_latents: bool = False, progress=None,
+                    settings: SamplingSettings | None = None):
     """Sample texture sequences.
 
     Args:
@@ -91,20 +93,16 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
             intensity, M = len(model.classes)).
         label: class weights [M] or [S,M] (default :func:`label_from_signal`).
         samples: S (default: from the leading dims, else 1); sampler / steps / branch_step /
-            eta / sample_ids: as :func:`animateme.diffusion.samplers.sample`.
+            eta / sample_ids: as :func:`animateme.diffusion.samplers.sample`, except that
+            ``branch_step`` None is :func:`default_texture_branch_step` (0.8 T); or ``settings``, a
+            :class:`~animateme.diffusion.settings.SamplingSettings` instead of the loose ones.
     Returns:
         uint8 [S,K,H,W,3] (and the latents [S,K,C,h,w] with ``return_latents``).
     """
     model = _load_model(model)
-    if sampler not in SAMPLERS:
-        raise AnimateMeError(f"sampler: expected one of {', '.join(SAMPLERS)}, found {sampler!r}")
-    T = model.schedule.num_steps
-    if not 0 <= int(branch_step) <= T:
-        raise AnimateMeError(f"branch-step: expected 0..{T}, found {branch_step}")
-    if steps is not None and sampler not in FEW_STEP_SAMPLERS and steps != T:
-        raise AnimateMeError(f"steps: the {sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
-    if steps is not None and not 1 <= int(steps) <= T:
-        raise AnimateMeError(f"steps: expected 1..{T}, found {steps}")
+    if settings is None:
+        settings = SamplingSettings(sampler, steps, branch_step, eta)
+    settings = settings.for_schedule(model.schedule.num_steps, default_texture_branch_step(model))
     size = model.size
     nt = np.asarray(neutral_texture)
     if nt.ndim == 3:
@@ -147,8 +145,8 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
             return den(x, t, c["signal"], c["label"], c["neutral"])
 
         frame_shape = tuple(z0.shape[1:])
-        y = sample(eps_fn, cond, frame_shape, schedule=model.schedule, sampler=sampler, seed=seed,
-                   branch_step=int(branch_step), steps=steps, eta=eta, sample_ids=sample_ids, device=dev,
+        y = sample(eps_fn, cond, frame_shape, schedule=model.schedule, seed=seed, **settings.sample_kwargs(),
+                   sample_ids=sample_ids, device=dev,
                    max_batch=max_batch, stats=stats, progress=progress)             # [S,K,C,h,w]
         K = y.shape[1]
         z = den.from_target(y.reshape(S * K, *frame_shape), z0.repeat_interleave(K, 0))
@@ -198,11 +196,11 @@ def _signal_for(model, expression, intensity, progression, frames):
 def generate_textured(animation=None, faces=None, neutral_texture=None, *, checkpoint=None,
                       expression: str | Mapping[str, float] = "high_smile", intensity: float = 1.0,
                       progression="linear", signal=None, seed: int = 0, sampler: str = "consistent",
-                      steps: int | None = None, branch_step: int = TEXTURE_BRANCH_STEP, eta: float = 0.0,
+                      steps: int | None = None, branch_step: int | None = None, eta: float = 0.0,
                       device: str | None = None, out: str | os.PathLike | None = None,
                       formats: Sequence[str] = ("obj", "glb", "mp4"), render_size: int = 256,
                       fps: float = 24, mouth_fill: bool = True, overwrite: bool = False,
-                      progress=None) -> TexturedResult:
+                      progress=None, settings: SamplingSettings | None = None) -> TexturedResult:
     """Textures for a geometry animation, and textured outputs.
 
     Args:
@@ -215,7 +213,9 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
         checkpoint: texture checkpoint path (``train-texture`` writes ``<out>/texture.pt``) or a
             loaded TextureModel; None: the shipped model (``animateme/assets/animateme_texture.pt``).
         sampler: consistent (default) | ddim | independent | shared (the geometry sampler);
-            ``branch_step`` t_s defaults to :data:`TEXTURE_BRANCH_STEP` (800), not the geometry's 400.
+            ``branch_step`` t_s: None = :func:`default_texture_branch_step` (0.8 T: 800 of 1000),
+            not the geometry's T. ``settings``: a :class:`SamplingSettings` instead of sampler /
+            steps / branch_step / eta.
         out: write outputs there: ``obj`` (per frame textured OBJ+MTL+PNG), ``glb`` (textured
             animated flipbook), ``mp4`` / ``gif`` (textured preview), ``png`` (the textures).
         mouth_fill: close the mouth slit with the textured mouth-interior fill in the outputs.
@@ -228,13 +228,15 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     bad = set(formats) - set(FORMATS)
     if bad:
         raise AnimateMeError(f"formats: expected some of {', '.join(FORMATS)}, found {', '.join(sorted(bad))}")
-    eta = check_number(eta, "eta", 0.0, 1.0)
+    if settings is None:
+        settings = SamplingSettings(sampler, steps, branch_step, eta)  # every sampling check
     seed = check_number(seed, "seed", 0, None, integer=True)
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
     fps = check_number(fps, "fps", 1, 240, integer=True)
     if out is not None:
         check_output_dir(out, overwrite=overwrite)
     model = _load_model(checkpoint, device)
+    settings = settings.for_schedule(model.schedule.num_steps, default_texture_branch_step(model))
     layout = model.layout
     meta_geo: dict = {}
     if animation is None:
@@ -270,14 +272,13 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     nt, nt_source = load_neutral_texture(neutral_texture, model.size, anims[0, 0], faces, layout)
     stats = SamplerStats()
     t0 = time.perf_counter()
-    textures = sample_textures(model, nt, signal, samples=S, seed=seed, sampler=sampler, steps=steps,
-                               branch_step=branch_step, eta=eta, stats=stats, progress=progress)
+    textures = sample_textures(model, nt, signal, samples=S, seed=seed, settings=settings, stats=stats,
+                               progress=progress)
     elapsed = time.perf_counter() - t0
     metadata = {
         "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
-        "sampler": sampler, "steps": (steps or DEFAULT_STEPS[sampler]) if sampler in FEW_STEP_SAMPLERS
-        else model.schedule.num_steps,
-        "branch_step": int(branch_step), "eta": float(eta), "neutral_texture": nt_source,
+        "sampler": settings.sampler, "steps": settings.network_steps(model.schedule.num_steps),
+        "branch_step": int(settings.branch_step), "eta": float(settings.eta), "neutral_texture": nt_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         ("animateme_texture.pt" if checkpoint is None else "object"),
         "classes": list(model.classes), "uv_method": layout.method, "mouth_fill": bool(mouth_fill),
