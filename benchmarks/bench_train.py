@@ -49,7 +49,7 @@ def main(argv=None) -> int:
         return ablation(args)
 
     from animateme.nn import Denoiser, DenoiserConfig, count_parameters
-    from animateme.train import EMA
+    from animateme.optim import EMA
     from animateme.utils import resolve_device
 
     torch.set_num_threads(args.threads or os.cpu_count() or 1)

@@ -19,7 +19,7 @@ PKG = ROOT / "src" / "animateme"
 
 LAYERS = [
     {"errors"},
-    {"utils", "threads", "expression"},
+    {"utils", "threads", "expression", "optim"},
     {"mesh", "diffusion", "nn"},
     {"export", "checkpoint"},
     {"data"},

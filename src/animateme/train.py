@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import random
 import sys
@@ -38,6 +37,7 @@ from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, array
 from .diffusion.schedule import DiffusionSchedule
 from .errors import AnimateMeError
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, count_parameters
+from .optim import EMA, warmup_lr  # noqa: F401  (EMA: also importable from here)
 from .utils import resolve_device
 
 METRICS_HEADER = ["step", "loss", "lr", "frames_per_s", "time", "heldout_loss"]
@@ -193,41 +193,7 @@ class TrainConfig:
 # --------------------------------------------------------------------------------------------
 def learning_rate(cfg: TrainConfig, step: int) -> float:
     """LR used for optimisation step ``step`` (0-based)."""
-    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    if cfg.lr_schedule == "constant":
-        return cfg.lr
-    span = max(1, cfg.steps - cfg.warmup_steps)
-    frac = min(1.0, max(0.0, (step - cfg.warmup_steps) / span))
-    if cfg.lr_schedule == "cosine":
-        return cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
-    return cfg.lr * (cfg.lr_final / cfg.lr) ** frac
-
-
-class EMA:
-    """Exponential moving average of a model's parameters (warm-up: min(decay, (1+n)/(10+n)))."""
-
-    def __init__(self, model: torch.nn.Module, decay: float):
-        self.decay = decay
-        self.names = [n for n, _ in model.named_parameters()]
-        self.shadow = [p.detach().clone() for p in model.parameters()]
-
-    @torch.no_grad()
-    def update(self, model: torch.nn.Module, step: int) -> None:
-        d = min(self.decay, (1.0 + step) / (10.0 + step))
-        params = [p.detach() for p in model.parameters()]
-        torch._foreach_lerp_(self.shadow, params, 1.0 - d)
-
-    def state_dict(self, model: torch.nn.Module) -> dict:
-        """Full model state dict with parameters replaced by their averages."""
-        sd = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        for n, s in zip(self.names, self.shadow):
-            sd[n] = s.detach().clone()
-        return sd
-
-    def load_state_dict(self, sd: dict) -> None:
-        for i, n in enumerate(self.names):
-            self.shadow[i].copy_(sd[n])
+    return warmup_lr(step, cfg.steps, cfg.warmup_steps, cfg.lr, cfg.lr_final, cfg.lr_schedule)
 
 
 # --------------------------------------------------------------------------------------------

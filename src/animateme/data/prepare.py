@@ -734,16 +734,6 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {msg}"[:200] if msg else type(exc).__name__
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 # ----------------------------------------------------------------------------- the pipeline
 
 def _ordered_classes(raw: Any, present: set[str]) -> list[str]:

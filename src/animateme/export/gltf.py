@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AnimateMeError
+from ..mesh.io import check_face_array
 from ..utils import atomic_path
 
 __all__ = ["write_animated_glb", "read_glb_morph_targets", "decode_accessor", "write_textured_glb",
@@ -47,13 +48,7 @@ def _check_inputs(frames, faces):
     fr = fr.astype(np.float32)
     if not np.all(np.isfinite(fr)):
         raise AnimateMeError("frames: expected finite coordinates, found NaN/inf")
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0 or not np.issubdtype(f.dtype, np.integer):
-        raise AnimateMeError(f"faces: expected int [F,3] with F>0, found {f.dtype} shape {list(f.shape)}")
-    n = fr.shape[1]
-    if f.min() < 0 or f.max() >= n:
-        raise AnimateMeError(f"faces: expected vertex indices in [0, {n}), found [{f.min()}, {f.max()}]")
-    return fr, f.astype(np.int64)
+    return fr, check_face_array(faces, fr.shape[1], nonempty=True)
 
 
 class _Buffer:

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AnimateMeError
+from ..mesh.io import check_face_array
 
 __all__ = ["write_sequence", "write_textured_obj", "write_textured_sequence"]
 
@@ -25,9 +26,7 @@ def write_sequence(out_dir, frames, faces, fmt: str = "ply", prefix: str = "fram
         fr = fr[None]
     if fr.ndim != 3 or fr.shape[-1] != 3 or fr.shape[0] == 0:
         raise AnimateMeError(f"frames: expected float [K,N,3] with K>0, found shape {list(np.shape(frames))}")
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise AnimateMeError(f"faces: expected int [F,3], found {f.dtype} shape {list(f.shape)}")
+    f = check_face_array(faces)
     if not prefix or any(c in str(prefix) for c in "/\\\0"):
         raise AnimateMeError(f"prefix: expected a file-name prefix, found {prefix!r}")
     out = Path(out_dir)
@@ -74,11 +73,7 @@ def write_textured_obj(path, vertices, faces, uv, texture, normals: bool = True,
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0 or not np.all(np.isfinite(v)):
         raise AnimateMeError(f"vertices: expected finite float [N,3], found shape {list(v.shape)}")
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise AnimateMeError(f"faces: expected int [F,3], found {f.dtype} shape {list(f.shape)}")
-    if f.size and (f.min() < 0 or f.max() >= len(v)):
-        raise AnimateMeError(f"faces: expected vertex indices in [0, {len(v)}), found [{f.min()}, {f.max()}]")
+    f = check_face_array(faces, len(v))
     t = np.asarray(uv, dtype=np.float64)
     if t.shape != (len(v), 2) or not np.all(np.isfinite(t)):
         raise AnimateMeError(f"uv: expected finite float [{len(v)},2], found shape {list(t.shape)}")

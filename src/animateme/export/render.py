@@ -20,6 +20,7 @@ import numpy as np
 from scipy.ndimage import binary_fill_holes
 
 from ..errors import AnimateMeError
+from ..mesh.io import check_face_array
 from ..utils import atomic_path
 
 __all__ = [
@@ -307,16 +308,6 @@ def colormap_values(values, vmin: float | None = None, vmax: float | None = None
     return lut[np.rint(t * 255).astype(np.int64)].astype(np.float32)
 
 
-def _check_faces(faces, n: int) -> np.ndarray:
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise AnimateMeError(f"faces: expected int [F,3], found {f.dtype} shape {list(f.shape)}")
-    f = f.astype(np.int64, copy=False)
-    if f.size and (f.min() < 0 or f.max() >= n):
-        raise AnimateMeError(f"faces: expected vertex indices in [0, {n}), found [{f.min()}, {f.max()}]")
-    return f
-
-
 def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color=DEFAULT_COLOR,
                   background=(1.0, 1.0, 1.0), vertex_colors=None, cull_backfaces: bool = True,
                   supersample: int = 1, uv=None, texture=None, hole_color=DEFAULT_HOLE_COLOR) -> np.ndarray:
@@ -344,7 +335,7 @@ def render_meshes(vertices, faces, size=256, camera: Camera | None = None, color
     if not np.issubdtype(v.dtype, np.number):
         raise AnimateMeError(f"vertices: expected numbers, found dtype {v.dtype}")
     b, n, _ = v.shape
-    f = _check_faces(faces, n)
+    f = check_face_array(faces, n)
     h, w = _size_hw(size)
     ss = int(supersample)
     if ss < 1 or ss > 8:

@@ -29,6 +29,20 @@ _FACE_LIST_NAMES = ("vertex_indices", "vertex_index")
 
 
 # ---------------------------------------------------------------------------- validation
+def check_face_array(faces, n_vertices: int | None = None, *, source: str = "faces",
+                     nonempty: bool = False) -> np.ndarray:
+    """Integer triangle faces [F, 3] (F > 0 with ``nonempty``) indexing ``n_vertices`` vertices
+    (unchecked when None) as int64, else one AnimateMeError naming ``source``. The writers' check
+    (``validate_mesh`` is the readers' fuller one)."""
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or (nonempty and f.shape[0] == 0) or not np.issubdtype(f.dtype, np.integer):
+        raise AnimateMeError(f"{source}: expected int [F,3]{' with F>0' if nonempty else ''}, found {f.dtype} "
+                             f"shape {list(f.shape)}")
+    if n_vertices is not None and f.size and (f.min() < 0 or f.max() >= n_vertices):
+        raise AnimateMeError(f"{source}: expected vertex indices in [0, {n_vertices}), found [{f.min()}, {f.max()}]")
+    return f.astype(np.int64, copy=False)
+
+
 def validate_mesh(
     vertices: np.ndarray,
     faces: np.ndarray,

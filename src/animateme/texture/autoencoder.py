@@ -12,7 +12,6 @@ without it.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable
@@ -22,6 +21,7 @@ import torch
 from torch import nn
 
 from ..errors import AnimateMeError
+from ..optim import warmup_lr
 from ..utils import from_known_fields
 
 __all__ = ["AEConfig", "TextureAutoencoder", "train_autoencoder", "images_to_tensor", "tensor_to_images",
@@ -156,13 +156,6 @@ class TextureAutoencoder(nn.Module):
         return np.concatenate(out, 0) if out else np.zeros((0, self.config.size, self.config.size, 3), np.uint8)
 
 
-def _lr_at(step: int, total: int, warmup: int, lr: float) -> float:
-    if step < warmup:
-        return lr * (step + 1) / max(1, warmup)
-    p = (step - warmup) / max(1, total - warmup)
-    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
-
-
 def train_autoencoder(images: np.ndarray, config: AEConfig, *, device=None, seed: int = 0,
                       progress: Callable[[int, int, dict], None] | None = None,
                       log_every: int = 50) -> tuple[TextureAutoencoder, list[dict]]:
@@ -187,7 +180,7 @@ def train_autoencoder(images: np.ndarray, config: AEConfig, *, device=None, seed
     run = {"l1": 0.0, "kl": 0.0, "n": 0}
     for step in range(int(config.steps)):
         for g in opt.param_groups:
-            g["lr"] = _lr_at(step, int(config.steps), int(config.warmup), float(config.lr))
+            g["lr"] = warmup_lr(step, int(config.steps), int(config.warmup), float(config.lr), 0.1 * float(config.lr))
         idx = rng.integers(0, len(imgs), int(config.batch_size))
         batch = imgs[idx]
         x = images_to_tensor(batch, device)

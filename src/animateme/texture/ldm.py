@@ -33,8 +33,6 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
-
 from ..utils import dumps_json
 import torch
 from torch import nn
@@ -320,17 +318,3 @@ def export_texture_model(ckpt, path, half: bool = True) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     save_torch_atomic(path, out)
     return path
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -31,6 +30,7 @@ import numpy as np
 import torch
 
 from ..errors import AnimateMeError
+from ..optim import ema_decay, ema_update_, warmup_lr
 from ..expression import dataset_signal, ordered_classes
 from ..utils import dumps_json, from_known_fields
 
@@ -275,13 +275,6 @@ def load_texture_data(data_root, config: TextureTrainConfig | None = None, textu
                        np.stack(neu), np.asarray(raw.faces, np.int64), layout, stats)
 
 
-def _lr(step, total, warmup, lr):
-    if step < warmup:
-        return lr * (step + 1) / max(1, warmup)
-    p = (step - warmup) / max(1, total - warmup)
-    return lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, p))))
-
-
 LDM_STATE_FORMAT = "animateme.texture_ldm_state"
 
 
@@ -358,7 +351,7 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
     den.train()
     for step in range(start, steps):
         for g in opt.param_groups:
-            g["lr"] = _lr(step, steps, int(config.ldm_warmup), float(config.ldm_lr))
+            g["lr"] = warmup_lr(step, steps, int(config.ldm_warmup), float(config.ldm_lr), 0.1 * float(config.ldm_lr))
         ai = torch.as_tensor(rng.choice(tr, int(config.ldm_batch)), device=device)
         ki = torch.as_tensor(rng.integers(0, K, int(config.ldm_batch)), device=device)
         y0 = den.to_target(z[ai, ki], z0[ai])
@@ -372,10 +365,8 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
         loss.backward()
         torch.nn.utils.clip_grad_norm_(den.parameters(), 1.0)
         opt.step()
-        decay = min(float(config.ema), (1.0 + step) / (10.0 + step))
+        ema_update_(list(ema.parameters()), list(den.parameters()), ema_decay(step, config.ema))
         with torch.no_grad():
-            for pe, pm in zip(ema.parameters(), den.parameters()):
-                pe.mul_(decay).add_(pm.detach(), alpha=1.0 - decay)
             for be, bm in zip(ema.buffers(), den.buffers()):
                 be.copy_(bm)
         run[0] += float(loss.detach())
