@@ -45,7 +45,8 @@ def main() -> None:
     from animateme.evaluate import metrics as M
     from animateme.evaluate.baselines import make_config, train_lstm, train_mo3dgan
     from animateme.evaluate.classifier import ClassifierConfig, train_classifier
-    from animateme.evaluate.data import EvalData, toy_eval_data
+    from animateme.evaluate.data import EvalData
+    from animateme.evaluate.toy import toy_eval_data
     from animateme.evaluate.pipeline import evaluate
 
     print(f"bench_evaluate: torch {torch.__version__}, {args.threads} CPU threads, cuda={torch.cuda.is_available()}")

@@ -12,7 +12,8 @@ from animateme.evaluate import metrics as M
 from animateme.evaluate.baselines import (fit_mean, load_baseline, make_config, train_baseline, train_lstm,
                                           train_mo3dgan)
 from animateme.evaluate.baselines.mo3dgan import farthest_point_sampling, select_landmarks
-from animateme.evaluate.data import EvalData, toy_eval_data
+from animateme.evaluate.data import EvalData
+from animateme.evaluate.toy import toy_eval_data
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")

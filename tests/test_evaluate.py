@@ -12,7 +12,7 @@ from animateme.errors import AnimateMeError
 from animateme.evaluate import metrics as M
 from animateme.evaluate.baselines import fit_mean
 from animateme.evaluate.classifier import ClassifierConfig, load_classifier, save_classifier, train_classifier
-from animateme.evaluate.data import toy_eval_data
+from animateme.evaluate.toy import toy_eval_data
 from animateme.evaluate.methods import Method, from_baseline
 from animateme.evaluate.report import fmt_num, render_markdown, write_report
 from animateme.evaluate.run import run_evaluation

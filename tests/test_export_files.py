@@ -185,8 +185,8 @@ def test_glb_normals_are_unit_even_on_zero_area_mouth_fill(tmp_path, tpl, layout
 
 
 def test_write_sequence_ply_and_obj(tmp_path, anim):
-    io = pytest.importorskip("animateme.mesh.io")
     from animateme.export.meshes import write_sequence
+    from animateme.mesh import io
 
     frames, f = anim
     paths = write_sequence(tmp_path / "ply", frames[:3], f)

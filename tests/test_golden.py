@@ -122,7 +122,7 @@ def _evaluation(tmp: Path) -> dict:
     from animateme.nn.denoiser import DenoiserConfig
     from animateme.train import TrainConfig, train
 
-    from animateme.evaluate.data import toy_eval_data
+    from animateme.evaluate.toy import toy_eval_data
 
     data = toy_eval_data(seed=0)
     cfg = TrainConfig(steps=8, batch_size=8, log_every=4, threads=1, checkpoint_every=0,

@@ -11,13 +11,8 @@ from animateme.nn import (ConditionedSpiralBlock, Denoiser, DenoiserConfig, Hier
 from _nn_fixtures import tiny_template
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The 2-core CI box is shared: 2 OpenMP threads under oversubscription are 10x slower."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+# the 2-core CI box is shared: 2 OpenMP threads under oversubscription are 10x slower
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -11,14 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("diffusers")
-
 from _nn_fixtures import tiny_dataset  # noqa: E402
 from _texture_fixtures import save_tiny_texture_model, tiny_texture_model  # noqa: E402
 from animateme.cli import main  # noqa: E402
 from animateme.errors import AnimateMeError  # noqa: E402
 
-torch.set_num_threads(1)
+# one torch thread for this module only (the conftest fixture restores it afterwards)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
@@ -238,7 +237,7 @@ def test_evaluation_report_texture_section(tmp_path):
     from animateme.data.coma import read_dataset
     from animateme.data.synthetic import synthesize_dataset
     from animateme.evaluate.classifier import ClassifierConfig, train_classifier
-    from animateme.evaluate.data import toy_eval_data
+    from animateme.evaluate.toy import toy_eval_data
     from animateme.evaluate.pipeline import evaluate
     from animateme.evaluate.report import fmt_num
     from animateme.texture.synth import synthesize_texture_dataset

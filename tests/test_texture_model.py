@@ -8,14 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("diffusers")
-
 from _texture_fixtures import open_mouth as _open_mouth, raise_brows as _raise_brows, tiny_texture_model  # noqa: E402,E501
 from animateme.errors import AnimateMeError  # noqa: E402
 from animateme.texture.metrics import texture_metrics  # noqa: E402
 from animateme.texture.synth import TextureSynthesizer, sample_skin  # noqa: E402
 
-torch.set_num_threads(1)
+# one torch thread for this module only (the conftest fixture restores it afterwards)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ----------------------------------------------------------------------------- models
