@@ -29,15 +29,9 @@ from .expression import animation_signal as expression_signal  # noqa: F401  (th
 from .utils import dumps_json, staged_dir
 
 SHIPPED_MODEL = "animateme_synthetic.pt"
-# The paper branches at t_s = 400. Our deformations are normalised to unit variance, so at
-# t = 400 x_t still holds sqrt(alpha_bar_400) ~ 0.44 of frame 0's (neutral) deformation and the
-# branched frames barely leave it (held-out apex magnitude ~15% of the ground truth's with the
-# first shipped model). Even a short shared trunk costs expression: on 12 held-out animations
-# (DDIM-25, intensity = the animation's own extremeness) t_s = 900 / 950 / 1000 gave apex
-# magnitudes 0.79 / 0.82 / 0.87 of the ground truth's and specificity 0.377 / 0.355 / 0.330 mm
-# (temperature 0: 0.307 / 0.282 / 0.251 mm). So by default every frame branches from the shared
-# initial noise (t_s = T): one noise draw (and one z_t sequence) for all frames, each frame
-# denoised under its own signal, at K*T frame-evaluations (13% more than t_s = 900 with DDIM-25).
+# t_s = T by default (every frame from the shared initial noise, each under its own signal): with
+# unit-variance deformations any shared trunk (the paper's 400, or 900) costs expression
+# (docs/NOTES.md "Default branch steps").
 # `--branch-step 400` gives the paper's setting. None = the model's T.
 DEFAULT_BRANCH_STEP = None
 # Blender's scenes run at 24 fps and its glTF importer keys frame k at k * 24 / fps: at 24 fps a

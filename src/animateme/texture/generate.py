@@ -28,11 +28,8 @@ __all__ = ["TexturedResult", "sample_textures", "generate_textured", "write_text
            "label_from_signal", "load_neutral_texture", "default_texture_branch_step", "TEXTURE_BRANCH_STEP"]
 
 FORMATS = ("obj", "glb", "mp4", "gif", "png")
-# Branch step t_s of consistent noise sampling for textures (of T = 1000). The geometry uses 400;
-# the texture LDM (latent residuals) commits to a frame's content earlier in the reverse process,
-# so frames branching at 400 stay close to frame 0 (their expression-dependent changes come out
-# ~8x too weak); at 800 the frames' temporal change matches the ground truth's
-# (benchmarks/bench_texture.py).
+# Texture t_s of T = 1000 (0.8 T on another schedule): the texture LDM commits to a frame's content
+# earlier in the reverse process than the geometry (docs/NOTES.md "Default branch steps").
 TEXTURE_BRANCH_STEP = 800
 
 
