@@ -225,3 +225,21 @@ def test_crlf_header_ascii_ply(tmp_path):
     p.write_bytes(_ply_text(["0 0 0", "1 0 0", "0 1 0"], ["3 0 1 2"]).replace("\n", "\r\n").encode())
     v, f = read_mesh(p)
     assert v.shape == (3, 3) and f.tolist() == [[0, 1, 2]]
+
+
+def test_writer_checks_of_faces_and_frames():
+    """mesh.io.check_face_array / check_frame_array: the one check every writer uses."""
+    from animateme.mesh.io import check_face_array, check_frame_array
+
+    f = check_face_array(np.array([[0, 1, 2], [2, 1, 3]], np.int32), 4)
+    assert f.dtype == np.int64 and f.tolist() == [[0, 1, 2], [2, 1, 3]]
+    assert check_face_array(np.zeros((0, 3), np.int64)).shape == (0, 3)
+    with pytest.raises(AnimateMeError, match=r"faces: expected int \[F,3\] with F>0"):
+        check_face_array(np.zeros((0, 3), np.int64), nonempty=True)
+    with pytest.raises(AnimateMeError, match=r"mesh faces: expected int \[F,3\], found float64"):
+        check_face_array(np.zeros((2, 3)), source="mesh faces")
+    with pytest.raises(AnimateMeError, match=r"expected vertex indices in \[0, 3\), found \[0, 3\]"):
+        check_face_array([[0, 1, 3]], 3)
+    assert check_frame_array(np.zeros((5, 3))).shape == (1, 5, 3)
+    with pytest.raises(AnimateMeError, match=r"frames: expected float \[K,N,3\] with K>0, N>0"):
+        check_frame_array(np.zeros((2, 0, 3)), nonempty_vertices=True)

@@ -58,6 +58,7 @@ from ..utils import dumps_json
 
 from ..errors import AnimateMeError
 from ..expression import dataset_signal, ordered_classes
+from ..mesh.io import check_face_array
 from ..expression import dataset_signal as expression_signal  # noqa: F401  (the old name)
 from ..utils import from_known_fields, save_npz_atomic, write_json_atomic
 from .align import align_sequence, weighted_kabsch
@@ -775,13 +776,9 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     seqs = list(getattr(raw, "sequences", []) or [])
     if not seqs:
         raise AnimateMeError("dataset: expected at least one sequence, found none")
-    faces = np.asarray(raw.faces, dtype=np.int64)
     n_vertices = int(np.asarray(seqs[0].frames).shape[1]) if np.ndim(seqs[0].frames) == 3 else -1
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.size == 0:
-        raise AnimateMeError(f"dataset faces: expected int [F,3], found shape {faces.shape}")
-    if faces.min() < 0 or faces.max() >= n_vertices:
-        raise AnimateMeError(f"dataset faces: expected vertex indices in [0, {n_vertices}), found "
-                             f"[{faces.min()}, {faces.max()}]")
+    faces = check_face_array(np.asarray(raw.faces, dtype=np.int64), max(n_vertices, 0), source="dataset faces",
+                             nonempty=True)
 
     subjects = _ordered_subjects(raw, seqs)
     test_subjects = split_subjects(subjects, config.test_subjects, config.test_fraction,

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AnimateMeError
-from ..mesh.io import check_face_array
+from ..mesh.io import check_face_array, check_frame_array
 from ..utils import atomic_path
 
 __all__ = ["write_animated_glb", "read_glb_morph_targets", "decode_accessor", "write_textured_glb",
@@ -38,11 +38,7 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 
 def _check_inputs(frames, faces):
-    fr = np.asarray(frames)
-    if fr.ndim == 2:
-        fr = fr[None]
-    if fr.ndim != 3 or fr.shape[-1] != 3 or fr.shape[0] == 0 or fr.shape[1] == 0:
-        raise AnimateMeError(f"frames: expected float [K,N,3] with K>0, N>0, found shape {list(np.shape(frames))}")
+    fr = check_frame_array(frames, nonempty_vertices=True)
     if not np.issubdtype(fr.dtype, np.number):
         raise AnimateMeError(f"frames: expected numbers, found dtype {fr.dtype}")
     fr = fr.astype(np.float32)

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AnimateMeError
-from ..mesh.io import check_face_array
+from ..mesh.io import check_face_array, check_frame_array
 
 __all__ = ["write_sequence", "write_textured_obj", "write_textured_sequence"]
 
@@ -21,11 +21,7 @@ def write_sequence(out_dir, frames, faces, fmt: str = "ply", prefix: str = "fram
     fmt = str(fmt).lower().lstrip(".")
     if fmt not in ("ply", "obj"):
         raise AnimateMeError(f"fmt: expected 'ply' or 'obj', found {fmt!r}")
-    fr = np.asarray(frames)
-    if fr.ndim == 2:
-        fr = fr[None]
-    if fr.ndim != 3 or fr.shape[-1] != 3 or fr.shape[0] == 0:
-        raise AnimateMeError(f"frames: expected float [K,N,3] with K>0, found shape {list(np.shape(frames))}")
+    fr = check_frame_array(frames)
     f = check_face_array(faces)
     if not prefix or any(c in str(prefix) for c in "/\\\0"):
         raise AnimateMeError(f"prefix: expected a file-name prefix, found {prefix!r}")
@@ -112,11 +108,7 @@ def write_textured_sequence(out_dir, frames, faces, uv, textures, prefix: str = 
 
     frames float [K,N,3]; faces int [F,3]; uv float [N,2]; textures uint8 [K,H,W,3] (or one
     [H,W,3] for all frames). Returns the K OBJ paths in frame order."""
-    fr = np.asarray(frames)
-    if fr.ndim == 2:
-        fr = fr[None]
-    if fr.ndim != 3 or fr.shape[-1] != 3 or fr.shape[0] == 0:
-        raise AnimateMeError(f"frames: expected float [K,N,3] with K>0, found shape {list(np.shape(frames))}")
+    fr = check_frame_array(frames)
     tex = np.asarray(textures)
     if tex.ndim == 3:
         tex = np.broadcast_to(tex, (fr.shape[0],) + tex.shape)

@@ -43,6 +43,18 @@ def check_face_array(faces, n_vertices: int | None = None, *, source: str = "fac
     return f.astype(np.int64, copy=False)
 
 
+def check_frame_array(frames, *, source: str = "frames", nonempty_vertices: bool = False) -> np.ndarray:
+    """Frames [K, N, 3] (one [N, 3] frame becomes K = 1) with K > 0 (and N > 0 with
+    ``nonempty_vertices``), else one AnimateMeError naming ``source``; returned as an array."""
+    fr = np.asarray(frames)
+    if fr.ndim == 2:
+        fr = fr[None]
+    if fr.ndim != 3 or fr.shape[-1] != 3 or fr.shape[0] == 0 or (nonempty_vertices and fr.shape[1] == 0):
+        raise AnimateMeError(f"{source}: expected float [K,N,3] with K>0{', N>0' if nonempty_vertices else ''}, "
+                             f"found shape {list(np.shape(frames))}")
+    return fr
+
+
 def validate_mesh(
     vertices: np.ndarray,
     faces: np.ndarray,

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import AnimateMeError
+from ..mesh.io import check_face_array
 
 __all__ = ["UVLayout", "UVRaster", "layout_for_mesh", "synthetic_layout", "planar_layout",
            "texel_centers"]
@@ -307,10 +308,7 @@ def layout_for_mesh(vertices: np.ndarray, faces: np.ndarray, method: str = "auto
     f = np.asarray(faces)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3:
         raise AnimateMeError(f"vertices: expected float [N,3], found shape {list(v.shape)}")
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer) or len(f) == 0:
-        raise AnimateMeError(f"faces: expected int [F,3], found {f.dtype} shape {list(f.shape)}")
-    if f.min() < 0 or f.max() >= len(v):
-        raise AnimateMeError(f"faces: expected vertex indices in [0, {len(v)}), found [{f.min()}, {f.max()}]")
+    check_face_array(f, len(v), nonempty=True)
     if method not in ("auto", "synthetic", "planar"):
         raise AnimateMeError(f"uv method: expected auto, synthetic or planar, found {method!r}")
     if method in ("auto", "synthetic"):
