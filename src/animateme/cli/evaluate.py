@@ -177,7 +177,7 @@ def register(app: typer.Typer) -> None:
             taus = [float(t) for t in (extra_temperatures or "").split(",") if t.strip()]
         except ValueError:
             raise AnimateMeError(f"--extra-temperatures: expected a comma list of numbers, found {extra_temperatures!r}") from None
-        from ..generation import check_temperature
+        from ..diffusion.settings import check_temperature
 
         for tau in [temperature, *taus]:  # before the (slow) classifier and generation
             check_temperature(tau, "--temperature" if tau == temperature else "--extra-temperatures")

@@ -86,10 +86,11 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
     temperature: the sampler's noise scale (1 = the learned distribution; the row's name gets
     it appended when it is not 1). A key "ours-varying@0.5" is an extra Ours-Varying row.
     """
-    try:
-        from ..generation import check_temperature, generate, load_checkpoint
-    except ImportError as exc:  # pragma: no cover - the lead's module
-        raise AnimateMeError(f"--ckpt: animateme.generation is not available ({exc})") from None
+    from ..diffusion.settings import SamplingSettings, check_temperature
+    from ..generation import generate, load_checkpoint
+
+    temperature = check_temperature(temperature, "--temperature")
+    SamplingSettings(sampler, steps, branch_step, temperature=temperature)  # bad settings fail before any work
     model = load_checkpoint(checkpoint, device)
     model_classes = list(model.classes)
     names = list(classes) if classes is not None else model_classes
@@ -99,7 +100,6 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
     extra = {"steps": steps} if steps is not None else {}
     if branch_step is not None:
         extra["branch_step"] = branch_step
-    temperature = check_temperature(temperature, "--temperature")
 
     def fn(neutral, label, progression, intensity, n_samples, seed):
         prog = np.asarray(progression, dtype=np.float32).reshape(-1)
