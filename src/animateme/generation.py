@@ -263,11 +263,6 @@ def load_checkpoint(checkpoint=None, device=None):
 
 # ----------------------------------------------------------------------------- sampling
 
-def resolve_branch_step(model, branch_step: int | None) -> int:
-    """The branch step t_s to use: ``None`` = the model's T (every frame from the shared initial noise)."""
-    return SamplingSettings(branch_step=branch_step).for_schedule(model.schedule.num_steps).branch_step
-
-
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
                         sampler: str = "consistent", steps: int | None = None,
                         branch_step: int | None = DEFAULT_BRANCH_STEP, eta: float = 0.0, temperature: float = 1.0,
