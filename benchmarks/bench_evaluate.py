@@ -45,7 +45,8 @@ def main() -> None:
     from animateme.evaluate import metrics as M
     from animateme.evaluate.baselines import make_config, train_lstm, train_mo3dgan
     from animateme.evaluate.classifier import ClassifierConfig, train_classifier
-    from animateme.evaluate.data import EvalData, toy_eval_data
+    from animateme.evaluate.data import EvalData
+    from animateme.evaluate.toy import toy_eval_data
     from animateme.evaluate.pipeline import evaluate
 
     print(f"bench_evaluate: torch {torch.__version__}, {args.threads} CPU threads, cuda={torch.cuda.is_available()}")
@@ -138,7 +139,8 @@ def main() -> None:
     for name, kw in (("consistent", {}), ("ddim", {"steps": 50})):
         st = SamplerStats()
         sig = torch.zeros(1, k, 12)
-        sample(lambda x, t, c: torch.zeros_like(x), {"signal": sig}, (4, 3), sampler=name, seed=0, stats=st, **kw)
+        sample(lambda x, t, c: torch.zeros_like(x), {"signal": sig}, (4, 3), sampler=name, seed=0, stats=st,
+               branch_step=400, **kw)
         evals[name] = st.frame_evaluations
     den = Denoiser(tpl, DenoiserConfig()).eval()
     b = 16 if args.quick else 32
