@@ -112,8 +112,14 @@ class DenoiserConfig:
         (transformer sinusoid of t + 2-layer MLP, width time_dim) or "learned" (nn.Embedding(T, time_dim)).
     signal_dim: M, the expression-signal size (12 CoMA classes).
     identity_encoder: spiral encoder of the (normalised) neutral mesh at the coarse levels
-        (from identity_level down), its code (identity_dim) concatenated into c.
-    neutral_input: also feed the normalised neutral per vertex as 3 extra input channels.
+        (from identity_level down), its code (identity_dim) concatenated into c. Off by default.
+    neutral_input: also feed the normalised neutral per vertex as 3 extra input channels. Off by
+        default: like the paper's CoMA model, the default denoiser sees no identity, so it cannot
+        key a training subject's performance style to its face. With both on, a 1,300-vertex model
+        trained 8,000 steps on the varied synthetic set scored 0.70x mean interpolation on its
+        training subjects and 1.03x on held-out ones (held-out / training 1.53); with both off
+        0.91x and 0.90x (1.02). On that set the neutral carries no usable information about how a
+        face moves (``benchmarks/bench_oracle.py``); see docs/NOTES.md.
     prior_skip: predict eps = sqrt(1 - alpha_bar_t) * x_t + network(...). The first term is the exact
         E[eps | x_t] under a unit-Gaussian prior on the (normalised) deformation, so the network only
         learns the residual. Without it the network must reproduce x_t through its narrow level-0
@@ -139,11 +145,11 @@ class DenoiserConfig:
     time_embedding: str = "sinusoidal"
     time_dim: int = 64
     signal_dim: int = 12
-    identity_encoder: bool = True
+    identity_encoder: bool = False
     identity_dim: int = 32
     identity_level: int = 2
     identity_channels: tuple = (32, 64, 64)
-    neutral_input: bool = True
+    neutral_input: bool = False
     index_embedding_dim: int = 8
     architecture: str = "unet"
     scn_channels: tuple = (16, 32, 32, 64)
