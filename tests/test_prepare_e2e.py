@@ -85,3 +85,41 @@ def test_cli_prepare(synth, tmp_path):
                               "--test-subjects", names[0], "--test-fraction", "0.3"])
     assert res.exit_code != 0 and isinstance(res.exception, Exception)
     assert "found both" in str(res.exception)
+
+
+def test_cli_prepare_extremeness_from_landmarks(synth, tmp_path):
+    """--extremeness landmarks: the apex displacement of the 68 landmarks (from the dataset's
+    meta.json) normalised per class over the training animations, as the paper's supplementary."""
+    root, meta = synth
+    runner = CliRunner()
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "v.npz"), "--frames", "12"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "l.npz"), "--frames", "12",
+                              "--extremeness", "landmarks"])
+    assert res.exit_code == 0, res.output
+    v, lm_ds = PreparedDataset.load(tmp_path / "v.npz"), PreparedDataset.load(tmp_path / "l.npz")
+    np.testing.assert_array_equal(v.deformations, lm_ds.deformations)  # only the extremeness changes
+    lm = np.asarray(meta["landmarks"])
+    assert lm_ds.config.extremeness == "landmarks" and lm_ds.config.landmarks == lm.tolist()
+    mag = np.linalg.norm(lm_ds.deformations[:, -1, lm].astype(np.float64), axis=-1).mean(1)
+    train = ~np.asarray(lm_ds.is_test)
+    for c in range(lm_ds.num_classes):
+        sel = np.asarray(lm_ds.label) == c
+        want = np.minimum(mag[sel] / mag[sel & train].max(), 1.0)  # held-out ones capped at 1
+        np.testing.assert_allclose(lm_ds.extremeness[sel], want, rtol=1e-5)
+    assert np.abs(lm_ds.extremeness - v.extremeness).max() > 1e-3
+    # an explicit list works; a bad one and a missing source are one-line errors
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "e.npz"), "--frames", "12",
+                              "--extremeness", "landmarks", "--landmarks", "0,1,2"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "f.npz"),
+                              "--extremeness", "landmarks", "--landmarks", "0,999999"])
+    assert res.exit_code == 2 and "landmarks" in res.output and not (tmp_path / "f.npz").exists()
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    res = runner.invoke(app, ["data", "prepare", str(bare), "--out", str(tmp_path / "g.npz"),
+                              "--extremeness", "landmarks"])
+    assert res.exit_code == 2 and "meta.json" in res.output
+    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "h.npz"),
+                              "--landmarks", "0,1"])
+    assert res.exit_code == 2 and "--extremeness landmarks" in res.output

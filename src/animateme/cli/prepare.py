@@ -41,6 +41,13 @@ def register_data(data_app: typer.Typer) -> None:
         neutral_hold: float = typer.Option(0.05, "--neutral-hold",
                                            help="The neutral is the mean of the leading frames with progression "
                                                 "below this (0 = frame 0 alone)."),
+        extremeness: str = typer.Option("vertices", "--extremeness",
+                                        help="'vertices' (apex mean displacement over every vertex) or "
+                                             "'landmarks' (over --landmarks, the paper's)."),
+        landmarks: Optional[str] = typer.Option(None, "--landmarks",
+                                                help="Landmark vertex indices for --extremeness landmarks: .npy, "
+                                                     ".txt, a JSON with 'landmarks' or a comma list (default: "
+                                                     "DATA_ROOT/meta.json, which `data synth` writes)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Align, cut neutral->apex, resample to K frames, label and split a 4D dataset."""
@@ -55,11 +62,27 @@ def register_data(data_app: typer.Typer) -> None:
         names = None
         if test_subjects is not None:
             names = [s.strip() for s in test_subjects.split(",") if s.strip()]
+        import numpy as np
+
+        lm = None
+        if landmarks is not None and extremeness != "landmarks":
+            raise AnimateMeError(f"--landmarks: expected only with --extremeness landmarks, found --extremeness "
+                                 f"{extremeness}")
+        if extremeness == "landmarks":
+            from .evaluate import _landmarks_arg
+
+            meta = Path(data_root) / "meta.json"
+            if landmarks is None and not meta.is_file():
+                raise AnimateMeError(f"--extremeness landmarks: expected --landmarks or {meta} with a 'landmarks' "
+                                     "list, found neither")
+            lm = _landmarks_arg(landmarks if landmarks is not None else str(meta))
+            lm = [int(v) for v in np.asarray(lm).reshape(-1)]
         config = PrepareConfig(
             frames=frames, align=align, test_subjects=names,
             test_fraction=0.25 if test_fraction is None else test_fraction, seed=seed,
             units=units, spiral_length=spiral_length, smoothing_sigma=smoothing_sigma,
-            on_degenerate=on_degenerate, resample=resample, neutral_hold=neutral_hold)
+            on_degenerate=on_degenerate, resample=resample, neutral_hold=neutral_hold,
+            extremeness=extremeness, landmarks=lm)
         from ..utils import check_number, check_output_location
 
         check_output_location(out, "--out", folder=False)

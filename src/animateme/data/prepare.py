@@ -89,6 +89,11 @@ class PrepareConfig:
     resample: "distinct" (the paper's: keep the most distinct frames of a longer sequence,
       interpolate where frames differ most in a shorter one; :func:`distinct_times`) or
       "linear" (K frames evenly spaced in time).
+    extremeness: what an animation's extremeness measures before the per-class normalisation:
+      "vertices" (the apex frame's mean displacement over every vertex) or "landmarks" (over the
+      ``landmarks`` vertex indices alone, the paper's "deformations at key facial landmarks from
+      neutral to apex"; `data prepare --extremeness landmarks` reads them from ``--landmarks`` or
+      the dataset's meta.json, which `data synth` writes with its 68 landmarks).
     """
 
     frames: int = 40
@@ -113,6 +118,8 @@ class PrepareConfig:
     units: str = "m"
     neutral_hold: float = 0.05
     resample: str = "distinct"
+    extremeness: str = "vertices"
+    landmarks: list[int] | None = None
 
     def __post_init__(self) -> None:
         self.hierarchy_factors = tuple(int(f) for f in self.hierarchy_factors)
@@ -157,6 +164,15 @@ class PrepareConfig:
             bad("resample", "'distinct' or 'linear'")
         if not (0.0 <= float(self.neutral_hold) < 1.0):
             bad("neutral_hold", "a fraction in [0, 1)")
+        if self.extremeness not in ("vertices", "landmarks"):
+            bad("extremeness", "'vertices' or 'landmarks'")
+        if self.landmarks is not None:
+            lm = np.asarray(self.landmarks)
+            if lm.ndim != 1 or lm.size == 0 or not np.issubdtype(lm.dtype, np.integer) or lm.min() < 0:
+                bad("landmarks", "a non-empty list of vertex indices >= 0")
+            self.landmarks = [int(v) for v in lm]
+        if self.extremeness == "landmarks" and self.landmarks is None:
+            bad("landmarks", "vertex indices with extremeness='landmarks'")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -843,7 +859,13 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     subject = np.array([subjects.index(str(s.subject)) for s, _ in kept], dtype=np.int64)
     is_test = np.array([str(s.subject) in test_set for s, _ in kept], dtype=bool)
     apex_mag = np.array([ps.apex_magnitude for _, ps in kept], dtype=np.float64)
-    extremeness = class_extremeness(apex_mag, label, reference=~is_test)
+    ext_mag = apex_mag
+    if config.extremeness == "landmarks":
+        lm = np.asarray(config.landmarks, dtype=np.int64)
+        if lm.max() >= deform.shape[2]:
+            raise AnimateMeError(f"landmarks: expected vertex indices below {deform.shape[2]}, found {int(lm.max())}")
+        ext_mag = np.linalg.norm(deform[:, -1, lm].astype(np.float64), axis=-1).mean(axis=1)
+    extremeness = class_extremeness(ext_mag, label, reference=~is_test)
     train_idx = np.flatnonzero(~is_test)
     if train_idx.size == 0:
         raise AnimateMeError("test_subjects: expected at least one training animation, found none")
@@ -893,8 +915,8 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
                           "max": int(src_frames.max())},
         "apex_frame": {"min": int(apex_frames.min()), "mean": float(apex_frames.mean()),
                        "max": int(apex_frames.max())},
-        "extremeness": "apex mean-vertex displacement / max over all (train+test) animations "
-                       "of the class",
+        "extremeness": ("apex mean landmark displacement" if config.extremeness == "landmarks"
+                        else "apex mean-vertex displacement") + " / max over the training animations of the class",
         "class_apex_max_mm": {c: float(apex_mag[label == i].max() * 1e3)
                               for i, c in enumerate(classes)},
         "template": {"source": f"mean neutral of {train_idx.size} train animations "
