@@ -87,7 +87,7 @@ def test_cli_prepare(synth, tmp_path):
     assert "found both" in str(res.exception)
 
 
-def test_cli_prepare_extremeness_from_landmarks(synth, tmp_path):
+def test_cli_prepare_extremeness_from_landmarks(synth, tmp_path, capsys):
     """--extremeness landmarks: the apex displacement of the 68 landmarks (from the dataset's
     meta.json) normalised per class over the training animations, as the paper's supplementary."""
     root, meta = synth
@@ -112,14 +112,20 @@ def test_cli_prepare_extremeness_from_landmarks(synth, tmp_path):
     res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "e.npz"), "--frames", "12",
                               "--extremeness", "landmarks", "--landmarks", "0,1,2"])
     assert res.exit_code == 0, res.output
-    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "f.npz"),
-                              "--extremeness", "landmarks", "--landmarks", "0,999999"])
-    assert res.exit_code == 2 and "landmarks" in res.output and not (tmp_path / "f.npz").exists()
+    from animateme.cli import main
+
+    def fails(args, words):
+        with pytest.raises(SystemExit) as e:
+            main(["data", "prepare", *args, "--quiet"])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.startswith("error:") and len(err.strip().splitlines()) == 1, err
+        assert all(w in err for w in words), err
+
+    fails([str(root), "--out", str(tmp_path / "f.npz"), "--extremeness", "landmarks", "--landmarks", "0,999999"],
+          ["landmarks", "999999"])
+    assert not (tmp_path / "f.npz").exists()
     bare = tmp_path / "bare"
     bare.mkdir()
-    res = runner.invoke(app, ["data", "prepare", str(bare), "--out", str(tmp_path / "g.npz"),
-                              "--extremeness", "landmarks"])
-    assert res.exit_code == 2 and "meta.json" in res.output
-    res = runner.invoke(app, ["data", "prepare", str(root), "--out", str(tmp_path / "h.npz"),
-                              "--landmarks", "0,1"])
-    assert res.exit_code == 2 and "--extremeness landmarks" in res.output
+    fails([str(bare), "--out", str(tmp_path / "g.npz"), "--extremeness", "landmarks"], ["meta.json"])
+    fails([str(root), "--out", str(tmp_path / "h.npz"), "--landmarks", "0,1"], ["--extremeness landmarks"])
+    fails([str(root), "--out", str(tmp_path / "i.npz"), "--extremeness", "apex"], ["extremeness"])

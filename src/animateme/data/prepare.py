@@ -788,6 +788,10 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     """
     config = config or PrepareConfig()
     config.validate()
+    if config.extremeness == "landmarks" and getattr(raw, "sequences", None):
+        nv = int(raw.sequences[0].frames.shape[1])
+        if max(config.landmarks) >= nv:  # before the long work
+            raise AnimateMeError(f"landmarks: expected vertex indices below {nv}, found {max(config.landmarks)}")
     t_start = time.perf_counter()
     seqs = list(getattr(raw, "sequences", []) or [])
     if not seqs:
