@@ -48,8 +48,10 @@ def main(argv=None) -> int:
     if args.ablation:
         return ablation(args)
 
+    from animateme.diffusion.schedule import DiffusionSchedule
     from animateme.nn import Denoiser, DenoiserConfig, count_parameters
     from animateme.optim import EMA
+    from animateme.train import optimisation_step
     from animateme.utils import resolve_device
 
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
@@ -63,25 +65,19 @@ def main(argv=None) -> int:
     model = Denoiser(tpl, cfg).to(dev)
     ema = EMA(model, 0.999)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    alpha_bar = DiffusionSchedule(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end).alpha_bar.to(dev, torch.float32)
     B, N = args.batch, tpl.level_sizes[0]
     g = torch.Generator().manual_seed(0)
     x = torch.randn(B, N, 3, generator=g).to(dev)
     nu = torch.randn(B, N, 3, generator=g).to(dev)
     noise = torch.randn(B, N, 3, generator=g).to(dev)
-    t = torch.randint(0, 1000, (B,), generator=g).to(dev)
+    t = torch.randint(0, cfg.diffusion_steps, (B,), generator=g).to(dev)
     s = torch.rand(B, cfg.signal_dim, generator=g).to(dev)
     print(f"parameters: {count_parameters(model):,}  batch {B}  vertices {N}  device {dev}  "
           f"threads {torch.get_num_threads()}")
 
-    def step(i):
-        eps = model(x, t, s, nu)
-        loss = torch.nn.functional.mse_loss(eps, noise)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        ema.update(model, i)
-        return loss
+    def step(i):  # the training loop's own step (animateme.train.optimisation_step)
+        return optimisation_step(model, model, opt, ema, i, x, t, noise, s, nu, alpha_bar, grad_clip=1.0)
 
     def sync():
         if dev.type == "cuda":

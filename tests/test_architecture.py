@@ -19,7 +19,7 @@ PKG = ROOT / "src" / "animateme"
 
 LAYERS = [
     {"errors"},
-    {"utils", "threads", "expression", "optim"},
+    {"utils", "threads", "expression", "optim", "training"},
     {"mesh", "diffusion"},
     {"nn"},
     {"export", "checkpoint"},

@@ -17,12 +17,9 @@ averaged by DDP; only rank 0 writes checkpoints, metrics and the progress bar.
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 import random
-import sys
-import signal as _signal
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -38,18 +35,10 @@ from .diffusion.schedule import DiffusionSchedule
 from .errors import AnimateMeError
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, count_parameters
 from .optim import EMA, warmup_lr  # noqa: F401  (EMA: also importable from here)
+from .training import InterruptGuard, MetricsLog, TrainingInterrupted, rng_state, set_rng_state
 from .utils import resolve_device
 
 METRICS_HEADER = ["step", "loss", "lr", "frames_per_s", "time", "heldout_loss"]
-
-
-class TrainingInterrupted(KeyboardInterrupt):
-    """Raised by :func:`train` after Ctrl-C / SIGTERM, once the checkpoint has been saved."""
-
-    def __init__(self, checkpoint: Path, step: int):
-        super().__init__(f"interrupted at step {step}; saved {checkpoint}")
-        self.checkpoint = checkpoint
-        self.step = step
 
 
 @dataclass
@@ -333,22 +322,6 @@ class _ThreadTuner:
 # --------------------------------------------------------------------------------------------
 # Metrics / progress
 # --------------------------------------------------------------------------------------------
-def _truncate_metrics(path: Path, step: int) -> float:
-    """Drop rows after ``step`` (a run killed after its last checkpoint); return last elapsed time."""
-    if not path.is_file():
-        return 0.0
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    if not rows or rows[0] != METRICS_HEADER:
-        return 0.0
-    kept = [r for r in rows[1:] if r and int(r[0]) <= step]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(METRICS_HEADER)
-        w.writerows(kept)
-    return float(kept[-1][4]) if kept else 0.0
-
-
 class _Progress:
     def __init__(self, enabled: bool, total: int, start: int):
         self.enabled = enabled
@@ -448,39 +421,7 @@ def denoising_loss(model, schedule, norm, deformations, signal, neutral_n, anim,
 
 
 # --------------------------------------------------------------------------------------------
-# RNG state helpers (all as tensors / JSON strings: weights_only-loadable)
-# --------------------------------------------------------------------------------------------
-def _rng_state(gen: torch.Generator) -> dict:
-    np_state = np.random.get_state()
-    st = {
-        "sampler": gen.get_state(),
-        "torch": torch.get_rng_state(),
-        "numpy_key": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
-        "numpy_meta": json.dumps([np_state[0], int(np_state[2]), int(np_state[3]), float(np_state[4])]),
-        "python": json.dumps(_py_state_to_json(random.getstate())),
-    }
-    if torch.cuda.is_available():
-        st["cuda"] = torch.cuda.get_rng_state()
-    return st
-
-
-def _py_state_to_json(s):
-    return [s[0], list(s[1]), s[2]]
-
-
-def _set_rng_state(st: dict, gen: torch.Generator) -> None:
-    gen.set_state(st["sampler"])
-    torch.set_rng_state(st["torch"])
-    meta = json.loads(st["numpy_meta"])
-    np.random.set_state((meta[0], st["numpy_key"].numpy().astype(np.uint32), meta[1], meta[2], meta[3]))
-    py = json.loads(st["python"])
-    random.setstate((py[0], tuple(py[1]), py[2]))
-    if "cuda" in st and torch.cuda.is_available():
-        torch.cuda.set_rng_state(st["cuda"])
-
-
-# --------------------------------------------------------------------------------------------
-# Training
+# Training: setup / step / log / save (GeometryTrainer); train() runs it
 # --------------------------------------------------------------------------------------------
 def _template_payload(template) -> dict:
     out: dict[str, Any] = {}
@@ -509,12 +450,11 @@ def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, r
     cfg = config or TrainConfig()
     cfg.validate()
     out = Path(out_dir)
-    ckpt_path = out / "checkpoint.pt"
     dist_info = _init_distributed(cfg.device)
     import torch.distributed as dist
 
     try:
-        path = _train(data, out, ckpt_path, cfg, resume, callback, progress, dist_info)
+        path = GeometryTrainer(data, out, cfg, resume=resume, progress=progress, dist_info=dist_info).run(callback)
         if dist_info.initialised_here and dist.is_initialized():
             dist.barrier()  # no rank tears the group down while another is still in a collective
         return path
@@ -523,95 +463,151 @@ def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, r
             dist.destroy_process_group()
 
 
-def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, callback, progress,
-           di: _Dist) -> Path:
-    import torch.distributed as dist
+def optimisation_step(net: torch.nn.Module, model: torch.nn.Module, opt: torch.optim.Optimizer, ema: EMA,
+                      step: int, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, signal: torch.Tensor,
+                      neutral: torch.Tensor, alpha_bar: torch.Tensor, grad_clip: float) -> torch.Tensor:
+    """One DDPM training step: x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) noise, loss = MSE(net(x_t, t,
+    signal, neutral), noise), backward, gradient clipping (``grad_clip`` > 0), optimiser step and
+    EMA update of ``model`` (``net`` is ``model`` or its DDP wrapper). x0, noise [B,N,3]
+    (normalised), t int64 [B], signal [B,M], neutral [B,N,3] (normalised), alpha_bar [T].
+    Returns the loss (a 0-d tensor). The benchmark (benchmarks/bench_train.py) times this."""
+    ab = alpha_bar[t].view(-1, 1, 1)
+    x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+    eps = net(x_t, t, signal, neutral)
+    loss = F.mse_loss(eps, noise)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    opt.step()
+    ema.update(model, step)
+    return loss
 
-    from .utils import check_output_location, remove_stale_temps
 
-    device = resolve_device(cfg.device)  # before any long work: a bad --device is one line
-    check_output_location(out, "--out", folder=True)
-    if out.is_dir():
-        remove_stale_temps(out)  # temporaries of a checkpoint write killed by SIGKILL
-    data = _load_data(data)
-    if device.type == "cuda" and di.world > 1:
-        device = torch.device("cuda", di.local_rank)
-    threads = cfg.threads or max(1, (os.cpu_count() or 1) // max(1, di.local_world))
-    torch.set_num_threads(threads)
-    tuner = _ThreadTuner(threads) if (cfg.threads == 0 and device.type == "cpu") else None
+class GeometryTrainer:
+    """The geometry training run, in four parts: ``__init__`` is the setup (device, data,
+    normalisation, model / EMA / optimiser, resume, DDP), :meth:`step` one optimisation step,
+    :meth:`log` one metrics row, :meth:`save` the checkpoint; :meth:`run` loops them under an
+    :class:`~animateme.training.InterruptGuard`. ``train()`` is the public entry point."""
 
-    if cfg.batch_size % di.world:
-        raise AnimateMeError(f"batch_size: expected a multiple of the world size {di.world}, "
-                             f"found {cfg.batch_size}")
-    local_batch = cfg.batch_size // di.world
-    train_idx = np.asarray(data.train_indices, dtype=np.int64)
-    if len(train_idx) == 0:
-        raise AnimateMeError("data: expected at least one training animation, found none")
-    test_idx = np.asarray(data.test_indices, dtype=np.int64)
-    m = int(cfg.model.signal_dim)
-    if len(data.classes) != m:
-        cfg = cfg.replace(model={"signal_dim": len(data.classes)})
+    def __init__(self, data, out: Path, cfg: TrainConfig, *, resume: bool = False, progress: bool = True,
+                 dist_info: _Dist | None = None):
+        from .utils import check_output_location, remove_stale_temps
 
-    ck = None
-    if resume and ckpt_path.is_file():
-        ck = read_checkpoint(ckpt_path, map_location="cpu")
-        if ck.get("format") != CHECKPOINT_FORMAT:
-            raise AnimateMeError(f"{ckpt_path}: expected a training checkpoint to resume, found an exported model")
-        th = getattr(data.template, "topology_hash", None)
-        if th is not None and ck.get("template_hash") not in (None, th):
-            raise AnimateMeError(f"{ckpt_path}: expected a run on a template with topology {th}, "
-                                 f"found {ck.get('template_hash')}")
-        _check_resume_data(ckpt_path, ck, data)
-    defs_np = np.asarray(data.deformations, dtype=np.float32)
-    if ck is not None:  # keep the run's normalisation
-        norm = Normalisation.from_tensors(ck)
-    else:
-        norm = Normalisation.fit(defs_np, np.asarray(data.neutral), cfg.normalisation, indices=train_idx)
-    deformations = torch.from_numpy(defs_np).to(device)
-    signal = torch.from_numpy(np.asarray(data.expression_signal(cfg.scaling), dtype=np.float32)).to(device)
-    norm_dev = norm.to(device)
-    neutral_n = norm_dev.normalise_neutral(torch.from_numpy(np.asarray(data.neutral, dtype=np.float32)).to(device))
-    sampler = FrameSampler(train_idx, np.asarray(data.progression), cfg.frame_sampling, cfg.progression_floor)
-    train_idx_t = torch.from_numpy(train_idx)
-    schedule = DiffusionSchedule(cfg.model.diffusion_steps, cfg.model.beta_start, cfg.model.beta_end)
-    alpha_bar = schedule.alpha_bar.to(device=device, dtype=torch.float32)
+        di = dist_info or _Dist()
+        self.di = di
+        self.out = out = Path(out)
+        self.ckpt_path = ckpt_path = out / "checkpoint.pt"
+        self.progress = progress
+        device = resolve_device(cfg.device)  # before any long work: a bad --device is one line
+        check_output_location(out, "--out", folder=True)
+        if out.is_dir():
+            remove_stale_temps(out)  # temporaries of a checkpoint write killed by SIGKILL
+        data = _load_data(data)
+        if device.type == "cuda" and di.world > 1:
+            device = torch.device("cuda", di.local_rank)
+        self.device = device
+        self.threads = cfg.threads or max(1, (os.cpu_count() or 1) // max(1, di.local_world))
+        torch.set_num_threads(self.threads)
+        self.tuner = _ThreadTuner(self.threads) if (cfg.threads == 0 and device.type == "cpu") else None
 
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed % (2 ** 32))
-    random.seed(cfg.seed)
-    model = Denoiser(data.template, cfg.model).to(device)
-    ema = EMA(model, cfg.ema_decay)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17)
-    step = 0
-    elapsed0 = 0.0
+        if cfg.batch_size % di.world:
+            raise AnimateMeError(f"batch_size: expected a multiple of the world size {di.world}, "
+                                 f"found {cfg.batch_size}")
+        self.local_batch = cfg.batch_size // di.world
+        train_idx = np.asarray(data.train_indices, dtype=np.int64)
+        if len(train_idx) == 0:
+            raise AnimateMeError("data: expected at least one training animation, found none")
+        self.train_idx = train_idx
+        self.test_idx = test_idx = np.asarray(data.test_indices, dtype=np.int64)
+        if len(data.classes) != int(cfg.model.signal_dim):
+            cfg = cfg.replace(model={"signal_dim": len(data.classes)})
+        self.cfg = cfg
 
-    if ck is not None:
+        ck = None
+        if resume and ckpt_path.is_file():
+            ck = read_checkpoint(ckpt_path, map_location="cpu")
+            if ck.get("format") != CHECKPOINT_FORMAT:
+                raise AnimateMeError(f"{ckpt_path}: expected a training checkpoint to resume, found an exported model")
+            th = getattr(data.template, "topology_hash", None)
+            if th is not None and ck.get("template_hash") not in (None, th):
+                raise AnimateMeError(f"{ckpt_path}: expected a run on a template with topology {th}, "
+                                     f"found {ck.get('template_hash')}")
+            _check_resume_data(ckpt_path, ck, data)
+        defs_np = np.asarray(data.deformations, dtype=np.float32)
+        if ck is not None:  # keep the run's normalisation
+            norm = Normalisation.from_tensors(ck)
+        else:
+            norm = Normalisation.fit(defs_np, np.asarray(data.neutral), cfg.normalisation, indices=train_idx)
+        self.deformations = torch.from_numpy(defs_np).to(device)
+        self.signal = torch.from_numpy(np.asarray(data.expression_signal(cfg.scaling), dtype=np.float32)).to(device)
+        self.norm_dev = norm.to(device)
+        self.neutral_n = self.norm_dev.normalise_neutral(
+            torch.from_numpy(np.asarray(data.neutral, dtype=np.float32)).to(device))
+        self.sampler = FrameSampler(train_idx, np.asarray(data.progression), cfg.frame_sampling, cfg.progression_floor)
+        self.train_idx_t = torch.from_numpy(train_idx)
+        self.schedule = DiffusionSchedule(cfg.model.diffusion_steps, cfg.model.beta_start, cfg.model.beta_end)
+        self.alpha_bar = self.schedule.alpha_bar.to(device=device, dtype=torch.float32)
+
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed % (2 ** 32))
+        random.seed(cfg.seed)
+        self.model = model = Denoiser(data.template, cfg.model).to(device)
+        self.ema = EMA(model, cfg.ema_decay)
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17)
+        self.step_count = 0
+        self.elapsed0 = 0.0
+        self.saved_step: int | None = None  # the step in ckpt_path written by / resumed from this run
+        self.metrics = MetricsLog(out / "metrics.csv", METRICS_HEADER)
+        if ck is not None:
+            self._resume(ck)
+            self.saved_step = self.step_count or None
+        elif resume and di.main:
+            print(f"resume: no {ckpt_path}, starting from scratch")
+        self.net = self._wrap_ddp(model)
+
+        static = _template_payload(data.template)
+        static.update(norm.to_tensors())
+        static["classes"] = json.dumps(list(data.classes))
+        static["data_info"] = json.dumps({
+            "num_animations": int(data.deformations.shape[0]), "num_frames": int(data.deformations.shape[1]),
+            "num_vertices": int(data.deformations.shape[2]), "train_animations": int(len(train_idx)),
+            "test_animations": int(len(test_idx)),
+            "test_subjects": list(getattr(data, "test_subjects", []) or []),
+        })
+        self.static = static
+        # the metrics window (rows average the steps since the last row)
+        self._win_loss = torch.zeros((), dtype=torch.float64)
+        self._win_n = 0
+
+    # ---- setup helpers ---------------------------------------------------------------------
+    def _resume(self, ck: dict) -> None:
+        cfg, di = self.cfg, self.di
         old = json.loads(ck["train_config"])
         if old.get("model") != cfg.model.to_dict():
-            raise AnimateMeError(f"{ckpt_path}: expected the same model config to resume, found "
+            raise AnimateMeError(f"{self.ckpt_path}: expected the same model config to resume, found "
                                  f"{json.dumps(old.get('model'), sort_keys=True)}")
         try:
-            model.load_state_dict(ck["model"])
-            ema.load_state_dict(ck["ema"])
-            opt.load_state_dict(ck["optimizer"])
+            self.model.load_state_dict(ck["model"])
+            self.ema.load_state_dict(ck["ema"])
+            self.opt.load_state_dict(ck["optimizer"])
         except (RuntimeError, KeyError, ValueError) as exc:
-            raise AnimateMeError(f"{ckpt_path}: expected weights that fit the model built from the data's "
+            raise AnimateMeError(f"{self.ckpt_path}: expected weights that fit the model built from the data's "
                                  f"template, found others ({str(exc).strip().splitlines()[0][:120]})") from None
-        step = int(ck["step"])
+        self.step_count = step = int(ck["step"])
         rng = ck["rng"]
         ranks = rng.get("ranks", [rng])
         if len(ranks) == di.world:
-            _set_rng_state(ranks[di.rank], gen)
+            set_rng_state(ranks[di.rank], self.gen)
         else:  # world size changed: fresh, still rank-disjoint streams
-            gen.manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17 + 104_729 * step)
+            self.gen.manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17 + 104_729 * step)
         if di.main:
-            elapsed0 = _truncate_metrics(out / "metrics.csv", step)
-        ck = None
-    elif resume and di.main:
-        print(f"resume: no {ckpt_path}, starting from scratch")
+            self.elapsed0 = self.metrics.resume(step)
 
-    if di.world > 1:
+    def _wrap_ddp(self, model: torch.nn.Module) -> torch.nn.Module:
+        if self.di.world <= 1:
+            return model
         from torch.nn.parallel import DistributedDataParallel as DDP
 
         import inspect
@@ -623,170 +619,177 @@ def _train(data, out: Path, ckpt_path: Path, cfg: TrainConfig, resume: bool, cal
               else {"broadcast_buffers": False})
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)
-            net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None, **kw)
-    else:
-        net = model
+            dev = self.device
+            return DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None, **kw)
 
-    static = _template_payload(data.template)
-    static.update(norm.to_tensors())
-    static["classes"] = json.dumps(list(data.classes))
-    static["data_info"] = json.dumps({
-        "num_animations": int(data.deformations.shape[0]), "num_frames": int(data.deformations.shape[1]),
-        "num_vertices": int(data.deformations.shape[2]), "train_animations": int(len(train_idx)),
-        "test_animations": int(len(test_idx)),
-        "test_subjects": list(getattr(data, "test_subjects", []) or []),
-    })
+    # ---- step ------------------------------------------------------------------------------
+    def draw(self) -> tuple[torch.Tensor, ...]:
+        """One local batch from the run's generator: (animation [B], frame [B], t [B], noise
+        [B,N,3], whose neutral [B]), in this order of draws (resume depends on it)."""
+        b, n_vert = self.local_batch, self.deformations.shape[2]
+        a, k = self.sampler.draw(b, self.gen)
+        t = torch.randint(0, self.schedule.num_steps, (b,), generator=self.gen)
+        noise = torch.randn(b, n_vert, 3, generator=self.gen)
+        a_neu = swap_identities(a, self.train_idx_t, self.cfg.identity_swap, self.gen)
+        return a, k, t, noise, a_neu
 
-    def payload() -> dict:
-        rng = _rng_state(gen)
+    def step(self) -> torch.Tensor:
+        """One optimisation step at ``self.step_count`` (LR, batch, :func:`optimisation_step`);
+        advances the step count and returns the loss (0-d, detached, on the CPU, float64)."""
+        cfg, dev = self.cfg, self.device
+        self.lr = lr = learning_rate(cfg, self.step_count)
+        for gparam in self.opt.param_groups:
+            gparam["lr"] = lr
+        a, k, t, noise, a_neu = self.draw()
+        a_d, k_d, t_d = a.to(dev), k.to(dev), t.to(dev)
+        x0 = self.norm_dev.normalise(self.deformations[a_d, k_d])
+        loss = optimisation_step(self.net, self.model, self.opt, self.ema, self.step_count, x0, t_d,
+                                 noise.to(dev), self.signal[a_d, k_d], self.neutral_n[a_neu.to(dev)],
+                                 self.alpha_bar, cfg.grad_clip)
+        self.step_count += 1
+        lval = loss.detach().double().cpu()
+        self._win_loss += lval
+        self._win_n += 1
+        return lval
+
+    # ---- log -------------------------------------------------------------------------------
+    def start_log(self) -> None:
+        """config.json, the metrics header (a fresh run) and the start line (rank 0)."""
+        if not self.di.main:
+            return
+        cfg, out = self.cfg, self.out
+        out.mkdir(parents=True, exist_ok=True)
+        from .utils import write_json_atomic
+
+        write_json_atomic(out / "config.json", cfg.to_dict())
+        if not self.metrics.path.is_file() or self.step_count == 0:
+            self.metrics.start()
+            self.elapsed0 = 0.0 if self.step_count == 0 else self.elapsed0
+        print(f"animateme train: {count_parameters(self.model):,} parameters, {len(self.train_idx)} train / "
+              f"{len(self.test_idx)} test animations, device {self.device}, world {self.di.world}, "
+              f"threads {self.threads}{' (auto)' if self.tuner else ''}, steps {self.step_count}->{cfg.steps}",
+              flush=True)
+
+    def heldout_loss(self) -> float:
+        """Held-out denoising loss of the EMA weights on ``eval_frames`` fixed test frames."""
+        return eval_ema(self.model, self.ema, self.schedule, self.norm_dev, self.deformations, self.signal,
+                        self.neutral_n, self.test_idx, self.cfg.eval_frames)
+
+    def log(self, heldout: float | None, bar: "_Progress") -> None:
+        """One metrics row (mean loss since the last row, LR, frames/s, elapsed time, held-out
+        loss) on rank 0, and the progress bar; resets the window."""
+        cfg, di, step = self.cfg, self.di, self.step_count
+        wl = self._win_loss.clone()
         if di.world > 1:
+            import torch.distributed as dist
+
+            dist.all_reduce(wl)
+            wl /= di.world
+        now = time.perf_counter()
+        fps = self._win_n * cfg.batch_size / max(now - self._t_win, 1e-9)
+        mean_loss = float(wl) / max(self._win_n, 1)
+        el = self.elapsed0 + (now - self._t_start)
+        rate = (step - self._step0) / max(now - self._t_start, 1e-9)
+        if di.main:
+            self.metrics.append([step, f"{mean_loss:.6g}", f"{self.lr:.6g}", f"{fps:.2f}", f"{el:.2f}",
+                                 "" if heldout is None else f"{heldout:.6g}"])
+            bar.update(step, mean_loss, fps, self.lr, (cfg.steps - step) / max(rate, 1e-9), heldout,
+                       torch.get_num_threads())
+        self._t_win = now
+        self._win_loss.zero_()
+        self._win_n = 0
+
+    # ---- save ------------------------------------------------------------------------------
+    def payload(self) -> dict:
+        """The checkpoint's entries (every rank takes part: all_gather of the RNG states)."""
+        di, cfg, model = self.di, self.cfg, self.model
+        rng = rng_state(self.gen)
+        if di.world > 1:
+            import torch.distributed as dist
+
             gathered = [None] * di.world
             dist.all_gather_object(gathered, rng)
             rng_all = {"ranks": gathered}
         else:
             rng_all = {"ranks": [rng]}
-        return {"format": CHECKPOINT_FORMAT, "version": FORMAT_VERSION, "step": step,
+        return {"format": CHECKPOINT_FORMAT, "version": FORMAT_VERSION, "step": self.step_count,
                 "train_config": cfg.to_json(), "model_config": cfg.model.to_json(),
                 "world_size": di.world, "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-                "ema": {k: v.cpu() for k, v in ema.state_dict(model).items()},
-                "optimizer": _to_cpu(opt.state_dict()), "rng": rng_all, **static}
+                "ema": {k: v.cpu() for k, v in self.ema.state_dict(model).items()},
+                "optimizer": _to_cpu(self.opt.state_dict()), "rng": rng_all, **self.static}
 
-    def save(final: bool = False) -> None:
-        p = payload()  # every rank takes part (all_gather of RNG states)
-        if di.main:
-            save_checkpoint(ckpt_path, p)
-            saved_step["step"] = step
-            if cfg.keep_checkpoints:
-                save_checkpoint(out / f"checkpoint_{step}.pt", p)
+    def save(self) -> None:
+        """``checkpoint.pt`` (and ``checkpoint_<step>.pt`` with keep_checkpoints), atomically, by rank 0."""
+        p = self.payload()
+        if self.di.main:
+            save_checkpoint(self.ckpt_path, p)
+            self.saved_step = self.step_count
+            if self.cfg.keep_checkpoints:
+                save_checkpoint(self.out / f"checkpoint_{self.step_count}.pt", p)
 
-    stop = {"flag": False}
-    old_handlers = {}
+    # ---- the loop --------------------------------------------------------------------------
+    def _second_interrupt_message(self) -> str:
+        last = self.saved_step
+        return (f"second Ctrl-C: stopping at once without saving; {self.ckpt_path} "
+                + (f"holds step {last}" if last is not None else "was not written by this run")
+                + " (continue with --resume)")
 
-    saved_step = {"step": step if ck is None and step else None}
+    def run(self, callback: Callable[[dict], None] | None = None) -> Path:
+        """Steps until ``cfg.steps`` (logging, held-out loss, periodic checkpoints), then the final
+        checkpoint; after Ctrl-C / SIGTERM the checkpoint is saved and TrainingInterrupted raised."""
+        cfg, di, model, tuner = self.cfg, self.di, self.model, self.tuner
+        guard = InterruptGuard(verbose=di.main, second_message=self._second_interrupt_message)
+        interrupted = False
+        with guard:
+            self.start_log()
+            bar = _Progress(self.progress and di.main, cfg.steps, self.step_count)
+            self._t_start = self._t_win = time.perf_counter()
+            self._step0 = self.step_count
+            model.train()
+            try:
+                i_local = 0
+                while self.step_count < cfg.steps:
+                    t_step = time.perf_counter()
+                    if tuner is not None:
+                        nt = tuner.threads_for(i_local)
+                        if nt != torch.get_num_threads():
+                            torch.set_num_threads(nt)
+                    lval = self.step()
+                    step = self.step_count
+                    if tuner is not None:
+                        tuner.record(i_local, time.perf_counter() - t_step)
+                    i_local += 1
+                    if callback is not None:
+                        callback({"step": step, "loss": float(lval), "rank": di.rank, "model": model,
+                                  "ema": self.ema, "optimizer": self.opt})
+                    if di.world > 1:
+                        import torch.distributed as dist
 
-    def _handler(signum, frame):  # noqa: ARG001
-        if stop["flag"] and signum == _signal.SIGINT:
-            last = saved_step["step"]
-            print(f"second Ctrl-C: stopping at once without saving; {ckpt_path} "
-                  + (f"holds step {last}" if last is not None else "was not written by this run")
-                  + " (continue with --resume)", file=sys.stderr, flush=True)
-            raise KeyboardInterrupt
-        stop["flag"] = True
-        if di.main:
-            print("stopping after this step and saving the checkpoint (Ctrl-C again to stop at once without "
-                  "saving)", file=sys.stderr, flush=True)
-
-    import threading
-
-    if threading.current_thread() is threading.main_thread():
-        for s in (_signal.SIGINT, _signal.SIGTERM):
-            old_handlers[s] = _signal.signal(s, _handler)
-
-    metrics_path = out / "metrics.csv"
-    if di.main:
-        out.mkdir(parents=True, exist_ok=True)
-        from .utils import write_json_atomic
-
-        write_json_atomic(out / "config.json", cfg.to_dict())
-        if not metrics_path.is_file() or step == 0:
-            with open(metrics_path, "w", newline="") as fh:
-                csv.writer(fh).writerow(METRICS_HEADER)
-            elapsed0 = 0.0 if step == 0 else elapsed0
-        print(f"animateme train: {count_parameters(model):,} parameters, {len(train_idx)} train / "
-              f"{len(test_idx)} test animations, device {device}, world {di.world}, "
-              f"threads {threads}{' (auto)' if tuner else ''}, steps {step}->{cfg.steps}", flush=True)
-
-    bar = _Progress(progress and di.main, cfg.steps, step)
-    n_vert = deformations.shape[2]
-    t_start = time.perf_counter()
-    t_win = t_start
-    win_loss = torch.zeros((), dtype=torch.float64)
-    win_n = 0
-    step0 = step
-    interrupted = False
-    model.train()
-    try:
-        i_local = 0
-        while step < cfg.steps:
-            t_step = time.perf_counter()
-            if tuner is not None:
-                nt = tuner.threads_for(i_local)
-                if nt != torch.get_num_threads():
-                    torch.set_num_threads(nt)
-            lr = learning_rate(cfg, step)
-            for gparam in opt.param_groups:
-                gparam["lr"] = lr
-            a, k = sampler.draw(local_batch, gen)
-            t = torch.randint(0, schedule.num_steps, (local_batch,), generator=gen)
-            noise = torch.randn(local_batch, n_vert, 3, generator=gen)
-            a_neu = swap_identities(a, train_idx_t, cfg.identity_swap, gen)
-            a_d, k_d, t_d = a.to(device), k.to(device), t.to(device)
-            noise = noise.to(device)
-            x0 = norm_dev.normalise(deformations[a_d, k_d])
-            ab = alpha_bar[t_d].view(-1, 1, 1)
-            x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-            eps = net(x_t, t_d, signal[a_d, k_d], neutral_n[a_neu.to(device)])
-            loss = F.mse_loss(eps, noise)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            ema.update(model, step)
-            step += 1
-            if tuner is not None:
-                tuner.record(i_local, time.perf_counter() - t_step)
-            i_local += 1
-            lval = loss.detach().double().cpu()
-            win_loss += lval
-            win_n += 1
-            if callback is not None:
-                callback({"step": step, "loss": float(lval), "rank": di.rank, "model": model,
-                          "ema": ema, "optimizer": opt})
-            if di.world > 1:
-                flag = torch.tensor([1.0 if stop["flag"] else 0.0])
-                dist.all_reduce(flag)
-                stop["flag"] = bool(flag.item() > 0)
-            do_log = step % cfg.log_every == 0 or step == cfg.steps or stop["flag"]
-            heldout = None
-            if cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps) and len(test_idx) and di.main:
-                heldout = eval_ema(model, ema, schedule, norm_dev, deformations, signal, neutral_n,
-                                   test_idx, cfg.eval_frames)
-                do_log = True
-            if do_log:
-                wl = win_loss.clone()
-                if di.world > 1:
-                    dist.all_reduce(wl)
-                    wl /= di.world
-                now = time.perf_counter()
-                fps = win_n * cfg.batch_size / max(now - t_win, 1e-9)
-                mean_loss = float(wl) / max(win_n, 1)
-                el = elapsed0 + (now - t_start)
-                rate = (step - step0) / max(now - t_start, 1e-9)
-                if di.main:
-                    with open(metrics_path, "a", newline="") as fh:
-                        csv.writer(fh).writerow([step, f"{mean_loss:.6g}", f"{lr:.6g}", f"{fps:.2f}",
-                                                 f"{el:.2f}", "" if heldout is None else f"{heldout:.6g}"])
-                    bar.update(step, mean_loss, fps, lr, (cfg.steps - step) / max(rate, 1e-9), heldout,
-                               torch.get_num_threads())
-                t_win = now
-                win_loss.zero_()
-                win_n = 0
-            if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                save()
-            if stop["flag"]:
-                interrupted = True
-                break
-        save(final=True)
-    finally:
-        bar.close()
-        for s, h in old_handlers.items():
-            _signal.signal(s, h)
-    if interrupted:
-        if di.main:
-            print(f"interrupted: saved {ckpt_path} at step {step}; continue with --resume", flush=True)
-        raise TrainingInterrupted(ckpt_path, step)
-    return ckpt_path
+                        flag = torch.tensor([1.0 if guard.stop else 0.0])
+                        dist.all_reduce(flag)
+                        guard.stop = bool(flag.item() > 0)
+                    do_log = step % cfg.log_every == 0 or step == cfg.steps or guard.stop
+                    heldout = None
+                    if (cfg.eval_every and (step % cfg.eval_every == 0 or step == cfg.steps) and len(self.test_idx)
+                            and di.main):
+                        heldout = self.heldout_loss()
+                        do_log = True
+                    if do_log:
+                        self.log(heldout, bar)
+                    if cfg.checkpoint_every and step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                        self.save()
+                    if guard.stop:
+                        interrupted = True
+                        break
+                self.save()
+            finally:
+                bar.close()
+        if interrupted:
+            if di.main:
+                print(f"interrupted: saved {self.ckpt_path} at step {self.step_count}; continue with --resume",
+                      flush=True)
+            raise TrainingInterrupted(self.ckpt_path, self.step_count)
+        return self.ckpt_path
 
 
 def _check_resume_data(ckpt_path: Path, ck: dict, data) -> None:
@@ -840,4 +843,4 @@ def _to_cpu(obj):
 
 
 __all__ = ["TrainConfig", "TrainingInterrupted", "train", "learning_rate", "EMA", "FrameSampler", "denoising_loss", "heldout_metrics",
-           "METRICS_HEADER"]
+           "METRICS_HEADER", "GeometryTrainer", "optimisation_step"]
