@@ -80,7 +80,7 @@ def main(argv=None) -> int:
                              ae_channels=(32, 64, 64) if a.size >= 64 else (16, 32),
                              unet_channels=(32, 64, 64), attention=(False, True, True), n_tokens=4,
                              cross_attention_dim=64, ema=0.995, log_every=50, test_fraction=0.34,
-                             eps_skip=not a.no_eps_skip, residual=not a.no_residual)
+                             prior_skip=not a.no_eps_skip, residual=not a.no_residual)
     t1 = time.perf_counter()
     td = load_texture_data(ds, cfg)
     res["prepare_s"] = round(time.perf_counter() - t1, 1)

@@ -116,6 +116,38 @@ def test_checkpoint_round_trip_weights_only(tmp_path, layout, tpl):
         load_texture_model(tmp_path / "bad.pt")
 
 
+def test_texture_configs_saved_with_the_old_names_load_the_same_model(tmp_path, layout):
+    """ldm_config / train configs written before one name per quantity (#14) say eps_skip and
+    num_train_steps: they are read as prior_skip / num_steps (a False / 50 is not lost to the
+    defaults), so the denoiser built from them computes the same eps."""
+    from animateme.texture.ldm import LDMConfig, TextureDenoiser
+    from animateme.texture.train import TextureTrainConfig
+
+    model = _tiny_model(layout, seed=2)
+    cfg = model.ldm_config
+    old = {("eps_skip" if k == "prior_skip" else "num_train_steps" if k == "num_steps" else k): v
+           for k, v in cfg.to_dict().items()}
+    old["eps_skip"] = False
+    back = LDMConfig.from_dict(old)
+    assert back.prior_skip is False and back.num_steps == cfg.num_steps == 50
+    a, b = TextureDenoiser(back).eval(), TextureDenoiser(LDMConfig.from_dict({**cfg.to_dict(), "prior_skip": False}))
+    b.load_state_dict(model.denoiser.state_dict())
+    a.load_state_dict(model.denoiser.state_dict())
+    g = torch.Generator().manual_seed(0)
+    c, h = cfg.latent_channels, cfg.latent_size
+    x, z0 = torch.randn(2, c, h, h, generator=g), torch.randn(2, c, h, h, generator=g)
+    t, sig, lab = torch.tensor([3, 40]), torch.rand(2, 2, generator=g), torch.eye(2)
+    with torch.no_grad():
+        ea, eb = a(x, t, sig, lab, z0), b.eval()(x, t, sig, lab, z0)
+        skip = model.denoiser(x, t, sig, lab, z0)  # prior_skip=True: differs by sqrt(1 - ab_t) x_t
+    torch.testing.assert_close(ea, eb, rtol=0, atol=0)
+    assert (skip - ea).abs().max() > 1e-3
+    tc = TextureTrainConfig.from_dict({"eps_skip": False, "size": 16})
+    assert tc.prior_skip is False and tc.ldm_config(2, 4).prior_skip is False
+    (tmp_path / "t.toml").write_text("eps_skip = false\n")
+    assert TextureTrainConfig.from_toml(tmp_path / "t.toml").prior_skip is False
+
+
 def test_generate_textured_writes_obj_glb_mp4(tmp_path, layout, tpl):
     from animateme.export.gltf import read_textured_glb
     from animateme.texture.generate import generate_textured

@@ -67,9 +67,10 @@ def test_training_reduces_loss_and_writes_run_folder(dataset, tmp_path):
 def test_checkpoint_contents_weights_only_and_roundtrip(dataset, tmp_path):
     ck = train(dataset, tmp_path, _cfg(steps=12), progress=False)
     d = torch.load(ck, weights_only=True)
-    for key in ("model", "ema", "optimizer", "rng", "train_config", "model_config", "classes",
-                "norm/d_std", "norm/neutral_mean", "graph/spirals/0", "template/vertices", "template_hash"):
+    for key in ("model", "ema", "optimizer", "rng", "train_config", "model_config", "schedule_config", "classes",
+                "norm/d_std", "norm/neutral_mean", "template/vertices", "template/level0/spirals", "template_hash"):
         assert key in d, key
+    assert not [k for k in d if k.startswith("graph/")]  # the hierarchy is stored once, in template/
     assert d["step"] == 12 and d["format"] == "animateme-checkpoint"
     lm = load_model(ck)
     assert lm.template is not None and lm.template.topology_hash == dataset.template.topology_hash
@@ -101,6 +102,58 @@ def test_checkpoint_contents_weights_only_and_roundtrip(dataset, tmp_path):
     torch.testing.assert_close(lm2.eps_fn(x, t, s, lm2.normalise_neutral(nu)), e_ema, rtol=0, atol=0)
     sig = lm.signal("cheeks_in", [0.0, 0.5, 1.0], 0.8)
     assert sig.shape == (3, 3) and float(sig[2, 1]) == pytest.approx(0.8) and float(sig[:, [0, 2]].abs().sum()) == 0
+
+
+def test_checkpoints_of_the_old_layout_load_the_same_model(dataset, tmp_path):
+    """Files written before the schedule got its own config and the template was stored once
+    (graph/ beside template/, T and betas only in model_config) load to the same network and
+    schedule; a schedule_config that disagrees with the model config is one error."""
+    import json
+
+    from animateme.checkpoint import save_checkpoint, template_payload
+    from animateme.nn.denoiser import Hierarchy
+
+    import dataclasses
+
+    ck = train(dataset, tmp_path / "run", _cfg(steps=3, model=dataclasses.replace(SMALL, diffusion_steps=50)),
+               progress=False)
+    d = torch.load(ck, weights_only=True)
+    assert json.loads(d["schedule_config"]) == {"num_steps": 50, "beta_start": 1e-4, "beta_end": 0.02,
+                                                "kind": "linear"}
+    old = {k: v for k, v in d.items() if k not in ("schedule_config", "digest")}
+    old.update({k: torch.from_numpy(v) for k, v in Hierarchy.from_template(dataset.template)
+                .to_arrays(prefix="graph/").items()})
+    save_checkpoint(tmp_path / "old.pt", old)
+    new, was = load_model(ck), load_model(tmp_path / "old.pt")
+    assert was.schedule.num_steps == new.schedule.num_steps == 50
+    torch.testing.assert_close(was.schedule.alpha_bar, new.schedule.alpha_bar, rtol=0, atol=0)
+    n = dataset.num_vertices
+    g = torch.Generator().manual_seed(1)
+    x, nu, s = torch.randn(3, n, 3, generator=g), torch.randn(3, n, 3, generator=g), torch.rand(3, 3, generator=g)
+    t = torch.tensor([0, 20, 49])
+    torch.testing.assert_close(was.eps_fn(x, t, s, was.normalise_neutral(nu)),
+                               new.eps_fn(x, t, s, new.normalise_neutral(nu)), rtol=0, atol=0)
+    # a bare hierarchy (no mesh Template) is stored under graph/
+    assert "graph/spirals/0" in template_payload(Hierarchy.from_template(dataset.template))
+    bad = dict(old, schedule_config=json.dumps({"num_steps": 60, "beta_start": 1e-4, "beta_end": 0.02}))
+    save_checkpoint(tmp_path / "bad.pt", bad)
+    with pytest.raises(AnimateMeError, match="schedule_config"):
+        load_model(tmp_path / "bad.pt")
+
+
+def test_shipped_model_keeps_its_hierarchy_in_the_template():
+    """The shipped model (old layout: graph/ and template/) holds the same hierarchy twice; it loads
+    from graph/ as before and its template/ alone rebuilds the same arrays."""
+    from animateme.checkpoint import checkpoint_hierarchy, checkpoint_template
+    from animateme.generation import shipped_checkpoint
+
+    d = read_checkpoint(shipped_checkpoint())
+    a = checkpoint_hierarchy(d).to_arrays(prefix="graph/")
+    b = checkpoint_hierarchy({k: v for k, v in d.items() if not k.startswith("graph/")},
+                             checkpoint_template(d)).to_arrays(prefix="graph/")
+    assert sorted(a) == sorted(b)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_sigterm_then_resume_reproduces_uninterrupted_run(dataset_path, tmp_path):

@@ -8,10 +8,16 @@ A checkpoint is ``torch.save`` of a flat-ish dict of tensors, ints and JSON stri
     step              int, optimisation steps done
     train_config      JSON string (TrainConfig, includes the model config)
     model_config      JSON string (DenoiserConfig)
+    schedule_config   JSON string (diffusion.schedule.ScheduleConfig: num_steps, beta_start, beta_end,
+                      kind), the sampler's schedule, beside the model's config (files written before
+                      it: the schedule is read from model_config's diffusion_steps / beta_start / beta_end)
     classes           JSON string (list of expression names, the signal's M entries in order)
     norm/<name>       tensors, see :class:`Normalisation`
-    graph/...         the network's hierarchy (spirals, D/U as CSR arrays)  -> rebuild the model
-    template/...      Template.to_arrays() as tensors (vertices, faces, levels, hash, ...)
+    template/...      Template.to_arrays() as tensors (vertices, faces, levels, spirals, D/U, hash,
+                      ...): the one copy of the mesh hierarchy; the network is rebuilt from it
+    graph/...         the network's hierarchy (spirals, D/U as CSR arrays): written only where the
+                      training data's template is a bare nn.Hierarchy (no template/), and by versions
+                      before the template was stored once (both are read: graph/ first)
     model / ema       state dicts (ema = exponential moving average of the weights)
     optimizer         Adam state dict            (checkpoints only)
     rng               dict of RNG states          (checkpoints only)
@@ -26,14 +32,14 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import torch
 
-from .diffusion.schedule import DiffusionSchedule
+from .diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from .errors import AnimateMeError
 from .expression import class_signal
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy
@@ -159,10 +165,60 @@ def _sub(d: dict, prefix: str) -> dict:
     return {k: v for k, v in d.items() if isinstance(k, str) and k.startswith(prefix)}
 
 
-def build_model_from_checkpoint(d: dict) -> Denoiser:
+def checkpoint_template(d: dict):
+    """The mesh Template stored under ``template/`` (None if there is none)."""
+    tpl = _sub(d, "template/")
+    if not tpl:
+        return None
+    from .mesh.template import Template
+
+    return Template.from_arrays(tpl, prefix="template/")
+
+
+def checkpoint_hierarchy(d: dict, template=None) -> Hierarchy:
+    """The network's hierarchy of a checkpoint: ``graph/`` where present (older files, bare
+    hierarchies), else the stored template's (``template`` if already read)."""
+    if _sub(d, "graph/"):
+        return Hierarchy.from_arrays(_sub(d, "graph/"), prefix="graph/")
+    template = template if template is not None else checkpoint_template(d)
+    if template is None:
+        raise KeyError("template/vertices")
+    return Hierarchy.from_template(template)
+
+
+def template_payload(template) -> dict[str, Any]:
+    """The checkpoint entries of a training template: ``template/...`` (a mesh Template, which
+    holds the network's hierarchy) or ``graph/...`` (a bare :class:`Hierarchy`), and its hash."""
+    if isinstance(template, Hierarchy) or not hasattr(template, "to_arrays"):
+        out = arrays_to_tensors(Hierarchy.from_template(template).to_arrays(prefix="graph/"))
+    else:
+        out = arrays_to_tensors(template.to_arrays(prefix="template/"))
+    if hasattr(template, "topology_hash"):
+        out["template_hash"] = str(template.topology_hash)
+    return out
+
+
+def schedule_config_json(cfg: DenoiserConfig) -> str:
+    """The ``schedule_config`` entry of a model trained with ``cfg``."""
+    return json.dumps(asdict(ScheduleConfig(int(cfg.diffusion_steps), float(cfg.beta_start), float(cfg.beta_end))),
+                      sort_keys=True)
+
+
+def checkpoint_schedule(d: dict, cfg: DenoiserConfig) -> DiffusionSchedule:
+    """The checkpoint's schedule: ``schedule_config`` (checked against the model config, whose
+    network was built for it), or for older files the model config's T and betas."""
+    if "schedule_config" not in d:
+        return DiffusionSchedule(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end)
+    sc = ScheduleConfig(**json.loads(d["schedule_config"]))
+    if (sc.num_steps, sc.beta_start, sc.beta_end) != (cfg.diffusion_steps, cfg.beta_start, cfg.beta_end):
+        raise ValueError(f"schedule_config {asdict(sc)} disagrees with the model config's diffusion_steps / "
+                         f"beta_start / beta_end ({cfg.diffusion_steps}, {cfg.beta_start}, {cfg.beta_end})")
+    return DiffusionSchedule(sc.num_steps, sc.beta_start, sc.beta_end, sc.kind)
+
+
+def build_model_from_checkpoint(d: dict, template=None) -> Denoiser:
     cfg = DenoiserConfig.from_dict(json.loads(d["model_config"]), saved=True)
-    hier = Hierarchy.from_arrays(_sub(d, "graph/"), prefix="graph/")
-    return Denoiser(hier, cfg)
+    return Denoiser(checkpoint_hierarchy(d, template), cfg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -239,7 +295,8 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
     """Load a training checkpoint or an exported model. ``ema=True`` uses the EMA weights."""
     d = read_checkpoint(path)
     try:
-        model = build_model_from_checkpoint(d)
+        template = checkpoint_template(d)
+        model = build_model_from_checkpoint(d, template)
         key = "ema" if (ema and "ema" in d) else "model"
         state = d[key]
         missing, unexpected = model.load_state_dict(state, strict=False)
@@ -254,26 +311,17 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
         norm = Normalisation.from_tensors(d)
         classes = json.loads(d["classes"])
         train_cfg = json.loads(d.get("train_config", "{}"))
+        schedule = checkpoint_schedule(d, model.config)
     except AnimateMeError:
         raise
     except (KeyError, ValueError, TypeError, RuntimeError) as exc:
         raise AnimateMeError(f"{path}: expected a complete animateme checkpoint, found a broken one "
                              f"({type(exc).__name__}: {str(exc).splitlines()[0][:100] if str(exc) else ''})") from exc
-    template = None
-    tpl = _sub(d, "template/")
-    if tpl:
-        try:
-            from .mesh.template import Template
-
-            template = Template.from_arrays(tpl, prefix="template/")
-        except ImportError:
-            template = None
     dev = resolve_device(device)
     model.to(dev).eval()
     for p in model.parameters():
         p.requires_grad_(False)
     cfg = model.config
-    schedule = DiffusionSchedule(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end)
     return LoadedModel(model, norm.to(dev), cfg, template, classes, schedule, dev,
                        int(d.get("step", 0)), train_cfg, str(path))
 
@@ -283,7 +331,7 @@ def export_model(ckpt: str | os.PathLike, path: str | os.PathLike) -> Path:
     (no optimizer / RNG state). Returns the path."""
     d = read_checkpoint(ckpt)
     keep = {k: v for k, v in d.items()
-            if k in ("step", "train_config", "model_config", "classes", "data_info")
+            if k in ("step", "train_config", "model_config", "schedule_config", "classes", "data_info")
             or k.startswith(("norm/", "graph/", "template/"))}
     keep["format"] = MODEL_FORMAT
     keep["version"] = FORMAT_VERSION
@@ -292,4 +340,5 @@ def export_model(ckpt: str | os.PathLike, path: str | os.PathLike) -> Path:
 
 
 __all__ = ["Normalisation", "LoadedModel", "load_model", "export_model", "save_checkpoint",
-           "read_checkpoint", "arrays_to_tensors", "CHECKPOINT_FORMAT", "MODEL_FORMAT"]
+           "read_checkpoint", "arrays_to_tensors", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "checkpoint_hierarchy",
+           "checkpoint_template", "checkpoint_schedule", "template_payload"]

@@ -23,14 +23,14 @@ import random
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, arrays_to_tensors,
-                         read_checkpoint, save_checkpoint)
+from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, checkpoint_hierarchy,
+                         read_checkpoint, save_checkpoint, schedule_config_json, template_payload)
 from .diffusion.schedule import DiffusionSchedule
 from .errors import AnimateMeError
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, count_parameters
@@ -423,17 +423,6 @@ def denoising_loss(model, schedule, norm, deformations, signal, neutral_n, anim,
 # --------------------------------------------------------------------------------------------
 # Training: setup / step / log / save (GeometryTrainer); train() runs it
 # --------------------------------------------------------------------------------------------
-def _template_payload(template) -> dict:
-    out: dict[str, Any] = {}
-    hier = Hierarchy.from_template(template)
-    out.update(arrays_to_tensors(hier.to_arrays(prefix="graph/")))
-    if hasattr(template, "to_arrays"):
-        out.update(arrays_to_tensors(template.to_arrays(prefix="template/")))
-    if hasattr(template, "topology_hash"):
-        out["template_hash"] = str(template.topology_hash)
-    return out
-
-
 def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, resume: bool = False,
           callback: Callable[[dict], None] | None = None, progress: bool = True) -> Path:
     """Train the denoiser on a PreparedDataset (or the path of one); returns the final checkpoint path.
@@ -567,7 +556,7 @@ class GeometryTrainer:
             print(f"resume: no {ckpt_path}, starting from scratch")
         self.net = self._wrap_ddp(model)
 
-        static = _template_payload(data.template)
+        static = template_payload(data.template)
         static.update(norm.to_tensors())
         static["classes"] = json.dumps(list(data.classes))
         static["data_info"] = json.dumps({
@@ -714,6 +703,7 @@ class GeometryTrainer:
             rng_all = {"ranks": [rng]}
         return {"format": CHECKPOINT_FORMAT, "version": FORMAT_VERSION, "step": self.step_count,
                 "train_config": cfg.to_json(), "model_config": cfg.model.to_json(),
+                "schedule_config": schedule_config_json(cfg.model),
                 "world_size": di.world, "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                 "ema": {k: v.cpu() for k, v in self.ema.state_dict(model).items()},
                 "optimizer": _to_cpu(self.opt.state_dict()), "rng": rng_all, **self.static}
@@ -811,10 +801,14 @@ def _check_resume_data(ckpt_path: Path, ck: dict, data) -> None:
     if info.get("num_vertices") not in (None, nv):
         raise AnimateMeError(f"{ckpt_path}: expected data with {info['num_vertices']} vertices (the run's), found {nv}")
     hier = Hierarchy.from_template(data.template).to_arrays(prefix="graph/")
+    try:
+        run = checkpoint_hierarchy(ck).to_arrays(prefix="graph/")
+    except (KeyError, ValueError):
+        run = {}
     for k, v in hier.items():
-        if k in ck and tuple(np.asarray(v).shape) != tuple(ck[k].shape):
+        if k in run and tuple(np.asarray(v).shape) != tuple(run[k].shape):
             raise AnimateMeError(f"{ckpt_path}: expected data prepared like the run's (network hierarchy {k} of "
-                                 f"shape {tuple(ck[k].shape)}), found shape {tuple(np.asarray(v).shape)}; "
+                                 f"shape {tuple(run[k].shape)}), found shape {tuple(np.asarray(v).shape)}; "
                                  "resume only on the dataset the run was trained on")
 
 

@@ -498,6 +498,16 @@ def read_toml(path: str | os.PathLike, table: str | None = None) -> dict:
     return d
 
 
+def renamed(d: dict, old_names: dict[str, str]) -> dict:
+    """``d`` with the keys of ``old_names`` (old -> new, names of configs saved by older versions)
+    under their new names; a new name present in ``d`` wins over its old one."""
+    out = {k: v for k, v in d.items() if k not in old_names}
+    for old, new in old_names.items():
+        if old in d and new not in d:
+            out[new] = d[old]
+    return out
+
+
 def from_known_fields(cls, d: dict):
     """``cls(**d)`` for a dataclass, ignoring keys that are not its fields (configs saved by newer or
     older versions load with the fields they share)."""

@@ -14,7 +14,8 @@ rather than z_k itself, the texture analogue of the geometry model's deformation
 d_i = x_i - x_0: frame 0 is exactly the neutral, and a briefly trained model cannot drift from
 the subject's identity. ``residual=False`` diffuses z_k (the paper's literal formulation).
 
-``eps_skip=True`` (default) adds sqrt(1 - alpha_bar_t) * x_t to the UNet's output: the
+``prior_skip=True`` (default; ``eps_skip`` in configs saved before #14, as the geometry
+model's ``DenoiserConfig.prior_skip``) adds sqrt(1 - alpha_bar_t) * x_t to the UNet's output: the
 Bayes-optimal noise estimate for unit-variance Gaussian data, so the model is exact in the
 pure-noise regime from the start and the network learns only the correction (still
 epsilon-prediction; it keeps briefly trained models from drifting on deterministic DDIM
@@ -37,7 +38,7 @@ from ..utils import dumps_json
 import torch
 from torch import nn
 
-from ..utils import from_known_fields, load_torch_safe, save_torch_atomic
+from ..utils import from_known_fields, load_torch_safe, renamed, save_torch_atomic
 from ..diffusion.schedule import DiffusionSchedule
 from ..errors import AnimateMeError
 from .autoencoder import AEConfig, TextureAutoencoder, require_diffusers
@@ -80,8 +81,8 @@ class LDMConfig:
     token_hidden: int = 128
     norm_num_groups: int = 16
     residual: bool = True
-    eps_skip: bool = True
-    num_train_steps: int = 1000
+    prior_skip: bool = True
+    num_steps: int = 1000
     beta_start: float = 1e-4
     beta_end: float = 0.02
 
@@ -111,9 +112,12 @@ class LDMConfig:
         d["attention"] = list(self.attention)
         return d
 
+    # names of configs saved before one name per quantity (#14): read, never written
+    OLD_NAMES = {"eps_skip": "prior_skip", "num_train_steps": "num_steps"}
+
     @classmethod
     def from_dict(cls, d: dict) -> "LDMConfig":
-        return from_known_fields(cls, d)
+        return from_known_fields(cls, renamed(d, cls.OLD_NAMES))
 
 
 class ConditionTokens(nn.Module):
@@ -153,14 +157,14 @@ class TextureDenoiser(nn.Module):
         # normalisation of the diffused target (residual std), set by training
         self.register_buffer("target_scale", torch.tensor(1.0))
         # sqrt(1 - alpha_bar_t) of the DDPM schedule (T = 1000 linear betas), for the eps skip
-        sched = DiffusionSchedule(int(config.num_train_steps), float(config.beta_start), float(config.beta_end))
+        sched = DiffusionSchedule(int(config.num_steps), float(config.beta_start), float(config.beta_end))
         self.register_buffer("sqrt_one_minus_ab", (1.0 - sched.alpha_bar).sqrt().float(), persistent=False)
 
     def forward(self, x_t, t, signal, label, neutral):
         h = torch.cat([x_t, neutral], 1)
         ctx = self.tokens(signal, label)
         out = self.unet(h, t, encoder_hidden_states=ctx).sample
-        if self.config.eps_skip:
+        if self.config.prior_skip:
             # the Bayes-optimal eps for unit-variance Gaussian data, E[eps | x_t] = sqrt(1-ab_t) x_t,
             # plus the network's correction: exact in the pure-noise regime from the first step
             s = self.sqrt_one_minus_ab.to(x_t.device)[t.long().clamp(0, len(self.sqrt_one_minus_ab) - 1)]

@@ -32,7 +32,7 @@ import torch
 from ..errors import AnimateMeError
 from ..optim import ema_decay, ema_update_, warmup_lr
 from ..expression import dataset_signal, ordered_classes
-from ..utils import dumps_json, from_known_fields
+from ..utils import dumps_json, from_known_fields, renamed
 
 __all__ = ["TextureTrainConfig", "TextureData", "load_texture_data", "train_texture", "train_denoiser"]
 
@@ -64,7 +64,7 @@ class TextureTrainConfig:
     cross_attention_dim: int = 64
     attention_head_dim: int = 8
     residual: bool = True
-    eps_skip: bool = True
+    prior_skip: bool = True
     scaling: str = "global"
     # data / split (as the geometry preparation)
     test_subjects: list | None = None
@@ -116,9 +116,12 @@ class TextureTrainConfig:
             d[k] = list(d[k])
         return d
 
+    # names of configs saved before one name per quantity (#14): read (also from TOML), never written
+    OLD_NAMES = {"eps_skip": "prior_skip"}
+
     @classmethod
     def from_dict(cls, d: dict) -> "TextureTrainConfig":
-        return from_known_fields(cls, d)
+        return from_known_fields(cls, renamed(d, cls.OLD_NAMES))
 
     @classmethod
     def from_toml(cls, path, overrides: dict | None = None) -> "TextureTrainConfig":
@@ -127,7 +130,7 @@ class TextureTrainConfig:
         from ..utils import read_toml
 
         p = Path(path)
-        d = read_toml(p, table="texture")
+        d = renamed(read_toml(p, table="texture"), cls.OLD_NAMES)
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -157,7 +160,7 @@ class TextureTrainConfig:
                          attention=self.attention, cross_attention_dim=int(self.cross_attention_dim),
                          n_tokens=int(self.n_tokens), attention_head_dim=int(self.attention_head_dim),
                          norm_num_groups=min(16, min(self.unet_channels)), residual=bool(self.residual),
-                         eps_skip=bool(self.eps_skip), num_train_steps=int(sd.get("num_steps", 1000)),
+                         prior_skip=bool(self.prior_skip), num_steps=int(sd.get("num_steps", 1000)),
                          beta_start=float(sd.get("beta_start", 1e-4)), beta_end=float(sd.get("beta_end", 0.02)))
 
 
@@ -293,7 +296,10 @@ def _load_ldm_state(path, cfg) -> dict:
     from ..utils import load_torch_safe
 
     d = load_torch_safe(path, "a texture LDM training state", (LDM_STATE_FORMAT,))
-    if json.loads(d["ldm_config"]) != json.loads(json.dumps(cfg.to_dict())):
+    from .ldm import LDMConfig
+
+    saved = json.loads(json.dumps(LDMConfig.from_dict(json.loads(d["ldm_config"])).to_dict()))  # old names read
+    if saved != json.loads(json.dumps(cfg.to_dict())):
         raise AnimateMeError(f"{path}: expected a training state of this LDM config, found another one "
                              "(train into a fresh --out, or drop --resume)")
     return d
