@@ -358,3 +358,22 @@ def test_training_mean_signal_intervals_and_paired_ratios(data, clf, tmp_path):
     assert not set(g["subjects"]) & set(out["dataset"]["test_subjects"])
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "Training subjects vs held-out subjects" in text and "Noise floor of this data" in text
+
+
+def test_evaluate_takes_one_settings_object_or_its_keywords(data, clf, tmp_path):
+    """evaluate(settings=EvalSettings(...)) and the same options as keywords give the same report
+    numbers; keywords override the object's fields; an unknown option is a TypeError."""
+    from animateme.evaluate.pipeline import EvalSettings, evaluate
+
+    st = EvalSettings(methods="mean", training_gap=False, max_items=3, noise_floor_mm=0.3)
+    a = evaluate(data, tmp_path / "a", settings=st, classifier=clf)
+    b = evaluate(data, tmp_path / "b", methods="mean", training_gap=False, max_items=3, noise_floor_mm=0.3,
+                 classifier=clf)
+    ra, rb = ({r["key"]: r for r in res["rows"]} for res in (a, b))
+    assert set(ra) == set(rb) == {"gt", "mean"}
+    assert ra["mean"]["specificity_mm"] == rb["mean"]["specificity_mm"]
+    assert a["dataset"]["test_animations"] == 3 and a["noise_floor_mm"] == 0.3 and "training_subjects" not in a
+    c = evaluate(data, tmp_path / "c", settings=st, classifier=clf, max_items=2)
+    assert c["dataset"]["test_animations"] == 2 and c["config"]["max_items"] == 2
+    with pytest.raises(TypeError, match="sampels"):
+        evaluate(data, tmp_path / "d", settings=st, classifier=clf, sampels=3)

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, fields, replace as dc_replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -15,7 +15,7 @@ from .methods import METHOD_NAMES, Method, from_baseline, ours_method
 from .report import write_report
 from .run import run_evaluation
 
-__all__ = ["evaluate", "DEFAULT_METHODS", "parse_methods", "parse_baseline_ckpts"]
+__all__ = ["evaluate", "EvalSettings", "DEFAULT_METHODS", "parse_methods", "parse_baseline_ckpts"]
 
 DEFAULT_METHODS = ("ours-extreme", "ours-varying", "ours-mean-signal", "ours-local", "lstm", "mo3dgan", "mean")
 
@@ -59,8 +59,6 @@ def _check_baseline(b, data, path) -> None:
 
 def _training_gap(data, methods, clf, samples, seed, max_items, results) -> dict | None:
     """Score the Ours rows and mean interpolation on training subjects (as many as held out)."""
-    from dataclasses import replace as dc_replace
-
 
     test_subj = sorted({int(data.subject[a]) for a in data.test_indices})
     train_subj = sorted({int(data.subject[a]) for a in data.train_indices})[: len(test_subj)]
@@ -83,15 +81,42 @@ def _training_gap(data, methods, clf, samples, seed, max_items, results) -> dict
     return out
 
 
-def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts=None, samples: int = 50,
-             sampler: str = "dpm++2m-sde", steps: int | None = None, seed: int = 0, classifier=None,
-             classifier_config: ClassifierConfig | None = None, train_baselines: bool = False,
-             baseline_steps: int | None = None, max_items: int | None = None, device=None,
-             extra_methods: Sequence[Method] = (), landmarks=None, progress: Callable[[str, int, int], None] | None = None,
-             texture_ckpt=None, texture_data=None, texture_samples: int = 1, texture_sampler: str | None = None,
-             texture_steps: int | None = None, texture_max_items: int | None = None,
-             temperature: float = 1.0, extra_temperatures: Sequence[float] = (), branch_step: int | None = None,
-             training_gap: bool = True, noise_floor_mm: float | None = None) -> dict:
+@dataclass(frozen=True)
+class EvalSettings:
+    """The options of :func:`evaluate` (see its docstring), one object: build it once and pass
+    ``settings=``, or pass the same names as keywords."""
+
+    methods: str | Sequence[str] | None = None
+    baseline_ckpts: str | dict | None = None
+    samples: int = 50
+    sampler: str = "dpm++2m-sde"
+    steps: int | None = None
+    seed: int = 0
+    classifier_config: ClassifierConfig | None = None
+    train_baselines: bool = False
+    baseline_steps: int | None = None
+    max_items: int | None = None
+    device: str | None = None
+    landmarks: Sequence[int] | None = None
+    texture_ckpt: str | None = None
+    texture_data: str | None = None
+    texture_samples: int = 1
+    texture_sampler: str | None = None
+    texture_steps: int | None = None
+    texture_max_items: int | None = None
+    temperature: float = 1.0
+    extra_temperatures: Sequence[float] = ()
+    branch_step: int | None = None
+    training_gap: bool = True
+    noise_floor_mm: float | None = None
+
+
+_SETTING_NAMES = tuple(f.name for f in fields(EvalSettings))
+
+
+def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | None = None, classifier=None,
+             extra_methods: Sequence[Method] = (), progress: Callable[[str, int, int], None] | None = None,
+             **options) -> dict:
     """Run the full evaluation and write ``out/report.{md,json}``, figures and the classifier.
 
     data: PreparedDataset, EvalData or path. ckpt / local_ckpt: "ours" checkpoints (global /
@@ -111,8 +136,21 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, methods=None, baseline_ckpts
     as there are held-out ones (the report's "training subjects vs held-out" table; a model that
     memorises its training faces shows a larger gap than the average). noise_floor_mm: printed
     beside the table (from ``benchmarks/bench_noise_floor.py``).
-    Returns the results dict.
+    settings: an :class:`EvalSettings`; ``options``: any of its fields as keywords (over
+    ``settings``). Returns the results dict.
     """
+    unknown = sorted(set(options) - set(_SETTING_NAMES))
+    if unknown:
+        raise TypeError(f"evaluate() got unexpected keyword argument(s) {unknown}")
+    st = dc_replace(settings or EvalSettings(), **options)
+    methods, baseline_ckpts, samples, sampler, steps = st.methods, st.baseline_ckpts, st.samples, st.sampler, st.steps
+    seed, classifier_config, train_baselines, baseline_steps = (st.seed, st.classifier_config, st.train_baselines,
+                                                                st.baseline_steps)
+    max_items, device, landmarks, temperature = st.max_items, st.device, st.landmarks, st.temperature
+    texture_ckpt, texture_data, texture_samples = st.texture_ckpt, st.texture_data, st.texture_samples
+    texture_sampler, texture_steps, texture_max_items = st.texture_sampler, st.texture_steps, st.texture_max_items
+    extra_temperatures, branch_step, training_gap = st.extra_temperatures, st.branch_step, st.training_gap
+    noise_floor_mm = st.noise_floor_mm
     t_start = time.perf_counter()
     from ..utils import check_output_location, resolve_device
 

@@ -85,8 +85,11 @@ def training_mean_signal(data: EvalData) -> tuple[np.ndarray, np.ndarray]:
     return prog, ext
 
 
-def _row(name, key, accuracy, confusion, spec, pf_curve, best, div, accel, accel_gt, fd, seconds, n_anim,
-         samples, stochastic, intensity, sampler, notes):
+def _row(*, name: str, key: str, accuracy: float, confusion: np.ndarray, spec: tuple, pf_curve, best: tuple,
+         div: float, accel: float, accel_gt: float, fd, seconds: float, n_anim: int, samples: int,
+         stochastic: bool, intensity, sampler, notes: str) -> dict:
+    """One report row (keywords only: 18 quantities). spec / best: (mean, std) in mm; pf_curve [K] mm;
+    accel / accel_gt: mean vertex acceleration of the method / the ground truth (mm/frame^2)."""
     return {
         "key": key, "name": name, "status": "ok",
         "accuracy": accuracy,
@@ -144,10 +147,11 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
     gt_all = data.deformations[test]
     gt_pred, gt_feat = classifier.predict(gt_all)
     gt_accel = M.mean_acceleration(gt_all)
-    rows = [_row("GT", "gt", M.accuracy(data.label[test], gt_pred),
-                 M.confusion_matrix(data.label[test], gt_pred, c),
-                 (0.0, 0.0), np.zeros(k), (0.0, 0.0), 0.0, gt_accel, gt_accel, 0.0, 0.0, test.size, 1, False,
-                 "—", "—", "held-out ground truth (its specificity against itself is 0 by definition)")]
+    rows = [_row(name="GT", key="gt", accuracy=M.accuracy(data.label[test], gt_pred),
+                 confusion=M.confusion_matrix(data.label[test], gt_pred, c),
+                 spec=(0.0, 0.0), pf_curve=np.zeros(k), best=(0.0, 0.0), div=0.0, accel=gt_accel, accel_gt=gt_accel,
+                 fd=0.0, seconds=0.0, n_anim=test.size, samples=1, stochastic=False, intensity="—", sampler="—",
+                 notes="held-out ground truth (its specificity against itself is 0 by definition)")]
     rows[0]["specificity_mm"] = dict(zip(("mean", "std"), M.mean_std(
         [M.per_frame_error(data.deformations[a], data.deformations[a]).mean() for a in test])))
     arrays["final_vertex_mm"]["gt"] = np.zeros(n)
@@ -203,10 +207,12 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
             fd = M.frechet_distance(feats_a, gt_feat)
         except AnimateMeError:
             fd = None
-        rows.append(_row(m.name, m.key, M.accuracy(targets_a, preds_a), M.confusion_matrix(targets_a, preds_a, c),
-                         M.mean_std(spec), pf_sum / n_anim, M.mean_std(best),
-                         float(np.mean(divs)) if divs else 0.0, accel_sum / n_anim, gt_accel, fd,
-                         seconds / n_anim, n_anim, s, m.stochastic, m.intensity, m.sampler, m.notes))
+        rows.append(_row(name=m.name, key=m.key, accuracy=M.accuracy(targets_a, preds_a),
+                         confusion=M.confusion_matrix(targets_a, preds_a, c), spec=M.mean_std(spec),
+                         pf_curve=pf_sum / n_anim, best=M.mean_std(best),
+                         div=float(np.mean(divs)) if divs else 0.0, accel=accel_sum / n_anim, accel_gt=gt_accel,
+                         fd=fd, seconds=seconds / n_anim, n_anim=n_anim, samples=s, stochastic=m.stochastic,
+                         intensity=m.intensity, sampler=m.sampler, notes=m.notes))
         rows[-1]["specificity_of_sample_mean_mm"] = dict(zip(("mean", "std"), M.mean_std(of_mean)))
         rows[-1]["specificity_mm"]["ci95"] = bootstrap_ci(item_spec)
         rows[-1]["specificity_of_sample_mean_mm"]["ci95"] = bootstrap_ci(of_mean)
