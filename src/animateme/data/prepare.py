@@ -508,8 +508,49 @@ _ARRAY_KEYS = ("neutral", "deformations", "progression", "extremeness", "label",
 _REQUIRED_KEYS = ("format", "format_version", "config_json", "stats_json") + _ARRAY_KEYS
 
 
+class AnimationArrays:
+    """What every dataset type of the package shares (:class:`PreparedDataset` for training and
+    the texture / baseline loaders, ``evaluate.data.EvalData`` for evaluation): sizes, names and
+    the expression signal, computed from the fields ``deformations`` [A,K,N,3], ``neutral``
+    [A,N,3], ``progression`` [A,K], ``extremeness`` [A], ``label`` [A], ``subject`` [A],
+    ``classes`` and ``subjects``."""
+
+    @property
+    def num_animations(self) -> int:
+        return int(self.deformations.shape[0])
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.deformations.shape[1])
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.deformations.shape[2])
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    @property
+    def names(self) -> list[str]:
+        """"subject/expression" of each animation [A]."""
+        return [f"{self.subjects[s]}/{self.classes[c]}" for s, c in zip(self.subject, self.label)]
+
+    def animation(self, index: int) -> np.ndarray:
+        """Absolute frames float32 [K,N,3] of animation ``index`` (neutral + deformations)."""
+        return self.neutral[index][None] + self.deformations[index]
+
+    def expression_signal(self, scaling: str = "global") -> np.ndarray:
+        """Conditioning signal float32 [A,K,M]: onehot(label) * progression (* extremeness).
+
+        ``scaling="global"`` multiplies by the per-class extremeness (paper's global scaling);
+        ``"local"`` leaves it out, so every animation reaches 1 at its apex.
+        """
+        return dataset_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
+
+
 @dataclass(eq=False)
-class PreparedDataset:
+class PreparedDataset(AnimationArrays):
     """Prepared animations, A of them, each K frames of N vertices (metres).
 
     template: :class:`animateme.mesh.template.Template` (spirals, D/U hierarchy).
@@ -548,23 +589,7 @@ class PreparedDataset:
             self.apex_magnitude = np.mean(
                 np.linalg.norm(self.deformations[:, -1], axis=-1), axis=-1).astype(np.float32)
 
-    # -- sizes and views
-    @property
-    def num_animations(self) -> int:
-        return int(self.deformations.shape[0])
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.deformations.shape[1])
-
-    @property
-    def num_vertices(self) -> int:
-        return int(self.deformations.shape[2])
-
-    @property
-    def num_classes(self) -> int:
-        return len(self.classes)
-
+    # -- views (sizes, names, the signal: AnimationArrays)
     @property
     def train_indices(self) -> np.ndarray:
         """int64 [A_train]: animations of training subjects."""
@@ -584,23 +609,6 @@ class PreparedDataset:
     def test_subjects(self) -> list[str]:
         return sorted({self.subjects[i] for i in self.subject[self.is_test]},
                       key=self.subjects.index)
-
-    @property
-    def names(self) -> list[str]:
-        """"subject/expression" of each animation [A]."""
-        return [f"{self.subjects[s]}/{self.classes[c]}" for s, c in zip(self.subject, self.label)]
-
-    def animation(self, index: int) -> np.ndarray:
-        """Absolute frames float32 [K,N,3] of animation ``index`` (neutral + deformations)."""
-        return self.neutral[index][None] + self.deformations[index]
-
-    def expression_signal(self, scaling: str = "global") -> np.ndarray:
-        """Conditioning signal float32 [A,K,M]: onehot(label) * progression (* extremeness).
-
-        ``scaling="global"`` multiplies by the per-class extremeness (paper's global scaling);
-        ``"local"`` leaves it out, so every animation reaches 1 at its apex.
-        """
-        return dataset_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
 
     # -- persistence
     @staticmethod

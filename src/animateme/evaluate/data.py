@@ -1,6 +1,7 @@
 """The plain-array view of a prepared dataset that evaluation and the baselines work on.
 
-:class:`EvalData` holds the same fields as :class:`animateme.data.prepare.PreparedDataset`
+:class:`EvalData` holds the same fields as :class:`animateme.data.prepare.PreparedDataset` and
+shares its methods (``data.prepare.AnimationArrays``)
 (deformations [A,K,N,3] metres, label [A], subject [A], neutral [A,N,3], progression [A,K],
 extremeness [A], classes, train/test indices, template), so a PreparedDataset — or anything with
 those attributes — converts with :func:`as_eval_data`, and tests can build one from arrays.
@@ -14,14 +15,19 @@ from typing import Any
 import numpy as np
 
 from ..errors import AnimateMeError
-from ..expression import class_signal, dataset_signal
+from ..data.prepare import AnimationArrays
+from ..expression import class_signal
 
 __all__ = ["EvalData", "as_eval_data", "load_eval_data"]
 
 
 @dataclass
-class EvalData:
-    """Animations of a prepared dataset as plain arrays.
+class EvalData(AnimationArrays):
+    """Animations of a prepared dataset as plain arrays: the evaluation's view of a
+    :class:`~animateme.data.prepare.PreparedDataset` (same field names; sizes, names and
+    ``expression_signal`` are the one implementation both share, ``AnimationArrays``). What it adds:
+    a template may be absent (``faces`` then), the index sets are given (the training-subject
+    view of the report overlaps them), and the landmarks of the MO3DGAN baseline.
 
     deformations: float32 [A,K,N,3] (metres, d_k = x_k - x_0); label: int64 [A] (index into
     ``classes``); subject: int64 [A]; neutral: float32 [A,N,3] (metres); progression: float32
@@ -78,23 +84,6 @@ class EvalData:
             self.faces = np.asarray(self.faces, dtype=np.int64)
         if self.landmarks is not None:
             self.landmarks = np.asarray(self.landmarks, dtype=np.int64).reshape(-1)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.deformations.shape[1])
-
-    @property
-    def num_vertices(self) -> int:
-        return int(self.deformations.shape[2])
-
-    @property
-    def num_classes(self) -> int:
-        return len(self.classes)
-
-    def expression_signal(self, scaling: str = "global") -> np.ndarray:
-        """float32 [A,K,M]: onehot(class) * progression * extremeness ("global") or without the
-        extremeness ("local"), as in the paper's e_i."""
-        return dataset_signal(self.label, self.progression, self.extremeness, self.num_classes, scaling)
 
     def signal_for(self, label: int, progression, intensity: float) -> np.ndarray:
         """float32 [K,M]: the expression signal for one requested animation."""
