@@ -18,7 +18,7 @@ from animateme.train import TrainConfig, train
 from _nn_fixtures import tiny_dataset
 
 SMALL = DenoiserConfig(channels=(8, 16, 16), identity_dim=8, identity_channels=(8, 8), time_dim=16,
-                       index_embedding_dim=4)
+                       index_embedding_dim=4, diffusion_steps=50)  # a 50-step schedule: full chains stay fast
 
 
 @pytest.fixture(scope="module")
@@ -99,8 +99,9 @@ def test_default_branch_step_is_T_every_frame_from_the_shared_noise(trained):
                      steps=10, checkpoint=model, seed=4)
     assert np.abs(alone.deformations[0, 1] - res.deformations[0, -1]).max() <= 1e-5 * (
         np.abs(res.deformations[0, -1]).max() + 1e-9)
-    trunk = generate(_neutral(ds), "bareteeth", branch_step=500, **kw)
-    assert trunk.metadata["frame_evaluations"] == 10 + 5 * 4  # frame 0 alone until t < 500
+    assert T == 50
+    trunk = generate(_neutral(ds), "bareteeth", branch_step=T // 2, **kw)
+    assert trunk.metadata["frame_evaluations"] == 10 + 5 * 4  # frame 0 alone until t < T / 2
     with pytest.raises(AnimateMeError, match="branch-step"):
         generate(_neutral(ds), "bareteeth", branch_step=T + 1, **kw)
 
@@ -108,7 +109,8 @@ def test_default_branch_step_is_T_every_frame_from_the_shared_noise(trained):
 def test_consistent_sampler_identical_conditions_identical_frames(trained):
     ds, _, model = trained
     # intensity 0: every frame gets the same (zero) expression signal
-    res = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, branch_step=100,
+    T = model.schedule.num_steps  # 50
+    res = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, branch_step=T // 5,
                    sampler="consistent")
     d = res.deformations[0]
     scale = np.abs(d).max() + 1e-9
@@ -116,8 +118,8 @@ def test_consistent_sampler_identical_conditions_identical_frames(trained):
         assert np.abs(d[k] - d[0]).max() <= 1e-4 * scale
     ind = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, sampler="independent")
     assert np.abs(ind.deformations[0, 1] - ind.deformations[0, 0]).max() > 10 * np.abs(d[1] - d[0]).max()
-    assert res.metadata["network_calls"] == 1000 + 100
-    assert res.metadata["frame_evaluations"] == 1000 + 100 * 3
+    assert res.metadata["network_calls"] == T + T // 5  # frame 0's chain, then the branched frames batched
+    assert res.metadata["frame_evaluations"] == T + T // 5 * 3
 
 
 def test_expression_mix_and_progression_parsing(tmp_path):
@@ -186,7 +188,7 @@ def test_top_level_api_works_twice_in_one_process(trained):
     assert first.animations.shape[:2] == (1, 4)
 
 
-@pytest.mark.parametrize("sampler", ["ddim", "dpm++2m-sde"])   # (consistent: the same passes, 1,500 of them)
+@pytest.mark.parametrize("sampler", ["ddim", "dpm++2m-sde", "consistent"])
 def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sampler):
     """sample_deformations computes the neutral's share of each pass once per sample; a model
     without that hook goes through LoadedModel.eps at every call: the same animation."""
@@ -204,7 +206,7 @@ def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sam
     sig = np.zeros((4, len(m.classes)), np.float32)
     sig[:, 0] = np.linspace(0, 1, 4)
     kw = dict(samples=2, seed=3, sampler=sampler, branch_step=m.schedule.num_steps // 2,
-              steps=6)
+              steps=None if sampler == "consistent" else 6)  # consistent: the full 50-step chain
     a = sample_deformations(m, neu.astype(np.float32), sig, **kw)
     b = sample_deformations(Plain(), neu.astype(np.float32), sig, **kw)
     assert np.abs(a).max() > 1e-4

@@ -3,7 +3,6 @@ input), `export-texture` / `train-texture --config --resume`, the evaluation rep
 section, and the shipped texture model with the demo. Tiny models except the shipped one."""
 from __future__ import annotations
 
-import inspect
 import json
 import re
 
@@ -142,25 +141,34 @@ def test_generate_texture_cli_and_bad_inputs(geo, tmp_path, capsys):
     assert not (tmp_path / "bad").exists()
 
 
-def test_generate_texture_geometry_branch_step_follows_the_generator(monkeypatch, tmp_path):
+def test_generate_texture_geometry_branch_step_follows_the_generator(geo, monkeypatch, tmp_path):
+    """`generate-texture` without --animation samples the geometry at the generator's default
+    branch step (the model's T: every frame from the shared noise), or at --geometry-branch-step."""
     import animateme.generation as G
     from animateme.cli import app
     from typer.testing import CliRunner
 
-    seen = {}
+    ds, ckpt, _, _ = geo
+    made = []
     real = G.generate
 
-    def fake(*args, **kwargs):
-        seen.update(kwargs)
+    def record(neutral, *args, **kwargs):  # the real geometry (of the tiny mesh's neutral), then stop
+        assert neutral is None                 # before the (shipped, large) texture model
+        made.append(real(ds.neutral[0], *args, **kwargs))
         raise AnimateMeError("stop")
 
-    monkeypatch.setattr(G, "generate", fake)
-    r = CliRunner().invoke(app, ["generate-texture", "--out", str(tmp_path / "x")])
-    assert isinstance(r.exception, AnimateMeError)
-    default = inspect.signature(real).parameters["branch_step"].default
-    assert seen.get("branch_step", default) is G.DEFAULT_BRANCH_STEP is None  # = the model's T
-    CliRunner().invoke(app, ["generate-texture", "--geometry-branch-step", "400", "--out", str(tmp_path / "x")])
-    assert seen["branch_step"] == 400
+    monkeypatch.setattr(G, "generate", record)
+    base = ["generate-texture", "--geometry-ckpt", str(ckpt), "-e", ds.classes[1], "-k", "3", "--sampler", "ddim",
+            "--steps", "2", "--quiet"]
+    r = CliRunner().invoke(app, base + ["--out", str(tmp_path / "x")])
+    assert isinstance(r.exception, AnimateMeError) and len(made) == 1
+    from animateme.checkpoint import load_model
+
+    assert made[0].metadata["branch_step"] == load_model(ckpt).schedule.num_steps and G.DEFAULT_BRANCH_STEP is None
+    assert made[0].metadata["frame_evaluations"] == 3 * 2  # no shared trunk: 3 chains of 2 steps
+    CliRunner().invoke(app, base + ["--geometry-branch-step", "400", "--out", str(tmp_path / "y")])
+    assert len(made) == 2 and made[1].metadata["branch_step"] == 400
+    assert made[1].metadata["frame_evaluations"] < 3 * 2  # frame 0 alone above t = 400
 
 
 def test_export_texture_half_precision(geo, tmp_path):

@@ -337,7 +337,7 @@ def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_sampl
     from animateme.cli import main
 
     toml = tmp_path / "small.toml"
-    toml.write_text("[model]\nscn_channels = [4, 8]\nscn_lengths = [9, 12]\ntime_dim = 16\n")
+    toml.write_text("[model]\nscn_channels = [4, 8]\nscn_lengths = [9, 12]\ntime_dim = 16\ndiffusion_steps = 50\n")
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as ok:
         main(["train", "--data", str(dataset_path), "--out", str(out), "--preset", "paper", "--config", str(toml),
@@ -364,7 +364,8 @@ def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_sampl
               "--threads", "1", "--quiet", "--out", str(gen)])
     assert ok.value.code in (0, None)
     meta = json.loads((gen / "metadata.json").read_text())
-    assert meta["sampler"] == "consistent" and meta["branch_step"] == 400 and meta["network_calls"] > 1000
+    # DDPM over all T = 50 steps for frame 0, then the other frames branch at t_s = 0.4 T = 20
+    assert meta["sampler"] == "consistent" and meta["branch_step"] == 20 and meta["network_calls"] == 50 + 20
     with pytest.raises(SystemExit) as bad:
         main(["generate", "--ckpt", str(tmp_path / "m.pt"), "--preset", "paper", "--sampler", "ddim",
               "--out", str(tmp_path / "g2")])
