@@ -48,7 +48,8 @@ def main(argv=None) -> int:
                     help="ldm: reuse the autoencoder already trained in --work; eval: only evaluate")
     ap.add_argument("--branch-steps", default="400,800,1000",
                     help="branch steps t_s (of T=1000) of consistent noise sampling to evaluate")
-    ap.add_argument("--no-eps-skip", action="store_true", help="ablation: plain UNet eps output")
+    ap.add_argument("--no-prior-skip", "--no-eps-skip", dest="no_prior_skip", action="store_true",
+                    help="ablation: plain UNet eps output (prior_skip=False)")
     ap.add_argument("--no-residual", action="store_true", help="ablation: diffuse z_k, not z_k - z_0")
     a = ap.parse_args(argv)
     if a.quick:
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
                              ae_channels=(32, 64, 64) if a.size >= 64 else (16, 32),
                              unet_channels=(32, 64, 64), attention=(False, True, True), n_tokens=4,
                              cross_attention_dim=64, ema=0.995, log_every=50, test_fraction=0.34,
-                             prior_skip=not a.no_eps_skip, residual=not a.no_residual)
+                             prior_skip=not a.no_prior_skip, residual=not a.no_residual)
     t1 = time.perf_counter()
     td = load_texture_data(ds, cfg)
     res["prepare_s"] = round(time.perf_counter() - t1, 1)
