@@ -37,8 +37,9 @@ def test_template_round_trips_through_trimesh_without_processing(shipped, tmp_pa
 
 
 def test_merging_duplicates_breaks_the_topology_and_is_refused(shipped, tmp_path):
-    """trimesh's default process=True merges the mouth-slit vertices (README warns): refused."""
-    out = write_template(tmp_path / "n.ply")["path"]
+    """trimesh's default process=True merges the mouth-slit vertices of a subject's neutral, where
+    they coincide at rest (README warns): refused."""
+    out = write_template(tmp_path / "n.ply", builtin=1)["path"]
     merged = trimesh.load(out)   # process=True
     assert len(merged.vertices) < len(shipped.template.vertices)
     bad = tmp_path / "merged.ply"

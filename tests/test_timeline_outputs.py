@@ -104,9 +104,13 @@ def test_timeline_animation_is_smooth_and_consistent(shipped):
         pytest.approx(0.8)
     smile = generate(None, "high_smile", frames=7, progression="ease-in-out", **kw)
     mouth = generate(None, "mouth_open", 0.8, frames=7, progression="ease-in-out", **kw)
-    reference = max(_largest_step(smile.deformations[0]).max(), _largest_step(mouth.deformations[0]).max())
+    s_max, m_max = _largest_step(smile.deformations[0]).max(), _largest_step(mouth.deformations[0]).max()
+    reference = max(s_max, m_max)
     steps = _largest_step(res.deformations[0])
-    assert steps.max() <= reference + 1e-6, (steps * 1e3).round(2)
+    # the rise (0..6) and the return (15..21) are single-expression transitions of the same length;
+    # the change of expression (9..15) undoes one while doing the other, so at most the sum
+    assert max(steps[:9].max(), steps[15:].max()) <= reference + 1e-6, (steps * 1e3).round(2)
+    assert steps[9:15].max() <= s_max + m_max + 1e-6, (steps * 1e3).round(2)
     # the hold (frames 6..9): the same signal and the same noise give the same face
     assert steps[6:9].max() < 1e-3 * reference
     # the rise is the single-expression animation's, and the end returns to the start
