@@ -18,7 +18,7 @@ from .generation import generate, load_checkpoint
 
 DEMO_EXPRESSIONS = ("high_smile", "mouth_open", "eyebrow", "bareteeth", "mouth_side", "lips_up")
 DEMO_SAMPLER = "dpm++2m-sde"
-DEMO_STEPS = 15
+DEMO_STEPS = 10
 # the textured animation: expression, built-in subject, skin seed of its procedural neutral texture;
 # DDIM steps of its geometry and texture sampling (25 keeps the geometry's held-out specificity,
 # README "Sampler cost", and halves the texture LDM's time)

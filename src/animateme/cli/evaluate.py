@@ -122,7 +122,7 @@ def register(app: typer.Typer) -> None:
         baseline_ckpt: Optional[str] = typer.Option(None, "--baseline-ckpt", help="KIND=PATH[,KIND=PATH] (lstm, mo3dgan, mean)."),
         samples: int = typer.Option(50, "--samples", help="Animations per test subject & expression (stochastic methods)."),
         sampler: str = typer.Option("dpm++2m-sde", "--sampler",
-                                     help="dpm++2m-sde (default, 15 steps) | consistent (the paper's DDPM-1000) | "
+                                     help="dpm++2m-sde (default, 10 steps) | consistent (the paper's DDPM-1000) | "
                                           "ddim | dpm++2m | unipc | independent | shared."),
         steps: Optional[int] = typer.Option(None, "--steps", help="Network calls of ddim / dpm++2m(-sde) / unipc."),
         temperature: float = typer.Option(1.0, "--temperature",

@@ -38,10 +38,10 @@ def register(app: typer.Typer) -> None:
                                                     "them (one per line, or a JSON list)."),
         samples: int = typer.Option(1, "--samples", "-s", help="Number of different animations."),
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
-        sampler: str = typer.Option("dpm++2m-sde", help="dpm++2m-sde (default: 15 steps, within 5% of the paper's "
+        sampler: str = typer.Option("dpm++2m-sde", help="dpm++2m-sde (default: 10 steps, within 5% of the paper's "
                                                          "sampler) | consistent (the paper's DDPM-1000) | ddim | "
                                                          "dpm++2m | unipc | independent | shared."),
-        steps: Optional[int] = typer.Option(None, help="Network calls of ddim (default 50), dpm++2m-sde (default 15), "
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim (default 50), dpm++2m-sde (default 10), "
                                                        "dpm++2m or unipc (default 20)."),
         branch_step: Optional[int] = typer.Option(None, "--branch-step",
                                                   help="Branch step t_s of consistent noise sampling (default: "
@@ -143,7 +143,7 @@ def register(app: typer.Typer) -> None:
         samples: int = typer.Option(2, help="Samples per expression."),
         sampler: str = typer.Option("dpm++2m-sde", help="dpm++2m-sde | consistent | ddim | dpm++2m | unipc | "
                                                          "independent | shared."),
-        steps: int = typer.Option(15, help="Steps of ddim / dpm++2m(-sde) / unipc."),
+        steps: int = typer.Option(10, help="Steps of ddim / dpm++2m(-sde) / unipc."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),
         texture: bool = typer.Option(True, "--texture/--no-texture", help="Add the textured animation."),

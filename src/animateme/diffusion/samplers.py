@@ -82,7 +82,7 @@ SAMPLERS = ("consistent", "independent", "shared", "ddim", "dpm++2m", "dpm++2m-s
 # samplers that run a trajectory of ``steps`` network calls (the others run all T steps)
 FEW_STEP_SAMPLERS = ("ddim", "dpm++2m", "dpm++2m-sde", "unipc")
 MULTISTEP_SAMPLERS = ("dpm++2m", "dpm++2m-sde", "unipc")
-DEFAULT_STEPS = {"ddim": 50, "dpm++2m": 20, "dpm++2m-sde": 15, "unipc": 20}
+DEFAULT_STEPS = {"ddim": 50, "dpm++2m": 20, "dpm++2m-sde": 10, "unipc": 20}
 #: what generate, demo and evaluate use unless told: the fastest sampler measured within 5% of the
 #: paper's DDPM-1000 consistent sampler on paired held-out animations (README "Samplers")
 DEFAULT_SAMPLER = "dpm++2m-sde"
