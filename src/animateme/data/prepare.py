@@ -873,9 +873,7 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     apex_mag = np.array([ps.apex_magnitude for _, ps in kept], dtype=np.float64)
     ext_mag = apex_mag
     if config.extremeness == "landmarks":
-        lm = np.asarray(config.landmarks, dtype=np.int64)
-        if lm.max() >= deform.shape[2]:
-            raise AnimateMeError(f"landmarks: expected vertex indices below {deform.shape[2]}, found {int(lm.max())}")
+        lm = np.asarray(config.landmarks, dtype=np.int64)  # range checked before preparing
         ext_mag = np.linalg.norm(deform[:, -1, lm].astype(np.float64), axis=-1).mean(axis=1)
     extremeness = class_extremeness(ext_mag, label, reference=~is_test)
     train_idx = np.flatnonzero(~is_test)

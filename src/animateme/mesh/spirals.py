@@ -202,13 +202,7 @@ def _complete_short(
                 if w not in in_spiral:
                     in_spiral.add(w)
                     spiral.append(w)
-        if len(spiral) < full:  # fewer than ``full`` vertices reachable at all: cycle
-            base = list(spiral)
-            i = 0
-            while len(spiral) < full:
-                spiral.append(base[i % len(base)])
-                i += 1
-        out[v] = spiral[:full]
+        out[v] = _cycled(spiral, full)  # fewer than ``full`` vertices reachable at all: cycle
 
 
 def extend_spirals(spirals: np.ndarray, length: int) -> np.ndarray:
@@ -246,10 +240,10 @@ def extend_spirals(spirals: np.ndarray, length: int) -> np.ndarray:
                         seq.append(w)
                         nxt.append(w)
             frontier = nxt
-        base = list(seq)
-        i = 0
-        while len(seq) < length:
-            seq.append(base[i % len(base)])
-            i += 1
-        out[v] = seq[:length]
+        out[v] = _cycled(seq, length)
     return out
+
+
+def _cycled(seq: list[int], length: int) -> list[int]:
+    """``seq`` repeated cyclically up to ``length`` entries (truncated if longer)."""
+    return [seq[i % len(seq)] for i in range(length)]
