@@ -285,3 +285,12 @@ def test_extend_spirals_keeps_the_spiral_and_grows_outwards(template):
         two_ring = set(np.unique(sp[sp[v]]).tolist())
         four_ring = set(np.unique(sp[sorted(two_ring)]).tolist())
         assert set(ext[v].tolist()) <= four_ring
+
+
+def test_cat_channels_equals_torch_cat_on_vertex_major_features():
+    from animateme.nn.denoiser import _cat_channels
+
+    a, b = torch.randn(50, 4, 16), torch.randn(50, 4, 8)
+    out = _cat_channels(a, b)
+    assert out.shape == (50, 4, 24)
+    assert torch.equal(out, torch.cat([a, b], dim=2))

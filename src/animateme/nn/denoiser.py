@@ -447,8 +447,7 @@ class Denoiser(nn.Module):
         for blk in self.mid:
             h = blk(h, c)
         for l in range(self.num_levels - 2, -1, -1):
-            h = self.pooling.pool_up(l, h)
-            h = torch.cat([h, skips[l]], dim=2)
+            h = _cat_channels(self.pooling.pool_up(l, h), skips[l])
             for blk in self.dec[l]:
                 h = blk(h, c)
         return self.output_conv(h).transpose(0, 1)
@@ -480,6 +479,14 @@ class Denoiser(nn.Module):
         if self.config.prior_skip:
             out = out + self.prior_coef[t.long()].view(-1, 1, 1).to(out.dtype) * x_t
         return out
+
+
+def _cat_channels(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``torch.cat([a, b], dim=2)`` for vertex-major [N, B, C] features, done on [N*B, C] views:
+    the same values, but torch's CPU cat of 3-D tensors along a short last dimension is far slower
+    than the 2-D one (docs/NOTES.md, "Network pass")."""
+    n, bsz = a.shape[:2]
+    return torch.cat([a.reshape(n * bsz, -1), b.reshape(n * bsz, -1)], dim=1).view(n, bsz, -1)
 
 
 def count_parameters(model: nn.Module) -> int:
