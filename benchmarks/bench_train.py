@@ -1,6 +1,6 @@
 """Training throughput of the default denoiser on a ~5,000-vertex face template.
 
-    python benchmarks/bench_train.py [--steps 10] [--batch 32] [--profile] [--vertices 5000]
+    python benchmarks/bench_train.py [--steps 10] [--batch 32] [--profile] [--compile] [--vertices 5000]
                                      [--config '{"channels": [8,16,32,64,128]}'] [--device cpu]
 
 Prints frames/s (fwd + bwd + Adam + EMA, the real training step) vs the 150 frames/s target,
@@ -17,7 +17,7 @@ import time
 
 import torch
 
-TARGET_FPS = 150.0
+TARGET_FPS = 300.0  # issue #15 (the first rounds aimed at 150)
 
 
 def face_template(n_vertices: int):
@@ -39,6 +39,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", type=str, default=None)
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time the step through torch.compile (train --compile), interleaved with the "
+                         "eager one in this run, from the same initial weights, and compare their losses")
     ap.add_argument("--ablation", type=str, default=None,
                     help="prepared dataset: train short runs of the variants and compare held-out metrics")
     ap.add_argument("--ablation-steps", type=int, default=600)
@@ -83,6 +86,8 @@ def main(argv=None) -> int:
         if dev.type == "cuda":
             torch.cuda.synchronize()
 
+    if args.compile:
+        return compare_compiled(args, model, opt, ema, step, sync, B, (x, t, noise, s, nu, alpha_bar))
     for i in range(args.warmup):
         step(i)
     sync()
@@ -125,6 +130,48 @@ def main(argv=None) -> int:
             sync()
         key = "self_cuda_time_total" if dev.type == "cuda" else "self_cpu_time_total"
         print(prof.key_averages().table(sort_by=key, row_limit=15, max_name_column_width=40))
+    return 0
+
+
+def compare_compiled(args, model, opt, ema, step, sync, B, batch) -> int:
+    """Eager vs torch.compile'd training step (animateme.train.optimisation_step through the
+    compiled model, as ``train --compile`` runs it), same initial weights and batch, timed
+    interleaved; prints both throughputs, their ratio, the one-off compilation time and both
+    loss trajectories (the same function: they agree to float rounding)."""
+    from animateme.nn import Denoiser
+    from animateme.optim import EMA
+    from animateme.train import optimisation_step
+
+    x, t, noise, s, nu, alpha_bar = batch
+    model2 = Denoiser(model.hierarchy, model.config).to(x.device)  # (sparse CSR buffers: no deepcopy)
+    model2.load_state_dict(model.state_dict())
+    opt2 = torch.optim.Adam(model2.parameters(), lr=1e-3)
+    opt2.load_state_dict(opt.state_dict())
+    ema2 = EMA(model2, 0.999)
+    net2 = torch.compile(model2)
+
+    def cstep(i):
+        return optimisation_step(net2, model2, opt2, ema2, i, x, t, noise, s, nu, alpha_bar, grad_clip=1.0)
+
+    t0 = time.perf_counter()
+    losses = {"eager": [float(step(0))], "compiled": [float(cstep(0))]}
+    sync()
+    print(f"compilation (first compiled step): {time.perf_counter() - t0:.1f} s")
+    times = {"eager": [], "compiled": []}
+    for i in range(1, args.steps + 1):
+        for name, f in (("eager", step), ("compiled", cstep)):
+            t1 = time.perf_counter()
+            losses[name].append(float(f(i)))
+            sync()
+            times[name].append(time.perf_counter() - t1)
+    med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
+    for k in ("eager", "compiled"):
+        print(f"{k:9s} step {med[k] * 1e3:7.1f} ms (median of {args.steps})  ->  {B / med[k]:6.1f} frames/s")
+    print(f"compiled / eager throughput: {med['eager'] / med['compiled']:.2f}x  (target {TARGET_FPS:.0f} frames/s; "
+          f"load average {os.getloadavg()[0]:.2f})")
+    le, lc = losses["eager"], losses["compiled"]
+    print("loss per step, eager vs compiled: " + ", ".join(f"{a:.5f}/{b:.5f}" for a, b in zip(le, lc)))
+    print(f"largest relative loss difference: {max(abs(a - b) / max(abs(a), 1e-12) for a, b in zip(le, lc)):.2e}")
     return 0
 
 

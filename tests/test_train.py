@@ -373,3 +373,47 @@ def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_sampl
     with pytest.raises(SystemExit) as bad:
         main(["train", "--data", str(dataset_path), "--out", str(tmp_path / "r2"), "--preset", "fast"])
     assert bad.value.code == 2 and "--preset" in capsys.readouterr().err
+
+
+def test_compile_is_wanted_only_when_asked_or_worth_it(monkeypatch):
+    import shutil
+
+    from animateme.train import COMPILE_MIN_STEPS, compile_wanted
+
+    cpu = torch.device("cpu")
+    assert compile_wanted("on", 1, cpu) and not compile_wanted("off", 10 ** 6, cpu)
+    assert not compile_wanted("auto", COMPILE_MIN_STEPS - 1, cpu)
+    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/" + name)
+    assert compile_wanted("auto", COMPILE_MIN_STEPS, cpu)
+    monkeypatch.setattr(shutil, "which", lambda name: None)  # no C++ compiler: eager
+    assert not compile_wanted("auto", 10 ** 6, cpu)
+    with pytest.raises(AnimateMeError, match="compile"):
+        TrainConfig(compile="yes").validate()
+
+
+def _fake_compile(calls, fail=False):
+    def compile_(net, *a, **k):
+        def run(*args, **kw):
+            calls.append(1)
+            if fail:
+                raise RuntimeError("no compiler here")
+            return net(*args, **kw)
+        return run
+    return compile_
+
+
+@pytest.mark.parametrize("fail", [False, True])
+def test_compiled_training_steps_and_a_failed_compile_give_the_eager_run(dataset, tmp_path, monkeypatch, capsys, fail):
+    cfg = _cfg(steps=8, checkpoint_every=0, model=DenoiserConfig(channels=(8, 8), time_dim=8, index_embedding_dim=0))
+    train(dataset, tmp_path / "eager", cfg.replace(compile="off"), progress=False)
+    calls = []
+    monkeypatch.setattr(torch, "compile", _fake_compile(calls, fail))
+    train(dataset, tmp_path / "comp", cfg.replace(compile="on", threads=0), progress=False)
+    out = capsys.readouterr().out
+    # threads = 0: the tuner measures 1 vs all threads on eager steps 1-3, then the compiled net runs
+    assert len(calls) == (1 if fail else cfg.steps - 3)
+    assert ("torch.compile failed (no compiler here)" in out) == fail
+    a = read_checkpoint(tmp_path / "eager" / "checkpoint.pt")["model"]
+    b = read_checkpoint(tmp_path / "comp" / "checkpoint.pt")["model"]
+    # the same steps (thread counts may change float summation order on a machine with more cores)
+    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], rtol=1e-5, atol=1e-7) for k in a)

@@ -59,7 +59,13 @@ class TrainConfig:
     every N steps (0 = off), on ``eval_frames`` fixed test frames; threads: torch CPU threads
     (0 = auto: re-measures every 1000 steps whether 1 thread or all cores / local ranks is faster —
     fix it for bit-exact resume, as float summation order depends on the thread count);
-    device: None = cuda if present.
+    device: None = cuda if present; compile: "auto" | "on" | "off": train through ``torch.compile``
+    (TorchInductor's fused kernels; 1.47x the eager step's speed on the 2-core CPU, docs/NOTES.md)
+    after a one-off compilation of ~1-3 minutes. "auto" compiles when at least
+    ``COMPILE_MIN_STEPS`` steps remain and a C++ compiler (CPU) or CUDA is there; a compilation
+    that fails falls back to eager with one warning line. The compiled model computes the same
+    function (float rounding aside) and the checkpoint is the same; with ``threads = 0`` the
+    thread count is measured once, before compiling, since compiled kernels keep theirs.
     """
 
     steps: int = 20000
@@ -85,6 +91,7 @@ class TrainConfig:
     device: str | None = None
     num_workers: int = 0
     threads: int = 0
+    compile: str = "auto"
     model: DenoiserConfig = field(default_factory=DenoiserConfig)
 
     def validate(self) -> None:
@@ -120,6 +127,8 @@ class TrainConfig:
             bad("checkpoint_every/log_every", ">= 0 / >= 1", (self.checkpoint_every, self.log_every))
         if self.threads < 0:
             bad("threads", ">= 0 (0 = all cores)", self.threads)
+        if self.compile not in ("auto", "on", "off"):
+            bad("compile", "auto|on|off", self.compile)
         if self.warmup_steps < 0 or self.eval_every < 0 or self.eval_frames < 1 or self.num_workers < 0:
             bad("warmup_steps/eval_every/eval_frames/num_workers", ">= 0 / >= 0 / >= 1 / >= 0",
                 (self.warmup_steps, self.eval_every, self.eval_frames, self.num_workers))
@@ -473,6 +482,24 @@ def optimisation_step(net: torch.nn.Module, model: torch.nn.Module, opt: torch.o
     return loss
 
 
+COMPILE_MIN_STEPS = 3000  # "auto" compiles only when the saved time can repay the compilation
+
+
+def compile_wanted(mode: str, remaining_steps: int, device: torch.device) -> bool:
+    """Whether a run with ``remaining_steps`` to go on ``device`` trains through torch.compile."""
+    if mode == "off":
+        return False
+    if mode == "on":
+        return True
+    if remaining_steps < COMPILE_MIN_STEPS or not hasattr(torch, "compile"):
+        return False
+    if device.type == "cuda":
+        return True
+    import shutil
+
+    return device.type == "cpu" and any(shutil.which(c) for c in ("g++", "c++", "clang++"))
+
+
 class GeometryTrainer:
     """The geometry training run, in four parts: ``__init__`` is the setup (device, data,
     normalisation, model / EMA / optimiser, resume, DDP), :meth:`step` one optimisation step,
@@ -555,6 +582,8 @@ class GeometryTrainer:
         elif resume and di.main:
             print(f"resume: no {ckpt_path}, starting from scratch")
         self.net = self._wrap_ddp(model)
+        self.compiled = None  # torch.compile(self.net) once compiling starts (see run)
+        self._compile_pending = compile_wanted(cfg.compile, cfg.steps - self.step_count, device)
 
         static = template_payload(data.template)
         static.update(norm.to_tensors())
@@ -632,14 +661,39 @@ class GeometryTrainer:
         a, k, t, noise, a_neu = self.draw()
         a_d, k_d, t_d = a.to(dev), k.to(dev), t.to(dev)
         x0 = self.norm_dev.normalise(self.deformations[a_d, k_d])
-        loss = optimisation_step(self.net, self.model, self.opt, self.ema, self.step_count, x0, t_d,
-                                 noise.to(dev), self.signal[a_d, k_d], self.neutral_n[a_neu.to(dev)],
-                                 self.alpha_bar, cfg.grad_clip)
+        args = (self.model, self.opt, self.ema, self.step_count, x0, t_d, noise.to(dev), self.signal[a_d, k_d],
+                self.neutral_n[a_neu.to(dev)], self.alpha_bar, cfg.grad_clip)
+        if self.compiled is not None:
+            try:
+                loss = optimisation_step(self.compiled, *args)
+            except Exception as exc:  # noqa: BLE001 - any compiler failure: train eagerly instead
+                if self._compiled_ok:
+                    raise
+                # the failure is in the forward pass, before any gradient or optimiser update
+                self.compiled = None
+                if self.di.main:
+                    msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+                    print(f"warning: torch.compile failed ({msg}); training without it (--compile off "
+                          "skips the attempt)", flush=True)
+                loss = optimisation_step(self.net, *args)
+            else:
+                self._compiled_ok = True
+        else:
+            loss = optimisation_step(self.net, *args)
         self.step_count += 1
         lval = loss.detach().double().cpu()
         self._win_loss += lval
         self._win_n += 1
         return lval
+
+    def start_compile(self) -> None:
+        """Train through ``torch.compile(self.net)`` from the next step on (compiled lazily there)."""
+        self._compile_pending = False
+        self._compiled_ok = False
+        self.compiled = torch.compile(self.net)
+        if self.di.main:
+            print(f"compiling the training step with torch.compile ({torch.get_num_threads()} threads; "
+                  "a one-off 1-3 minutes; --compile off skips it)", flush=True)
 
     # ---- log -------------------------------------------------------------------------------
     def start_log(self) -> None:
@@ -739,6 +793,13 @@ class GeometryTrainer:
             try:
                 i_local = 0
                 while self.step_count < cfg.steps:
+                    if self._compile_pending and (tuner is None or i_local > len(tuner.cands)):
+                        # compiled kernels keep the thread count they were built with: measure it first
+                        if tuner is not None:
+                            torch.set_num_threads(tuner.best)
+                            self.threads, tuner = tuner.best, None
+                            self.tuner = None
+                        self.start_compile()
                     t_step = time.perf_counter()
                     if tuner is not None:
                         nt = tuner.threads_for(i_local)

@@ -45,6 +45,10 @@ def register(app: typer.Typer) -> None:
             None, "--identity-swap", help="Probability of pairing a training frame's deformation with another "
                                           "training subject's neutral (decouples identity and motion)."),
         weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Adam weight decay."),
+        compile_: Optional[str] = typer.Option(
+            None, "--compile", help="auto (the default: when >= 3,000 steps remain and a C++ compiler is "
+                                    "there) | on | off: train through torch.compile (~1.5x faster steps "
+                                    "after a one-off compilation of 1-3 minutes)."),
         export: Optional[Path] = typer.Option(None, "--export", help="Also write a shipped model here at the end."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
     ) -> None:
@@ -58,7 +62,7 @@ def register(app: typer.Typer) -> None:
         over = dict(steps=steps, batch_size=batch_size, lr=lr, lr_final=lr_final, device=device,
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
-                    threads=threads, identity_swap=identity_swap, weight_decay=weight_decay)
+                    threads=threads, identity_swap=identity_swap, weight_decay=weight_decay, compile=compile_)
         model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder,
                                        architecture=architecture).items()
                  if v is not None}
