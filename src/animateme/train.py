@@ -667,17 +667,14 @@ class GeometryTrainer:
             try:
                 loss = optimisation_step(self.compiled, *args)
             except Exception as exc:  # noqa: BLE001 - any compiler failure: train eagerly instead
-                if self._compiled_ok:
-                    raise
-                # the failure is in the forward pass, before any gradient or optimiser update
+                # it fails in the forward or backward pass, before the optimiser step; the eager
+                # step below starts by zeroing the gradients, so it is the same step
                 self.compiled = None
                 if self.di.main:
                     msg = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
                     print(f"warning: torch.compile failed ({msg}); training without it (--compile off "
                           "skips the attempt)", flush=True)
                 loss = optimisation_step(self.net, *args)
-            else:
-                self._compiled_ok = True
         else:
             loss = optimisation_step(self.net, *args)
         self.step_count += 1
@@ -689,7 +686,6 @@ class GeometryTrainer:
     def start_compile(self) -> None:
         """Train through ``torch.compile(self.net)`` from the next step on (compiled lazily there)."""
         self._compile_pending = False
-        self._compiled_ok = False
         self.compiled = torch.compile(self.net)
         if self.di.main:
             print(f"compiling the training step with torch.compile ({torch.get_num_threads()} threads; "
