@@ -38,7 +38,7 @@ from animateme.generation import load_checkpoint, load_neutral  # noqa: E402
 from animateme.threads import set_threads  # noqa: E402
 
 
-def reference_forward(net, x_t, t, signal, neutral):
+def reference_forward(net, schedule, x_t, t, signal, neutral):
     """The denoiser's pass before the sampling-time savings (same modules, same maths)."""
     b, n, _ = x_t.shape
     x_vm = x_t.transpose(0, 1)
@@ -48,7 +48,7 @@ def reference_forward(net, x_t, t, signal, neutral):
     h = h + net.index_conv(net.index_embedding[:, None, :])
     h = net.act0(torch.addcmul(net.input_hbias(c), h, torch.sigmoid(net.input_gate(c))))
     out = net.trunk(h, c)   # the U-Net itself is shared: the savings are all before it
-    return out + net.prior_coef[t.long()].view(-1, 1, 1) * x_t
+    return out + (1.0 - schedule.alpha_bar).sqrt().float()[t.long()].view(-1, 1, 1) * x_t
 
 
 def main(argv=None) -> int:
@@ -75,9 +75,9 @@ def main(argv=None) -> int:
         prep1 = net.prepare_neutral(n[None])
         prep = {k: v.expand(B, *v.shape[1:]) for k, v in prep1.items()}
         passes = {
-            "reference": lambda: reference_forward(net, x, t, s, nb),
-            "forward(neutral)": lambda: net(x, t, s, nb),
-            "forward(prepared)": lambda: net(x, t, s, prepared=prep),
+            "reference": lambda: reference_forward(net, m.schedule, x, t, s, nb),
+            "forward(neutral)": lambda: net.eps(x, t, s, nb, schedule=m.schedule),
+            "forward(prepared)": lambda: net.eps(x, t, s, prepared=prep, schedule=m.schedule),
         }
         outs = {k: f() for k, f in passes.items()}
         times = {k: [] for k in passes}

@@ -49,7 +49,8 @@ def main(argv=None) -> int:
         return ablation(args)
 
     from animateme.diffusion.schedule import DiffusionSchedule
-    from animateme.nn import Denoiser, DenoiserConfig, count_parameters
+    from animateme.diffusion.schedule import ScheduleConfig
+    from animateme.nn import DenoiserConfig, build_denoiser, count_parameters
     from animateme.optim import EMA
     from animateme.train import optimisation_step
     from animateme.utils import resolve_device
@@ -59,25 +60,28 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     tpl = face_template(args.vertices)
     print(f"template: levels {tpl.level_sizes} ({time.perf_counter() - t0:.1f} s to build/load)")
-    cfg = DenoiserConfig.from_dict(json.loads(args.config))
+    model_d, old_sched = ScheduleConfig.split_model_config(json.loads(args.config))  # T in --config: the schedule's
+    cfg = DenoiserConfig.from_dict(model_d)
+    schedule = DiffusionSchedule.from_config(old_sched or ScheduleConfig())
     print(f"config: {cfg.to_json()}")
     torch.manual_seed(0)
-    model = Denoiser(tpl, cfg).to(dev)
+    model = build_denoiser(tpl, cfg, schedule).to(dev)
     ema = EMA(model, 0.999)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    alpha_bar = DiffusionSchedule(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end).alpha_bar.to(dev, torch.float32)
+    alpha_bar = schedule.alpha_bar.to(dev, torch.float32)
     B, N = args.batch, tpl.level_sizes[0]
     g = torch.Generator().manual_seed(0)
     x = torch.randn(B, N, 3, generator=g).to(dev)
     nu = torch.randn(B, N, 3, generator=g).to(dev)
     noise = torch.randn(B, N, 3, generator=g).to(dev)
-    t = torch.randint(0, cfg.diffusion_steps, (B,), generator=g).to(dev)
+    t = torch.randint(0, schedule.num_steps, (B,), generator=g).to(dev)
     s = torch.rand(B, cfg.signal_dim, generator=g).to(dev)
     print(f"parameters: {count_parameters(model):,}  batch {B}  vertices {N}  device {dev}  "
           f"threads {torch.get_num_threads()}")
 
     def step(i):  # the training loop's own step (animateme.train.optimisation_step)
-        return optimisation_step(model, model, opt, ema, i, x, t, noise, s, nu, alpha_bar, grad_clip=1.0)
+        return optimisation_step(model, model, opt, ema, i, x, t, noise, s, nu, alpha_bar, grad_clip=1.0,
+                                 schedule=schedule)
 
     def sync():
         if dev.type == "cuda":

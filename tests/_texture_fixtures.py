@@ -20,7 +20,7 @@ def tiny_texture_model(layout, classes=("eyebrow", "mouth_open"), size=32, resid
     c, h, _ = ae_cfg.latent_shape
     ldm_cfg = LDMConfig(latent_channels=c, latent_size=h, num_classes=len(classes), block_out_channels=(16, 16),
                         attention=(False, True), norm_num_groups=8, cross_attention_dim=16, n_tokens=2,
-                        attention_head_dim=8, token_hidden=16, residual=residual, num_steps=num_steps)
+                        attention_head_dim=8, token_hidden=16, residual=residual)
     den = TextureDenoiser(ldm_cfg).eval()
     return TextureModel(ae, den, layout, list(classes), DiffusionSchedule(num_steps=num_steps), ae_cfg, ldm_cfg,
                         {}, {})

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from animateme.cli import main
+from animateme.diffusion.schedule import ScheduleConfig
 from animateme.errors import AnimateMeError
 from animateme.export.gltf import read_glb_morph_targets
 from animateme.generation import generate, load_checkpoint, parse_expression, progression_curve
@@ -18,7 +19,8 @@ from animateme.train import TrainConfig, train
 from _nn_fixtures import tiny_dataset
 
 SMALL = DenoiserConfig(channels=(8, 16, 16), identity_dim=8, identity_channels=(8, 8), time_dim=16,
-                       index_embedding_dim=4, diffusion_steps=50)  # a 50-step schedule: full chains stay fast
+                       index_embedding_dim=4)
+SCHEDULE = ScheduleConfig(num_steps=50)  # a 50-step schedule: full chains stay fast
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +28,7 @@ def trained(tmp_path_factory):
     ds = tiny_dataset(n=12, subjects=3, classes=3, frames=8)
     run = tmp_path_factory.mktemp("run")
     cfg = TrainConfig(steps=40, batch_size=8, log_every=10, checkpoint_every=0, warmup_steps=5, seed=0,
-                      threads=1, model=SMALL)
+                      threads=1, model=SMALL, schedule=SCHEDULE)
     ckpt = train(ds, run, cfg)
     return ds, ckpt, load_checkpoint(ckpt)
 

@@ -30,6 +30,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def _geometry(tmp: Path) -> dict:
     from animateme.checkpoint import load_model
+    from animateme.diffusion.schedule import ScheduleConfig
     from animateme.generation import generate
     from animateme.nn import DenoiserConfig
     from animateme.train import TrainConfig, learning_rate, train
@@ -37,9 +38,9 @@ def _geometry(tmp: Path) -> dict:
     ds = tiny_dataset(n=12, subjects=3, classes=3, frames=6)
     ds.extremeness = np.linspace(0.55, 1.0, len(ds.label)).astype(np.float32)  # global != local scaling
     small = DenoiserConfig(channels=(8, 16, 16), identity_encoder=True, neutral_input=True, identity_dim=8,
-                           identity_channels=(8, 8), time_dim=16, index_embedding_dim=4, diffusion_steps=50)
+                           identity_channels=(8, 8), time_dim=16, index_embedding_dim=4)
     cfg = TrainConfig(steps=12, batch_size=8, log_every=4, checkpoint_every=0, warmup_steps=3, seed=0,
-                      threads=1, model=small, lr_final=2e-4)
+                      threads=1, model=small, lr_final=2e-4, schedule=ScheduleConfig(num_steps=50))
     ckpt = train(ds, tmp / "run", cfg, progress=False)
     lm = load_model(ckpt)
     neu = ds.neutral[int(ds.test_indices[0])]
@@ -117,6 +118,7 @@ def _texture_data(tmp: Path) -> dict:
 
 
 def _evaluation(tmp: Path) -> dict:
+    from animateme.diffusion.schedule import ScheduleConfig
     from animateme.evaluate.classifier import ClassifierConfig
     from animateme.evaluate.pipeline import evaluate
     from animateme.nn.denoiser import DenoiserConfig
@@ -127,8 +129,8 @@ def _evaluation(tmp: Path) -> dict:
     data = toy_eval_data(seed=0)
     cfg = TrainConfig(steps=8, batch_size=8, log_every=4, threads=1, checkpoint_every=0,
                       model=DenoiserConfig(channels=(8, 8, 8), encoder_convs=(1, 1, 1), decoder_convs=(1, 1, 1),
-                                           signal_dim=3, identity_encoder=False, neutral_input=True,
-                                           diffusion_steps=50))
+                                           signal_dim=3, identity_encoder=False, neutral_input=True),
+                      schedule=ScheduleConfig(num_steps=50))
     ckpt = train(data.to_prepared(), tmp / "erun", cfg, progress=False)
     res = evaluate(data, tmp / "rep", ckpt=ckpt, methods="ours-extreme,ours-varying,lstm,mean", samples=2,
                    sampler="ddim", steps=3, classifier_config=ClassifierConfig(pca_dim=8, hidden=16, fc_hidden=16,

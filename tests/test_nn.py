@@ -81,7 +81,9 @@ def test_conditioned_block_formula_and_dependence_on_c(template):
 
 @pytest.mark.parametrize("kind,dim", [("luo", 3), ("sinusoidal", 16), ("learned", 16)])
 def test_time_embeddings(kind, dim):
-    te = TimeEmbedding(kind, 16, 1000, 1e-4, 0.02)
+    from animateme.diffusion.schedule import DiffusionSchedule
+
+    te = TimeEmbedding(kind, 16, DiffusionSchedule())
     t = torch.tensor([0, 1, 999])
     e = te(t)
     assert e.shape == (3, dim)
@@ -101,7 +103,10 @@ def test_time_embeddings(kind, dim):
 def test_denoiser_shapes_and_conditioning(template, cfg):
     torch.manual_seed(0)
     cfg.signal_dim = 4
-    m = Denoiser(template, cfg)
+    from animateme.diffusion.schedule import DiffusionSchedule
+    from animateme.nn import build_denoiser
+
+    m = build_denoiser(template, cfg, DiffusionSchedule())
     n = template.vertices.shape[0]
     x = torch.randn(3, n, 3)
     t = torch.tensor([5, 500, 900])
@@ -181,7 +186,16 @@ def test_prior_skip_is_the_gaussian_posterior_mean_of_eps(template):
     t = torch.tensor([0, 500, 999])
     ab = torch.cumprod(1 - torch.linspace(1e-4, 0.02, 1000, dtype=torch.float64), 0)
     want = (1 - ab[t]).sqrt().float().view(-1, 1, 1) * x
-    assert torch.allclose(m(x, t, torch.zeros(3, cfg.signal_dim), torch.zeros(3, n, 3)), want, atol=1e-6)
+    from animateme.diffusion.schedule import DiffusionSchedule
+
+    sig, neu = torch.zeros(3, cfg.signal_dim), torch.zeros(3, n, 3)
+    assert torch.allclose(m.eps(x, t, sig, neu, schedule=DiffusionSchedule()), want, atol=1e-6)
+    assert torch.allclose(m(x, t, sig, neu), torch.zeros_like(x))  # the network alone: no skip
+    # another schedule, another prior term: the network holds none of its own
+    ab50 = DiffusionSchedule(num_steps=50).alpha_bar
+    t50 = torch.tensor([0, 20, 49])
+    torch.testing.assert_close(m.eps(x, t50, sig, neu, schedule=DiffusionSchedule(num_steps=50)),
+                               (1 - ab50[t50]).sqrt().float().view(-1, 1, 1) * x)
     # configs saved before the option existed rebuild without it
     old = cfg.to_dict()
     old.pop("prior_skip")

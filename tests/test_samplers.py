@@ -205,14 +205,14 @@ def test_one_chain_with_a_real_denoiser_is_shared_bit_for_bit():
 
     torch.manual_seed(0)
     sched = DiffusionSchedule(num_steps=30)
-    net = Denoiser(tiny_template(), DenoiserConfig(channels=(8, 16, 16), signal_dim=3, diffusion_steps=30)).eval()
+    net = Denoiser(tiny_template(), DenoiserConfig(channels=(8, 16, 16), signal_dim=3)).eval()
     n = net.level_sizes[0]
     with torch.no_grad():
         net.output_conv.weight.mul_(10.0)  # a non-trivial eps
     neutral = torch.randn(2, 1, n, 3) * 0.1
 
     def eps_fn(x, t, c):
-        return net(x, t, c["signal"], c["neutral"])
+        return net.eps(x, t, c["signal"], c["neutral"], schedule=sched)
 
     cond = {**signals(2, 4), "neutral": neutral}
     with torch.inference_mode():

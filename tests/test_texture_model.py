@@ -70,7 +70,8 @@ def test_texture_sampler_is_the_geometry_sampler(layout, tpl):
         z0 = model.autoencoder.encode_images(nt[None])
         cond = {"signal": torch.as_tensor(sig)[None], "label": torch.tensor([[[1.0, 0.0]]]),
                 "neutral": z0[:, None]}
-        y = sample(lambda x, t, c: den(x, t, c["signal"], c["label"], c["neutral"]), cond, tuple(z0.shape[1:]),
+        y = sample(lambda x, t, c: den.eps(x, t, c["signal"], c["label"], c["neutral"], schedule=model.schedule),
+                   cond, tuple(z0.shape[1:]),
                    schedule=model.schedule, sampler="ddim", steps=6, seed=3, branch_step=20)
         z = den.from_target(y[0], z0.expand(K, -1, -1, -1))
     assert torch.allclose(z, lat[0], atol=1e-5)
@@ -118,18 +119,20 @@ def test_checkpoint_round_trip_weights_only(tmp_path, layout, tpl):
 
 def test_texture_configs_saved_with_the_old_names_load_the_same_model(tmp_path, layout):
     """ldm_config / train configs written before one name per quantity (#14) say eps_skip and
-    num_train_steps: they are read as prior_skip / num_steps (a False / 50 is not lost to the
-    defaults), so the denoiser built from them computes the same eps."""
+    carry the schedule (num_train_steps, beta_start, beta_end): eps_skip is read as prior_skip (a
+    False is not lost to the defaults), the schedule keys are the schedule's (ScheduleConfig), not
+    the model config's, so the denoiser built from them computes the same eps."""
+    from animateme.diffusion.schedule import ScheduleConfig
     from animateme.texture.ldm import LDMConfig, TextureDenoiser
     from animateme.texture.train import TextureTrainConfig
 
     model = _tiny_model(layout, seed=2)
     cfg = model.ldm_config
-    old = {("eps_skip" if k == "prior_skip" else "num_train_steps" if k == "num_steps" else k): v
-           for k, v in cfg.to_dict().items()}
-    old["eps_skip"] = False
+    old = {("eps_skip" if k == "prior_skip" else k): v for k, v in cfg.to_dict().items()}
+    old.update(eps_skip=False, num_train_steps=50, beta_start=1e-4, beta_end=0.02)
     back = LDMConfig.from_dict(old)
-    assert back.prior_skip is False and back.num_steps == cfg.num_steps == 50
+    assert back.prior_skip is False and not hasattr(back, "num_steps") and not hasattr(back, "beta_start")
+    assert ScheduleConfig.split_model_config(old)[1] == ScheduleConfig(num_steps=50)
     a, b = TextureDenoiser(back).eval(), TextureDenoiser(LDMConfig.from_dict({**cfg.to_dict(), "prior_skip": False}))
     b.load_state_dict(model.denoiser.state_dict())
     a.load_state_dict(model.denoiser.state_dict())
@@ -138,10 +141,12 @@ def test_texture_configs_saved_with_the_old_names_load_the_same_model(tmp_path, 
     x, z0 = torch.randn(2, c, h, h, generator=g), torch.randn(2, c, h, h, generator=g)
     t, sig, lab = torch.tensor([3, 40]), torch.rand(2, 2, generator=g), torch.eye(2)
     with torch.no_grad():
-        ea, eb = a(x, t, sig, lab, z0), b.eval()(x, t, sig, lab, z0)
-        skip = model.denoiser(x, t, sig, lab, z0)  # prior_skip=True: differs by sqrt(1 - ab_t) x_t
+        ea, eb = a.eps(x, t, sig, lab, z0, schedule=model.schedule), b.eval()(x, t, sig, lab, z0)
+        skip = model.denoiser.eps(x, t, sig, lab, z0, schedule=model.schedule)  # prior_skip=True
     torch.testing.assert_close(ea, eb, rtol=0, atol=0)
-    assert (skip - ea).abs().max() > 1e-3
+    # the prior skip adds exactly sqrt(1 - ab_t) x_t of the model's schedule
+    want = (1 - model.schedule.alpha_bar[t]).sqrt().float().view(-1, 1, 1, 1) * x
+    torch.testing.assert_close(skip - ea, want, rtol=1e-5, atol=1e-6)
     tc = TextureTrainConfig.from_dict({"eps_skip": False, "size": 16})
     assert tc.prior_skip is False and tc.ldm_config(2, 4).prior_skip is False
     (tmp_path / "t.toml").write_text("eps_skip = false\n")

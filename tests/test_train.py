@@ -86,7 +86,8 @@ def test_checkpoint_contents_weights_only_and_roundtrip(dataset, tmp_path):
     ref = Denoiser(dataset.template, lm.config)
     ref.load_state_dict(d["ema"])
     with torch.no_grad():
-        torch.testing.assert_close(e_ema, ref(x, t, s, lm.normalise_neutral(nu)), rtol=0, atol=0)
+        torch.testing.assert_close(e_ema, ref.eps(x, t, s, lm.normalise_neutral(nu), schedule=lm.schedule),
+                                   rtol=0, atol=0)
     e_live = load_model(ck, ema=False).eps_fn(x, t, s, lm.normalise_neutral(nu))
     assert (e_live - e_ema).abs().max() > 0
     # normalisation round trip; global -> scalar std
@@ -111,16 +112,24 @@ def test_checkpoints_of_the_old_layout_load_the_same_model(dataset, tmp_path):
     import json
 
     from animateme.checkpoint import save_checkpoint, template_payload
+    from animateme.diffusion.schedule import ScheduleConfig
     from animateme.nn.denoiser import Hierarchy
 
-    import dataclasses
-
-    ck = train(dataset, tmp_path / "run", _cfg(steps=3, model=dataclasses.replace(SMALL, diffusion_steps=50)),
-               progress=False)
+    ck = train(dataset, tmp_path / "run", _cfg(steps=3, schedule=ScheduleConfig(num_steps=50)), progress=False)
     d = torch.load(ck, weights_only=True)
     assert json.loads(d["schedule_config"]) == {"num_steps": 50, "beta_start": 1e-4, "beta_end": 0.02,
                                                 "kind": "linear"}
+    # the model config is the network's alone; the schedule is not repeated in it
+    assert not {"diffusion_steps", "beta_start", "beta_end", "num_steps"} & set(json.loads(d["model_config"]))
+    assert json.loads(d["train_config"])["schedule"]["num_steps"] == 50
+    # the old layout: no schedule_config, T and betas in model_config (and in train_config's model)
     old = {k: v for k, v in d.items() if k not in ("schedule_config", "digest")}
+    sched_keys = {"diffusion_steps": 50, "beta_start": 1e-4, "beta_end": 0.02}
+    old["model_config"] = json.dumps({**json.loads(d["model_config"]), **sched_keys})
+    tc = json.loads(d["train_config"])
+    tc.pop("schedule")
+    tc["model"].update(sched_keys)
+    old["train_config"] = json.dumps(tc)
     old.update({k: torch.from_numpy(v) for k, v in Hierarchy.from_template(dataset.template)
                 .to_arrays(prefix="graph/").items()})
     save_checkpoint(tmp_path / "old.pt", old)
@@ -135,6 +144,10 @@ def test_checkpoints_of_the_old_layout_load_the_same_model(dataset, tmp_path):
                                new.eps_fn(x, t, s, new.normalise_neutral(nu)), rtol=0, atol=0)
     # a bare hierarchy (no mesh Template) is stored under graph/
     assert "graph/spirals/0" in template_payload(Hierarchy.from_template(dataset.template))
+    # an old train_config reads back into the new TrainConfig (resume compares them)
+    back = TrainConfig.from_dict(tc)
+    assert back.schedule == ScheduleConfig(num_steps=50) and back.model == TrainConfig.from_dict(
+        json.loads(d["train_config"])).model
     bad = dict(old, schedule_config=json.dumps({"num_steps": 60, "beta_start": 1e-4, "beta_end": 0.02}))
     save_checkpoint(tmp_path / "bad.pt", bad)
     with pytest.raises(AnimateMeError, match="schedule_config"):
@@ -337,7 +350,7 @@ def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_sampl
     from animateme.cli import main
 
     toml = tmp_path / "small.toml"
-    toml.write_text("[model]\nscn_channels = [4, 8]\nscn_lengths = [9, 12]\ntime_dim = 16\ndiffusion_steps = 50\n")
+    toml.write_text("[model]\nscn_channels = [4, 8]\nscn_lengths = [9, 12]\ntime_dim = 16\n[schedule]\nnum_steps = 50\n")
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as ok:
         main(["train", "--data", str(dataset_path), "--out", str(out), "--preset", "paper", "--config", str(toml),

@@ -7,10 +7,11 @@ A checkpoint is ``torch.save`` of a flat-ish dict of tensors, ints and JSON stri
     version           1
     step              int, optimisation steps done
     train_config      JSON string (TrainConfig, includes the model config)
-    model_config      JSON string (DenoiserConfig)
+    model_config      JSON string (DenoiserConfig: the network alone)
     schedule_config   JSON string (diffusion.schedule.ScheduleConfig: num_steps, beta_start, beta_end,
-                      kind), the sampler's schedule, beside the model's config (files written before
-                      it: the schedule is read from model_config's diffusion_steps / beta_start / beta_end)
+                      kind), the one copy of the schedule, beside the model's config (files written
+                      before it, such as the shipped model, carry it in model_config as
+                      diffusion_steps / beta_start / beta_end: read from there, see checkpoint_schedule)
     classes           JSON string (list of expression names, the signal's M entries in order)
     norm/<name>       tensors, see :class:`Normalisation`
     template/...      Template.to_arrays() as tensors (vertices, faces, levels, spirals, D/U, hash,
@@ -42,7 +43,7 @@ import torch
 from .diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from .errors import AnimateMeError
 from .expression import class_signal
-from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy
+from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, build_denoiser
 from .utils import load_torch_safe, resolve_device, save_torch_atomic
 
 CHECKPOINT_FORMAT = "animateme-checkpoint"
@@ -198,27 +199,35 @@ def template_payload(template) -> dict[str, Any]:
     return out
 
 
-def schedule_config_json(cfg: DenoiserConfig) -> str:
-    """The ``schedule_config`` entry of a model trained with ``cfg``."""
-    return json.dumps(asdict(ScheduleConfig(int(cfg.diffusion_steps), float(cfg.beta_start), float(cfg.beta_end))),
-                      sort_keys=True)
+def schedule_config_json(cfg: ScheduleConfig) -> str:
+    """The ``schedule_config`` entry of a checkpoint."""
+    return json.dumps(asdict(cfg), sort_keys=True)
 
 
-def checkpoint_schedule(d: dict, cfg: DenoiserConfig) -> DiffusionSchedule:
-    """The checkpoint's schedule: ``schedule_config`` (checked against the model config, whose
-    network was built for it), or for older files the model config's T and betas."""
+def checkpoint_schedule_config(d: dict) -> ScheduleConfig:
+    """The checkpoint's ScheduleConfig: ``schedule_config``, or for files written before it the
+    model config's ``diffusion_steps`` / ``beta_start`` / ``beta_end`` (where both are present they
+    must agree); a file with neither had the defaults."""
+    old = ScheduleConfig.split_model_config(json.loads(d["model_config"]))[1]
     if "schedule_config" not in d:
-        return DiffusionSchedule(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end)
-    sc = ScheduleConfig(**json.loads(d["schedule_config"]))
-    if (sc.num_steps, sc.beta_start, sc.beta_end) != (cfg.diffusion_steps, cfg.beta_start, cfg.beta_end):
+        return old or ScheduleConfig()
+    sc = ScheduleConfig.from_dict(json.loads(d["schedule_config"]), "schedule_config")
+    if old is not None and (old.num_steps, old.beta_start, old.beta_end) != (sc.num_steps, sc.beta_start,
+                                                                             sc.beta_end):
         raise ValueError(f"schedule_config {asdict(sc)} disagrees with the model config's diffusion_steps / "
-                         f"beta_start / beta_end ({cfg.diffusion_steps}, {cfg.beta_start}, {cfg.beta_end})")
-    return DiffusionSchedule(sc.num_steps, sc.beta_start, sc.beta_end, sc.kind)
+                         f"beta_start / beta_end ({old.num_steps}, {old.beta_start}, {old.beta_end})")
+    return sc
 
 
-def build_model_from_checkpoint(d: dict, template=None) -> Denoiser:
+def checkpoint_schedule(d: dict) -> DiffusionSchedule:
+    """The checkpoint's schedule (:func:`checkpoint_schedule_config`)."""
+    return DiffusionSchedule.from_config(checkpoint_schedule_config(d))
+
+
+def build_model_from_checkpoint(d: dict, template=None, schedule: DiffusionSchedule | None = None) -> Denoiser:
+    """The checkpoint's network (untrained weights), built for its schedule."""
     cfg = DenoiserConfig.from_dict(json.loads(d["model_config"]), saved=True)
-    return Denoiser(checkpoint_hierarchy(d, template), cfg)
+    return build_denoiser(checkpoint_hierarchy(d, template), cfg, schedule or checkpoint_schedule(d))
 
 
 # --------------------------------------------------------------------------------------------
@@ -261,7 +270,7 @@ class LoadedModel:
             n = torch.as_tensor(neutral, device=dev, dtype=torch.float32)
             if n.dim() == 2:
                 n = n.expand(b, -1, -1)
-        return self.model(x, t, s, n)
+        return self.model.eps(x, t, s, n, schedule=self.schedule)
 
     @property
     def eps_fn(self) -> Callable:
@@ -296,7 +305,8 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
     d = read_checkpoint(path)
     try:
         template = checkpoint_template(d)
-        model = build_model_from_checkpoint(d, template)
+        schedule = checkpoint_schedule(d)
+        model = build_model_from_checkpoint(d, template, schedule)
         key = "ema" if (ema and "ema" in d) else "model"
         state = d[key]
         missing, unexpected = model.load_state_dict(state, strict=False)
@@ -311,7 +321,6 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
         norm = Normalisation.from_tensors(d)
         classes = json.loads(d["classes"])
         train_cfg = json.loads(d.get("train_config", "{}"))
-        schedule = checkpoint_schedule(d, model.config)
     except AnimateMeError:
         raise
     except (KeyError, ValueError, TypeError, RuntimeError) as exc:
@@ -341,4 +350,4 @@ def export_model(ckpt: str | os.PathLike, path: str | os.PathLike) -> Path:
 
 __all__ = ["Normalisation", "LoadedModel", "load_model", "export_model", "save_checkpoint",
            "read_checkpoint", "arrays_to_tensors", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "checkpoint_hierarchy",
-           "checkpoint_template", "checkpoint_schedule", "template_payload"]
+           "checkpoint_template", "checkpoint_schedule", "checkpoint_schedule_config", "template_payload"]

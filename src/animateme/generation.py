@@ -299,7 +299,7 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
                     **{k: (v.expand(samples, *v.shape[1:]) if shared else v)[:, None] for k, v in prep.items()}}
 
             def eps_fn(x, t, c):
-                return net(x, t, c["signal"], prepared={k: c[k] for k in keys})
+                return net.eps(x, t, c["signal"], prepared={k: c[k] for k in keys}, schedule=model.schedule)
         else:
             def eps_fn(x, t, c):
                 return model.eps(x, t, c["signal"], c["neutral"])

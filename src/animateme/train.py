@@ -31,9 +31,9 @@ import torch.nn.functional as F
 
 from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, checkpoint_hierarchy,
                          read_checkpoint, save_checkpoint, schedule_config_json, template_payload)
-from .diffusion.schedule import DiffusionSchedule
+from .diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from .errors import AnimateMeError
-from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, count_parameters
+from .nn.denoiser import DenoiserConfig, Hierarchy, build_denoiser, count_parameters
 from .optim import EMA, warmup_lr  # noqa: F401  (EMA: also importable from here)
 from .training import InterruptGuard, MetricsLog, TrainingInterrupted, rng_state, set_rng_state
 from .utils import resolve_device
@@ -59,7 +59,10 @@ class TrainConfig:
     every N steps (0 = off), on ``eval_frames`` fixed test frames; threads: torch CPU threads
     (0 = auto: re-measures every 1000 steps whether 1 thread or all cores / local ranks is faster —
     fix it for bit-exact resume, as float summation order depends on the thread count);
-    device: None = cuda if present.
+    device: None = cuda if present. model: the network (:class:`DenoiserConfig`, a ``[model]``
+    TOML table); schedule: the noise schedule (:class:`ScheduleConfig`, a ``[schedule]`` table;
+    ``diffusion_steps`` / ``beta_start`` / ``beta_end`` in a ``[model]`` table, as configs written
+    before it had its own, are read into it).
     """
 
     steps: int = 20000
@@ -86,6 +89,7 @@ class TrainConfig:
     num_workers: int = 0
     threads: int = 0
     model: DenoiserConfig = field(default_factory=DenoiserConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
 
     def validate(self) -> None:
         def bad(name, exp, found):
@@ -95,6 +99,7 @@ class TrainConfig:
 
         check_field_types(self, "train config")
         check_field_types(self.model, "train config model")
+        check_field_types(self.schedule, "train config schedule")
 
         if self.steps < 1:
             bad("steps", ">= 1", self.steps)
@@ -128,10 +133,16 @@ class TrainConfig:
                                                                   self.progression_floor))
         if self.model.time_embedding not in ("luo", "sinusoidal", "learned"):
             bad("model.time_embedding", "luo|sinusoidal|learned", self.model.time_embedding)
+        if self.schedule.num_steps < 2 or self.schedule.kind != "linear":
+            bad("schedule", "num_steps >= 2 and kind 'linear'", self.schedule)
+        if not 0 < self.schedule.beta_start <= self.schedule.beta_end < 1:
+            bad("schedule.beta_start/beta_end", "0 < beta_start <= beta_end < 1",
+                (self.schedule.beta_start, self.schedule.beta_end))
 
     def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "model"}
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("model", "schedule")}
         d["model"] = self.model.to_dict()
+        d["schedule"] = self.schedule.to_dict()
         return d
 
     def to_json(self) -> str:
@@ -145,8 +156,18 @@ class TrainConfig:
         if unknown:
             raise AnimateMeError(f"train config: unknown field(s) {unknown}; expected some of {sorted(names)}")
         model = d.pop("model", None)
-        mc = model if isinstance(model, DenoiserConfig) else DenoiserConfig.from_dict(model or {})
-        return cls(model=mc, **d)
+        schedule = d.pop("schedule", None)
+        if not isinstance(model, DenoiserConfig):  # a [model] table may still carry the schedule's keys
+            model, old = ScheduleConfig.split_model_config(dict(model or {}))
+            if old is not None and not isinstance(schedule, ScheduleConfig):
+                schedule = {**old.to_dict(), **(schedule or {})}
+        mc = model if isinstance(model, DenoiserConfig) else DenoiserConfig.from_dict(model)
+        try:
+            sc = schedule if isinstance(schedule, ScheduleConfig) else ScheduleConfig.from_dict(
+                schedule or {}, "train config schedule")
+        except ValueError as exc:
+            raise AnimateMeError(str(exc)) from None
+        return cls(model=mc, schedule=sc, **d)
 
     @classmethod
     def preset(cls, name: str | None) -> "TrainConfig":
@@ -171,7 +192,9 @@ class TrainConfig:
         d = read_toml(p, table="train")  # a [train] table is allowed too
         if base is not None:
             b = base.to_dict()
-            d = {**b, **d, "model": {**b["model"], **(d.get("model") or {})}}
+            m, old = ScheduleConfig.split_model_config(dict(d.get("model") or {}))
+            sch = {**b["schedule"], **(old.to_dict() if old else {}), **(d.get("schedule") or {})}
+            d = {**b, **d, "model": {**b["model"], **m}, "schedule": sch}
         from .utils import check_field_types
 
         try:
@@ -189,8 +212,8 @@ class TrainConfig:
         for k, v in kw.items():
             if v is None:
                 continue
-            if k == "model" and isinstance(v, dict):
-                d["model"] = {**d["model"], **v}
+            if k in ("model", "schedule") and isinstance(v, dict):
+                d[k] = {**d[k], **v}
             else:
                 d[k] = v
         return TrainConfig.from_dict(d)
@@ -398,13 +421,13 @@ def heldout_metrics(model: torch.nn.Module, schedule: DiffusionSchedule, norm: N
         nz = noise[sl].to(dev)
         sig, neu = signal[aa, ff].to(dev), neutral_n[aa].to(dev)
         tt = t[sl].to(dev)
-        eps = model(schedule.q_sample(x0, tt, nz), tt, sig, neu)
+        eps = model.eps(schedule.q_sample(x0, tt, nz), tt, sig, neu, schedule=schedule)
         tot += float(F.mse_loss(eps, nz, reduction="sum"))
         for s_ in x0_steps:
             ts = torch.full_like(tt, int(s_))
             ab = ab_all[ts].view(-1, 1, 1)
             xt = ab.sqrt() * x0 + (1 - ab).sqrt() * nz
-            e = model(xt, ts, sig, neu)
+            e = model.eps(xt, ts, sig, neu, schedule=schedule)
             x0h = norm.denormalise((xt - (1 - ab).sqrt() * e) / ab.sqrt())
             x0err[s_] += float((x0h - d0).norm(dim=-1).mean(dim=-1).sum()) * 1e3
     model.train(was)
@@ -454,15 +477,17 @@ def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, r
 
 def optimisation_step(net: torch.nn.Module, model: torch.nn.Module, opt: torch.optim.Optimizer, ema: EMA,
                       step: int, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, signal: torch.Tensor,
-                      neutral: torch.Tensor, alpha_bar: torch.Tensor, grad_clip: float) -> torch.Tensor:
+                      neutral: torch.Tensor, alpha_bar: torch.Tensor, grad_clip: float, *,
+                      schedule: DiffusionSchedule) -> torch.Tensor:
     """One DDPM training step: x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) noise, loss = MSE(net(x_t, t,
     signal, neutral), noise), backward, gradient clipping (``grad_clip`` > 0), optimiser step and
-    EMA update of ``model`` (``net`` is ``model`` or its DDP wrapper). x0, noise [B,N,3]
-    (normalised), t int64 [B], signal [B,M], neutral [B,N,3] (normalised), alpha_bar [T].
+    EMA update of ``model`` (``net`` is ``model`` or its DDP wrapper; the prior skip, with
+    ``prior_skip``, from ``schedule``). x0, noise [B,N,3] (normalised), t int64 [B], signal [B,M],
+    neutral [B,N,3] (normalised), alpha_bar [T] (``schedule``'s, float32 on the device).
     Returns the loss (a 0-d tensor). The benchmark (benchmarks/bench_train.py) times this."""
     ab = alpha_bar[t].view(-1, 1, 1)
     x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
-    eps = net(x_t, t, signal, neutral)
+    eps = model.add_prior(net(x_t, t, signal, neutral), x_t, t, schedule)
     loss = F.mse_loss(eps, noise)
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -535,13 +560,13 @@ class GeometryTrainer:
             torch.from_numpy(np.asarray(data.neutral, dtype=np.float32)).to(device))
         self.sampler = FrameSampler(train_idx, np.asarray(data.progression), cfg.frame_sampling, cfg.progression_floor)
         self.train_idx_t = torch.from_numpy(train_idx)
-        self.schedule = DiffusionSchedule(cfg.model.diffusion_steps, cfg.model.beta_start, cfg.model.beta_end)
+        self.schedule = DiffusionSchedule.from_config(cfg.schedule)
         self.alpha_bar = self.schedule.alpha_bar.to(device=device, dtype=torch.float32)
 
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed % (2 ** 32))
         random.seed(cfg.seed)
-        self.model = model = Denoiser(data.template, cfg.model).to(device)
+        self.model = model = build_denoiser(data.template, cfg.model, self.schedule).to(device)
         self.ema = EMA(model, cfg.ema_decay)
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17)
@@ -573,10 +598,11 @@ class GeometryTrainer:
     # ---- setup helpers ---------------------------------------------------------------------
     def _resume(self, ck: dict) -> None:
         cfg, di = self.cfg, self.di
-        old = json.loads(ck["train_config"])
-        if old.get("model") != cfg.model.to_dict():
-            raise AnimateMeError(f"{self.ckpt_path}: expected the same model config to resume, found "
-                                 f"{json.dumps(old.get('model'), sort_keys=True)}")
+        old = TrainConfig.from_dict(json.loads(ck["train_config"]))  # older files: the schedule in [model]
+        for name, was, now in (("model", old.model, cfg.model), ("schedule", old.schedule, cfg.schedule)):
+            if was != now:
+                raise AnimateMeError(f"{self.ckpt_path}: expected the same {name} config to resume, found "
+                                     f"{json.dumps(was.to_dict(), sort_keys=True)}")
         try:
             self.model.load_state_dict(ck["model"])
             self.ema.load_state_dict(ck["ema"])
@@ -634,7 +660,7 @@ class GeometryTrainer:
         x0 = self.norm_dev.normalise(self.deformations[a_d, k_d])
         loss = optimisation_step(self.net, self.model, self.opt, self.ema, self.step_count, x0, t_d,
                                  noise.to(dev), self.signal[a_d, k_d], self.neutral_n[a_neu.to(dev)],
-                                 self.alpha_bar, cfg.grad_clip)
+                                 self.alpha_bar, cfg.grad_clip, schedule=self.schedule)
         self.step_count += 1
         lval = loss.detach().double().cpu()
         self._win_loss += lval
@@ -703,7 +729,7 @@ class GeometryTrainer:
             rng_all = {"ranks": [rng]}
         return {"format": CHECKPOINT_FORMAT, "version": FORMAT_VERSION, "step": self.step_count,
                 "train_config": cfg.to_json(), "model_config": cfg.model.to_json(),
-                "schedule_config": schedule_config_json(cfg.model),
+                "schedule_config": schedule_config_json(cfg.schedule),
                 "world_size": di.world, "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
                 "ema": {k: v.cpu() for k, v in self.ema.state_dict(model).items()},
                 "optimizer": _to_cpu(self.opt.state_dict()), "rng": rng_all, **self.static}

@@ -1,17 +1,50 @@
 """The DDPM variance schedule (T = 1000, betas linear 1e-4 -> 0.02, as in the paper)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 import torch
 
 
 @dataclass(frozen=True)
 class ScheduleConfig:
+    """The noise schedule's own config, saved beside a model's (``schedule_config`` of a geometry
+    checkpoint, ``schedule`` of a texture one). T is ``num_steps`` everywhere in the package."""
+
     num_steps: int = 1000
     beta_start: float = 1e-4
     beta_end: float = 0.02
     kind: str = "linear"
+
+    # names under which model configs saved before the schedule had its own config carried it
+    # (DenoiserConfig.diffusion_steps, the texture LDMConfig.num_train_steps / num_steps): read, never written
+    OLD_NAMES = {"diffusion_steps": "num_steps", "num_train_steps": "num_steps"}
+    MODEL_KEYS = ("diffusion_steps", "num_train_steps", "num_steps", "beta_start", "beta_end")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "schedule config") -> "ScheduleConfig":
+        """From a saved dict (old names read); an unknown key is a ValueError naming ``where``."""
+        from ..utils import renamed
+
+        d = renamed(dict(d), cls.OLD_NAMES)
+        unknown = sorted(set(d) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}; expected some of "
+                             f"{sorted(f.name for f in fields(cls))}")
+        return cls(**d)
+
+    @classmethod
+    def split_model_config(cls, d: dict) -> tuple[dict, "ScheduleConfig | None"]:
+        """A model config dict saved before the schedule had its own config -> (the model config
+        without its schedule keys, the ScheduleConfig they described; None if it had none)."""
+        keys = [k for k in cls.MODEL_KEYS if k in d]
+        rest = {k: v for k, v in d.items() if k not in keys}
+        if not keys:
+            return rest, None
+        return rest, cls.from_dict({k: d[k] for k in keys})
 
 
 class DiffusionSchedule:
@@ -34,13 +67,33 @@ class DiffusionSchedule:
         self.alphas = 1.0 - self.betas
         self.alpha_bar = torch.cumprod(self.alphas, dim=0)
         self.sigma = self.betas.sqrt()
+        self._prior_coef: dict = {}
 
     def to_dict(self) -> dict:
         return asdict(self.config)
 
     @classmethod
     def from_dict(cls, d: dict) -> "DiffusionSchedule":
-        return cls(**d)
+        return cls.from_config(ScheduleConfig.from_dict(d))
+
+    @classmethod
+    def from_config(cls, config: ScheduleConfig) -> "DiffusionSchedule":
+        return cls(int(config.num_steps), float(config.beta_start), float(config.beta_end), config.kind)
+
+    def prior_coef(self, device=None) -> torch.Tensor:
+        """sqrt(1 - alpha_bar_t) as float32 [T] on ``device`` (cached): the prior skip's coefficients."""
+        key = str(torch.device(device) if device is not None else torch.device("cpu"))
+        if key not in self._prior_coef:
+            self._prior_coef[key] = (1.0 - self.alpha_bar).sqrt().float().to(device)
+        return self._prior_coef[key]
+
+    def prior_skip(self, out: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """``out + sqrt(1 - alpha_bar_t) * x_t`` for a network output ``out`` and its input x_t
+        [B, ...], t [B]: the exact E[eps | x_t] under a unit-Gaussian prior on the clean sample, to
+        which a network with a prior skip adds only the correction (the geometry
+        ``DenoiserConfig.prior_skip``, the texture ``LDMConfig.prior_skip``)."""
+        coef = self.prior_coef(x_t.device)[t.to(x_t.device).long()]
+        return out + coef.view(-1, *([1] * (x_t.dim() - 1))).to(out.dtype) * x_t
 
     def _gather(self, values: torch.Tensor, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         v = values.to(like.device)[t.to(like.device).long()].to(like.dtype)

@@ -120,7 +120,8 @@ class DenoiserConfig:
         training subjects and 1.03x on held-out ones (held-out / training 1.53); with both off
         0.91x and 0.90x (1.02). On that set the neutral carries no usable information about how a
         face moves (``benchmarks/bench_oracle.py``); see docs/NOTES.md.
-    prior_skip: predict eps = sqrt(1 - alpha_bar_t) * x_t + network(...). The first term is the exact
+    prior_skip: predict eps = sqrt(1 - alpha_bar_t) * x_t + network(...) (the first term added by
+        :meth:`Denoiser.eps` from the schedule: ``DiffusionSchedule.prior_skip``). It is the exact
         E[eps | x_t] under a unit-Gaussian prior on the (normalised) deformation, so the network only
         learns the residual. Without it the network must reproduce x_t through its narrow level-0
         path at high t, where any error is amplified by 1/sqrt(alpha_bar_t) (~150x at t = T-1) into
@@ -136,6 +137,11 @@ class DenoiserConfig:
     index_embedding_dim: learnable per-vertex embedding (level 0) added as input features (0 = off);
         it is concatenated to the input channels, evaluated as its own batch-free spiral conv whose
         [N, C0] result is added to the input conv's output (identical maths, B times cheaper).
+
+    The noise schedule (T, betas) is not part of it: it has its own config
+    (:class:`animateme.diffusion.schedule.ScheduleConfig`, saved beside this one); configs saved
+    before carried ``diffusion_steps`` / ``beta_start`` / ``beta_end`` here, which
+    ``from_dict(saved=True)`` drops (``ScheduleConfig.split_model_config`` reads them).
     """
 
     channels: tuple = (8, 16, 32, 64, 128)
@@ -156,9 +162,6 @@ class DenoiserConfig:
     scn_lengths: tuple = (9, 9, 12, 16)
     activation: str = "silu"
     prior_skip: bool = True
-    diffusion_steps: int = 1000
-    beta_start: float = 1e-4
-    beta_end: float = 0.02
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -173,6 +176,10 @@ class DenoiserConfig:
         for configs read back from a checkpoint, which are always written complete: one without
         ``prior_skip`` predates the option and was trained without it."""
         names = {f.name for f in fields(cls)}
+        if saved:  # the schedule keys of configs saved before the schedule had its own config
+            from ..diffusion.schedule import ScheduleConfig
+
+            d = ScheduleConfig.split_model_config(d)[0]
         unknown = sorted(set(d) - names)
         if unknown:
             from ..errors import AnimateMeError
@@ -195,11 +202,18 @@ def _per_level(values: Sequence[int], n: int) -> list[int]:
 # Time embeddings
 # --------------------------------------------------------------------------------------------
 class TimeEmbedding(nn.Module):
-    def __init__(self, kind: str, dim: int, num_steps: int, beta_start: float, beta_end: float):
+    """The step t's features: "sinusoidal" (of t), "luo" ([beta_t, sin, cos], the schedule's
+    betas) or "learned" (a table of the schedule's T rows). Only the last two read ``schedule``
+    (a :class:`~animateme.diffusion.schedule.DiffusionSchedule`)."""
+
+    def __init__(self, kind: str, dim: int, schedule=None):
         super().__init__()
         self.kind = kind
+        if kind in ("luo", "learned") and schedule is None:
+            raise ValueError(f"time_embedding {kind!r}: expected the schedule it embeds (build the network with "
+                             "animateme.nn.build_denoiser(template, config, schedule)), found none")
         if kind == "luo":
-            betas = torch.linspace(beta_start, beta_end, num_steps, dtype=torch.float64).float()
+            betas = schedule.betas.float()
             self.register_buffer("betas", betas, persistent=False)
             self.dim = 3
         elif kind == "sinusoidal":
@@ -209,7 +223,7 @@ class TimeEmbedding(nn.Module):
             self.mlp = nn.Sequential(nn.Linear(2 * half, 2 * dim), nn.SiLU(), nn.Linear(2 * dim, dim))
             self.dim = dim
         elif kind == "learned":
-            self.table = nn.Embedding(num_steps, dim)
+            self.table = nn.Embedding(int(schedule.num_steps), dim)
             nn.init.normal_(self.table.weight, std=0.5)
             self.dim = dim
         else:
@@ -301,7 +315,12 @@ class Denoiser(nn.Module):
     and means a zero (= mean) normalised neutral.
     """
 
-    def __init__(self, template, config: DenoiserConfig | None = None):
+    def __init__(self, template, config: DenoiserConfig | None = None, time_embedding: TimeEmbedding | None = None):
+        """``template``: a mesh Template or a :class:`Hierarchy`; ``time_embedding``: a prebuilt
+        one (the "luo" and "learned" kinds embed the schedule's betas / T steps:
+        :func:`build_denoiser` builds it from the schedule); None builds ``config``'s kind, which
+        must then be "sinusoidal". The network holds no schedule: the prior skip is added by
+        :meth:`eps`, from the schedule its caller passes."""
         super().__init__()
         cfg = config or DenoiserConfig()
         self.config = cfg
@@ -331,8 +350,11 @@ class Denoiser(nn.Module):
         act = cfg.activation
         self.pooling = _Pooling(hier)
 
-        self.time_embed = TimeEmbedding(cfg.time_embedding, cfg.time_dim, cfg.diffusion_steps,
-                                        cfg.beta_start, cfg.beta_end)
+        if time_embedding is not None and (time_embedding.kind != cfg.time_embedding
+                                           or (cfg.time_embedding != "luo" and time_embedding.dim != cfg.time_dim)):
+            raise ValueError(f"time_embedding: expected a {cfg.time_embedding!r} embedding of dim {cfg.time_dim}, "
+                             f"found {time_embedding.kind!r} of dim {time_embedding.dim}")
+        self.time_embed = time_embedding or TimeEmbedding(cfg.time_embedding, cfg.time_dim)
         self.identity = (IdentityEncoder(hier, self.pooling, cfg.identity_level, cfg.identity_channels,
                                          cfg.identity_dim, act) if cfg.identity_encoder else None)
         cond = self.time_embed.dim + cfg.signal_dim + (cfg.identity_dim if cfg.identity_encoder else 0)
@@ -386,9 +408,6 @@ class Denoiser(nn.Module):
         with torch.no_grad():
             self.output_conv.weight.mul_(0.1)
             self.output_conv.bias.zero_()
-        betas = torch.linspace(cfg.beta_start, cfg.beta_end, cfg.diffusion_steps, dtype=torch.float64)
-        prior = (1.0 - torch.cumprod(1.0 - betas, 0)).sqrt().float() if cfg.prior_skip else torch.zeros(0)
-        self.register_buffer("prior_coef", prior, persistent=False)
 
     # ----------------------------------------------------------------------------------------
     def condition(self, t: torch.Tensor, signal: torch.Tensor, neutral_vm: torch.Tensor | None,
@@ -476,14 +495,35 @@ class Denoiser(nn.Module):
             if self.index_embedding is not None:
                 h = h + self.index_conv(self.index_embedding[:, None, :])
         h = self.act0(torch.addcmul(self.input_hbias(c), h, torch.sigmoid(self.input_gate(c))))
-        out = self.trunk(h, c)  # [B, N, 3]
-        if self.config.prior_skip:
-            out = out + self.prior_coef[t.long()].view(-1, 1, 1).to(out.dtype) * x_t
-        return out
+        return self.trunk(h, c)  # [B, N, 3]
+
+    def add_prior(self, out: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor, schedule) -> torch.Tensor:
+        """The eps prediction from the network's output ``out`` = ``forward(x_t, t, ...)``: with
+        ``prior_skip``, ``schedule.prior_skip(out, x_t, t)`` (+ sqrt(1 - alpha_bar_t) x_t), else
+        ``out``. (Training calls ``forward`` through DDP, then this.)"""
+        if not self.config.prior_skip:
+            return out
+        if t.dim() == 0:
+            t = t.expand(x_t.shape[0])
+        return schedule.prior_skip(out, x_t, t)
+
+    def eps(self, x_t: torch.Tensor, t: torch.Tensor, signal: torch.Tensor, neutral: torch.Tensor | None = None,
+            prepared: dict | None = None, *, schedule) -> torch.Tensor:
+        """Predicted noise [B,N,3]: :meth:`forward` plus, with ``prior_skip``, the prior term of
+        ``schedule`` (the :class:`~animateme.diffusion.schedule.DiffusionSchedule` the model was
+        trained with)."""
+        return self.add_prior(self(x_t, t, signal, neutral, prepared), x_t, t, schedule)
+
+
+def build_denoiser(template, config: DenoiserConfig | None, schedule) -> Denoiser:
+    """A :class:`Denoiser` for ``schedule`` (what training and checkpoint loading build): its time
+    embedding is built from the schedule first, in the order the network's weights are drawn."""
+    cfg = config or DenoiserConfig()
+    return Denoiser(template, cfg, TimeEmbedding(cfg.time_embedding, cfg.time_dim, schedule))
 
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 
 
-__all__ = ["Denoiser", "DenoiserConfig", "Hierarchy", "TimeEmbedding", "IdentityEncoder", "count_parameters"]
+__all__ = ["Denoiser", "DenoiserConfig", "build_denoiser", "Hierarchy", "TimeEmbedding", "IdentityEncoder", "count_parameters"]

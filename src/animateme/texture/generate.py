@@ -139,7 +139,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
         den = model.denoiser
 
         def eps_fn(x, t, c):
-            return den(x, t, c["signal"], c["label"], c["neutral"])
+            return den.eps(x, t, c["signal"], c["label"], c["neutral"], schedule=model.schedule)
 
         frame_shape = tuple(z0.shape[1:])
         y = sample(eps_fn, cond, frame_shape, schedule=model.schedule, seed=seed, **settings.sample_kwargs(),

@@ -7,7 +7,8 @@ by the autoencoder); the **expression label and intensity** enter through cross-
 ``[label weights (M), signal (M), intensity*progression (1)]`` (signal = one-hot x progression x
 intensity, the geometry model's expression signal) plus learned token embeddings. The timestep
 enters through the UNet's own sinusoidal embedding. Trained one frame at a time, DDPM T = 1000
-with linear betas (the geometry schedule), epsilon-prediction.
+with linear betas (the geometry schedule), epsilon-prediction. The schedule is not part of the
+model's config: the checkpoint's ``schedule`` entry (a ``ScheduleConfig``) is its one copy.
 
 ``residual=True`` (default) diffuses the normalised **latent residual** (z_k - z_0) / res_std
 rather than z_k itself, the texture analogue of the geometry model's deformations
@@ -15,7 +16,8 @@ d_i = x_i - x_0: frame 0 is exactly the neutral, and a briefly trained model can
 the subject's identity. ``residual=False`` diffuses z_k (the paper's literal formulation).
 
 ``prior_skip=True`` (default; ``eps_skip`` in configs saved before #14, as the geometry
-model's ``DenoiserConfig.prior_skip``) adds sqrt(1 - alpha_bar_t) * x_t to the UNet's output: the
+model's ``DenoiserConfig.prior_skip``) adds sqrt(1 - alpha_bar_t) * x_t to the UNet's output
+(:meth:`TextureDenoiser.eps`, from the schedule: ``DiffusionSchedule.prior_skip``): the
 Bayes-optimal noise estimate for unit-variance Gaussian data, so the model is exact in the
 pure-noise regime from the start and the network learns only the correction (still
 epsilon-prediction; it keeps briefly trained models from drifting on deterministic DDIM
@@ -39,7 +41,7 @@ import torch
 from torch import nn
 
 from ..utils import from_known_fields, load_torch_safe, renamed, save_torch_atomic
-from ..diffusion.schedule import DiffusionSchedule
+from ..diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from ..errors import AnimateMeError
 from .autoencoder import AEConfig, TextureAutoencoder, require_diffusers
 from .uv import UVLayout
@@ -82,9 +84,6 @@ class LDMConfig:
     norm_num_groups: int = 16
     residual: bool = True
     prior_skip: bool = True
-    num_steps: int = 1000
-    beta_start: float = 1e-4
-    beta_end: float = 0.02
 
     def __post_init__(self):
         self.block_out_channels = tuple(int(c) for c in self.block_out_channels)
@@ -112,12 +111,14 @@ class LDMConfig:
         d["attention"] = list(self.attention)
         return d
 
-    # names of configs saved before one name per quantity (#14): read, never written
-    OLD_NAMES = {"eps_skip": "prior_skip", "num_train_steps": "num_steps"}
+    # names of configs saved before one name per quantity (#14): read, never written. Configs
+    # saved before the schedule had its own config also carry num_train_steps / num_steps /
+    # beta_start / beta_end: ScheduleConfig.split_model_config reads them; this drops them.
+    OLD_NAMES = {"eps_skip": "prior_skip"}
 
     @classmethod
     def from_dict(cls, d: dict) -> "LDMConfig":
-        return from_known_fields(cls, renamed(d, cls.OLD_NAMES))
+        return from_known_fields(cls, renamed(ScheduleConfig.split_model_config(d)[0], cls.OLD_NAMES))
 
 
 class ConditionTokens(nn.Module):
@@ -156,20 +157,19 @@ class TextureDenoiser(nn.Module):
                                       int(config.cross_attention_dim), int(config.token_hidden))
         # normalisation of the diffused target (residual std), set by training
         self.register_buffer("target_scale", torch.tensor(1.0))
-        # sqrt(1 - alpha_bar_t) of the DDPM schedule (T = 1000 linear betas), for the eps skip
-        sched = DiffusionSchedule(int(config.num_steps), float(config.beta_start), float(config.beta_end))
-        self.register_buffer("sqrt_one_minus_ab", (1.0 - sched.alpha_bar).sqrt().float(), persistent=False)
 
     def forward(self, x_t, t, signal, label, neutral):
+        """The UNet's output (without the prior skip: :meth:`eps` adds it)."""
         h = torch.cat([x_t, neutral], 1)
         ctx = self.tokens(signal, label)
-        out = self.unet(h, t, encoder_hidden_states=ctx).sample
-        if self.config.prior_skip:
-            # the Bayes-optimal eps for unit-variance Gaussian data, E[eps | x_t] = sqrt(1-ab_t) x_t,
-            # plus the network's correction: exact in the pure-noise regime from the first step
-            s = self.sqrt_one_minus_ab.to(x_t.device)[t.long().clamp(0, len(self.sqrt_one_minus_ab) - 1)]
-            out = out + s.view(-1, 1, 1, 1).to(out.dtype) * x_t
-        return out
+        return self.unet(h, t, encoder_hidden_states=ctx).sample
+
+    def eps(self, x_t, t, signal, label, neutral, *, schedule: DiffusionSchedule):
+        """Predicted noise: :meth:`forward` plus, with ``prior_skip``, the Bayes-optimal eps for
+        unit-variance Gaussian data E[eps | x_t] = sqrt(1-ab_t) x_t of ``schedule`` (exact in the
+        pure-noise regime from the first step; the network learns the correction)."""
+        out = self(x_t, t, signal, label, neutral)
+        return schedule.prior_skip(out, x_t, t) if self.config.prior_skip else out
 
     # target <-> latent
     def to_target(self, z: torch.Tensor, z0: torch.Tensor) -> torch.Tensor:
@@ -284,6 +284,12 @@ def load_texture_model(path=None, device=None) -> TextureModel:
         den.load_state_dict(_float32(d["ldm"]))
         layout = UVLayout.from_torch(d, d.get("uv_method", "planar"))
         schedule = DiffusionSchedule.from_dict(json.loads(d["schedule"]))
+        old = ScheduleConfig.split_model_config(json.loads(d["ldm_config"]))[1]  # files before #14
+        sc = schedule.config
+        if old is not None and (old.num_steps, old.beta_start, old.beta_end) != (sc.num_steps, sc.beta_start,
+                                                                                 sc.beta_end):
+            raise ValueError(f"the ldm_config's schedule ({old.num_steps}, {old.beta_start}, {old.beta_end}) "
+                             f"disagrees with the checkpoint's schedule {schedule.to_dict()}")
         classes = list(json.loads(d["classes"]))
     except KeyError as exc:
         raise AnimateMeError(f"{path}: expected field {exc.args[0]!r} in the texture checkpoint, found none") from None

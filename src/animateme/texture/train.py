@@ -151,17 +151,15 @@ class TextureTrainConfig:
                         lr=float(self.ae_lr), batch_size=int(self.ae_batch), steps=int(self.ae_steps),
                         norm_num_groups=min(16, min(self.ae_channels)))
 
-    def ldm_config(self, num_classes: int, latent_size: int, schedule=None):
+    def ldm_config(self, num_classes: int, latent_size: int):
         from .ldm import LDMConfig
 
-        sd = schedule.to_dict() if schedule is not None else {}
         return LDMConfig(latent_channels=int(self.latent_channels), latent_size=int(latent_size),
                          num_classes=int(num_classes), block_out_channels=self.unet_channels,
                          attention=self.attention, cross_attention_dim=int(self.cross_attention_dim),
                          n_tokens=int(self.n_tokens), attention_head_dim=int(self.attention_head_dim),
                          norm_num_groups=min(16, min(self.unet_channels)), residual=bool(self.residual),
-                         prior_skip=bool(self.prior_skip), num_steps=int(sd.get("num_steps", 1000)),
-                         beta_start=float(sd.get("beta_start", 1e-4)), beta_end=float(sd.get("beta_end", 0.02)))
+                         prior_skip=bool(self.prior_skip))
 
 
 @dataclass
@@ -321,7 +319,7 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
     device = torch.device(device) if device is not None else torch.device("cpu")
     sched = schedule or DiffusionSchedule()
     A, K, C, h, w = latents.shape
-    cfg = config.ldm_config(num_classes, h, sched)
+    cfg = config.ldm_config(num_classes, h)
     torch.manual_seed(int(config.seed) + 1)
     rng = np.random.default_rng(int(config.seed) + 1)
     den = TextureDenoiser(cfg).to(device)
@@ -365,7 +363,7 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
         noise = torch.randn_like(y0)
         a = ab[t].view(-1, 1, 1, 1)
         xt = a.sqrt() * y0 + (1 - a).sqrt() * noise
-        eps = den(xt, t, sig[ai, ki], lab[ai], z0[ai])
+        eps = den.eps(xt, t, sig[ai, ki], lab[ai], z0[ai], schedule=sched)
         loss = torch.nn.functional.mse_loss(eps, noise)
         opt.zero_grad(set_to_none=True)
         loss.backward()
