@@ -44,7 +44,9 @@ import torch  # noqa: E402
 
 from animateme.data.prepare import PreparedDataset  # noqa: E402
 from animateme.diffusion import SamplerStats  # noqa: E402
-from animateme.generation import load_checkpoint, sample_deformations  # noqa: E402
+from animateme.diffusion.settings import SamplingSettings  # noqa: E402
+from animateme.generation import load_checkpoint  # noqa: E402
+from animateme.pipelines import GeometryPipeline  # noqa: E402
 from animateme.threads import set_threads  # noqa: E402
 
 
@@ -75,15 +77,15 @@ def measure(model, ds, items, signals, spec: str, samples: int, every: int, time
     seconds of one full K-frame animation: timed on the first item's full run (``time_full``) or,
     when only the frame subset is run (the expensive reference), scaled by K / len(subset)."""
     name, steps, branch = parse_sampler(spec)
-    kw = {} if branch is None else {"branch_step": branch}
+    settings = SamplingSettings(name, steps, branch)
+    pipe = GeometryPipeline.from_checkpoint(model)
     K = ds.deformations.shape[1]
     frames = np.arange(0, K, every)
     errs, times, divs = [], [], []
     for j, a in enumerate(items):
         st = SamplerStats()
         t0 = time.perf_counter()
-        d = sample_deformations(model, ds.neutral[a], signals[a][frames], samples=samples, seed=1000 + j,
-                                sampler=name, steps=steps, stats=st, **kw)
+        d = pipe(ds.neutral[a], signals[a][frames], samples=samples, seed=1000 + j, settings=settings, stats=st)
         times.append((time.perf_counter() - t0) / samples * K / len(frames))
         errs.append(float(np.linalg.norm(d - ds.deformations[a][frames][None], axis=-1).mean() * 1000.0))
         if samples > 1:  # diversity: mean distance between two samples of the same condition
@@ -94,8 +96,7 @@ def measure(model, ds, items, signals, spec: str, samples: int, every: int, time
     if every > 1 and time_full:
         full = SamplerStats()
         t0 = time.perf_counter()
-        sample_deformations(model, ds.neutral[items[0]], signals[items[0]], samples=1, seed=1000, sampler=name,
-                            steps=steps, stats=full, **kw)
+        pipe(ds.neutral[items[0]], signals[items[0]], samples=1, seed=1000, settings=settings, stats=full)
         times = [time.perf_counter() - t0]
         fe = full.frame_evaluations
     else:

@@ -58,8 +58,8 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
 
     from animateme.data.synthetic import synthesize_dataset
-    from animateme.texture.generate import sample_textures
-    from animateme.texture.ldm import load_texture_model
+    from animateme.diffusion.settings import SamplingSettings
+    from animateme.texture.pipeline import TexturePipeline
     from animateme.texture.metrics import texture_scores
     from animateme.texture.synth import synthesize_texture_dataset
     from animateme.texture.train import TextureTrainConfig, load_texture_data, train_texture
@@ -94,31 +94,31 @@ def main(argv=None) -> int:
     res["train"] = {"ae_s": summary.get("ae_s"), "ldm_s": summary.get("ldm_s"), "data": summary["data"],
                     "ae_final_l1": next(r["l1"] for r in reversed(summary["log"]) if r["stage"] == "ae"),
                     "ldm_final_loss": next(r["loss"] for r in reversed(summary["log"]) if r["stage"] == "ldm")}
-    model = load_texture_model(work / "run" / "texture.pt")
+    pipe = TexturePipeline.from_checkpoint(work / "run" / "texture.pt")
 
     te = td.test_indices
     gt = td.textures[te]                                           # [A,K,H,W,3]
     A, K = gt.shape[:2]
-    r = UVRaster(model.layout, a.size)
+    r = UVRaster(pipe.layout, a.size)
     used = r.covered                                               # face + mouth interior (not gutter)
     branches = [int(x) for x in a.branch_steps.split(",") if x.strip()]
     preds, times = {}, {}
     for ts in branches:
         t2 = time.perf_counter()
-        preds[ts] = sample_textures(model, gt[:, 0], td.signal[te], td.label[te], sampler="ddim", steps=a.eval_steps,
-                                    branch_step=ts, seed=0)
+        preds[ts] = pipe(gt[:, 0], td.signal[te], td.label[te], seed=0,
+                         settings=SamplingSettings("ddim", steps=a.eval_steps, branch_step=ts))
         times[ts] = round(time.perf_counter() - t2, 1)
     res["sample_s"] = times
     # per-frame independent noise on the same DDIM trajectory: every frame its own "sample"
     n_ind = min(A, 8)
     sub = te[:n_ind]
     t3 = time.perf_counter()
-    ind = sample_textures(model, np.repeat(td.textures[sub, 0], K, 0), td.signal[sub].reshape(n_ind * K, 1, -1),
-                          np.repeat(td.label[sub], K, 0), sampler="ddim", steps=a.eval_steps,
-                          seed=0, sample_ids=list(range(n_ind * K))).reshape(n_ind, K, a.size, a.size, 3)
+    ind = pipe(np.repeat(td.textures[sub, 0], K, 0), td.signal[sub].reshape(n_ind * K, 1, -1),
+               np.repeat(td.label[sub], K, 0), settings=SamplingSettings("ddim", steps=a.eval_steps),
+               seed=0, sample_ids=list(range(n_ind * K))).reshape(n_ind, K, a.size, a.size, 3)
     res["sample_independent_s"] = round(time.perf_counter() - t3, 1)
     with torch.no_grad():
-        rec = model.autoencoder.decode_latents(model.autoencoder.encode_images(gt.reshape(A * K, a.size, a.size, 3)))
+        rec = pipe.autoencoder.decode_latents(pipe.autoencoder.encode_images(gt.reshape(A * K, a.size, a.size, 3)))
     rec = rec.reshape(gt.shape)
     copy = np.repeat(gt[:, :1], K, 1)
 

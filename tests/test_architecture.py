@@ -23,7 +23,7 @@ LAYERS = [
     {"mesh", "diffusion"},
     {"nn"},
     {"export", "checkpoint"},
-    {"data"},
+    {"data", "pipelines"},
     {"train"},
     {"texture"},
     {"generation"},

@@ -15,3 +15,16 @@ def generate(*args, **kwargs):
     from .generation import generate as _generate
 
     return _generate(*args, **kwargs)
+
+
+def __getattr__(name):
+    # the pipelines, imported on first use (torch and diffusers load lazily)
+    if name == "GeometryPipeline":
+        from .pipelines import GeometryPipeline
+
+        return GeometryPipeline
+    if name == "TexturePipeline":
+        from .texture.pipeline import TexturePipeline
+
+        return TexturePipeline
+    raise AttributeError(f"module 'animateme' has no attribute {name!r}")

@@ -46,6 +46,7 @@ from .expression import class_signal
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, build_denoiser
 from .utils import load_torch_safe, resolve_device, save_torch_atomic
 
+SHIPPED_MODEL = "animateme_synthetic.pt"
 CHECKPOINT_FORMAT = "animateme-checkpoint"
 MODEL_FORMAT = "animateme-model"
 FORMAT_VERSION = 1
@@ -335,6 +336,25 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
                        int(d.get("step", 0)), train_cfg, str(path))
 
 
+def shipped_checkpoint() -> Path:
+    """Path of the model shipped with the package (trained on the built-in synthetic faces)."""
+    from importlib import resources
+
+    p = Path(str(resources.files("animateme") / "assets" / SHIPPED_MODEL))
+    if not p.exists():
+        raise AnimateMeError(f"{p}: the shipped model is missing from this installation; pass --ckpt")
+    return p
+
+
+def load_checkpoint(checkpoint=None, device=None) -> LoadedModel:
+    """A LoadedModel from a path (default: the shipped model) or pass one through."""
+    if checkpoint is None:
+        checkpoint = shipped_checkpoint()
+    if isinstance(checkpoint, (str, os.PathLike)):
+        return load_model(checkpoint, device=device)
+    return checkpoint
+
+
 def export_model(ckpt: str | os.PathLike, path: str | os.PathLike) -> Path:
     """Write a shipped model: EMA weights + configs + normalisation + graph/template arrays + classes
     (no optimizer / RNG state). Returns the path."""
@@ -349,5 +369,5 @@ def export_model(ckpt: str | os.PathLike, path: str | os.PathLike) -> Path:
 
 
 __all__ = ["Normalisation", "LoadedModel", "load_model", "export_model", "save_checkpoint",
-           "read_checkpoint", "arrays_to_tensors", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "checkpoint_hierarchy",
+           "read_checkpoint", "arrays_to_tensors", "shipped_checkpoint", "load_checkpoint", "SHIPPED_MODEL", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "checkpoint_hierarchy",
            "checkpoint_template", "checkpoint_schedule", "checkpoint_schedule_config", "template_payload"]

@@ -12,23 +12,22 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-import torch
 
-from .diffusion.samplers import DEFAULT_SAMPLER, SamplerStats, sample
+from .diffusion.samplers import DEFAULT_SAMPLER, SamplerStats
 from .diffusion.settings import SamplingSettings, check_temperature  # noqa: F401  (check_temperature: re-export)
 from .errors import AnimateMeError
 # the expression signal lives in animateme.expression; these names stay importable from here
 from .expression import (NEUTRAL, PROGRESSIONS, animation_signal, parse_expression, parse_timeline,  # noqa: F401
                          progression_curve, timeline_signal)
 from .expression import animation_signal as expression_signal  # noqa: F401  (the old name)
+from .checkpoint import SHIPPED_MODEL, load_checkpoint, shipped_checkpoint  # noqa: F401  (also importable from here)
+from .pipelines import GeometryPipeline, as_pipeline  # noqa: F401  (GeometryPipeline: also importable from here)
 from .utils import dumps_json, staged_dir
 
-SHIPPED_MODEL = "animateme_synthetic.pt"
 # t_s = T by default (every frame from the shared initial noise, each under its own signal): with
 # unit-variance deformations any shared trunk (the paper's 400, or 900) costs expression
 # (docs/NOTES.md "Default branch steps").
@@ -71,14 +70,6 @@ class GenerationResult:
 
 
 # ----------------------------------------------------------------------------- inputs
-
-def shipped_checkpoint() -> Path:
-    """Path of the model shipped with the package (trained on the built-in synthetic faces)."""
-    p = Path(str(resources.files("animateme") / "assets" / SHIPPED_MODEL))
-    if not p.exists():
-        raise AnimateMeError(f"{p}: the shipped model is missing from this installation; pass --ckpt")
-    return p
-
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 # A neutral's size (RMS distance of its vertices from their centroid) against the template's: the
@@ -250,17 +241,6 @@ def write_template(out: str | os.PathLike, *, builtin: int | None = None, checkp
     return {"path": str(out), "vertices": int(len(v)), "faces": int(len(f)), "source": source}
 
 
-def load_checkpoint(checkpoint=None, device=None):
-    """A LoadedModel from a path (default: the shipped model) or pass one through."""
-    from .checkpoint import load_model
-
-    if checkpoint is None:
-        checkpoint = shipped_checkpoint()
-    if isinstance(checkpoint, (str, os.PathLike)):
-        return load_model(checkpoint, device=device)
-    return checkpoint
-
-
 # ----------------------------------------------------------------------------- sampling
 
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
@@ -274,41 +254,13 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``. ``progress``:
     the sampler's ``progress(network calls done, total)`` callback. ``settings``: a
     :class:`SamplingSettings` instead of sampler / steps / branch_step / eta / temperature.
+    ``model``: a LoadedModel, a :class:`~animateme.pipelines.GeometryPipeline` or a checkpoint
+    path; this is ``GeometryPipeline(...)(neutral, signal, ...)``.
     """
     if settings is None:
         settings = SamplingSettings(sampler, steps, branch_step, eta, temperature)
-    settings = settings.for_schedule(model.schedule.num_steps)
-    dev = model.device
-    neu = model.normalise_neutral(np.asarray(neutral, np.float32)).to(dev)
-    sig = torch.as_tensor(np.asarray(signal, np.float32), device=dev)
-    if neu.dim() == 2:
-        neu = neu.expand(samples, *neu.shape)
-    if sig.dim() == 2:
-        sig = sig.expand(samples, *sig.shape)
-    cond = {"signal": sig.contiguous(), "neutral": neu[:, None].contiguous()}
-    frame_shape = tuple(neu.shape[1:])
-    with torch.inference_mode():
-        net = getattr(model, "model", None)
-        if hasattr(net, "prepare_neutral"):
-            # the neutral's share of every pass (identity code, its input-conv response) once per
-            # sample instead of at every step for every frame: the same eps to float rounding
-            shared = np.asarray(neutral).ndim == 2  # one neutral for all samples: prepare it once
-            prep = net.prepare_neutral(neu[:1] if shared else neu)
-            keys = sorted(prep)
-            cond = {"signal": cond["signal"],
-                    **{k: (v.expand(samples, *v.shape[1:]) if shared else v)[:, None] for k, v in prep.items()}}
-
-            def eps_fn(x, t, c):
-                return net.eps(x, t, c["signal"], prepared={k: c[k] for k in keys}, schedule=model.schedule)
-        else:
-            def eps_fn(x, t, c):
-                return model.eps(x, t, c["signal"], c["neutral"])
-
-        x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, seed=seed, **settings.sample_kwargs(),
-                   sample_ids=sample_ids, device=dev,
-                   max_batch=max_batch, stats=stats, progress=progress)
-        d = model.denormalise(x)
-    return d.float().cpu().numpy()
+    return as_pipeline(model)(neutral, signal, samples=samples, seed=seed, settings=settings,
+                              sample_ids=sample_ids, max_batch=max_batch, stats=stats, progress=progress)
 
 
 def check_formats(formats, flag: str = "formats") -> tuple[str, ...]:
@@ -444,8 +396,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     neu_model = (neu.astype(np.float64) @ R.T).astype(np.float32) if aligned else neu
     stats = SamplerStats()
     t0 = time.perf_counter()
-    d = sample_deformations(model, neu_model, signal, samples=samples, seed=seed, settings=geo, stats=stats,
-                            progress=_stage(progress, "sampling"))
+    d = as_pipeline(model)(neu_model, signal, samples=samples, seed=seed, settings=geo, stats=stats,
+                           progress=_stage(progress, "sampling"))
     elapsed = time.perf_counter() - t0
     if not np.all(np.isfinite(d)):
         where = checkpoint if isinstance(checkpoint, (str, os.PathLike)) else (

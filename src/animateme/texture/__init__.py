@@ -8,8 +8,10 @@
 - :mod:`.ldm` — the latent diffusion denoiser (diffusers ``UNet2DConditionModel``; neutral latent
   concatenated, label/intensity by cross-attention) and checkpoints;
 - :mod:`.train` — ``train_texture`` (autoencoder, then LDM one frame at a time);
-- :mod:`.generate` — ``sample_textures`` (the geometry's consistent noise sampler) and
-  ``generate_textured`` (textured OBJ+MTL+PNG, flipbook GLB, MP4);
+- :mod:`.pipeline` — ``TexturePipeline`` (autoencoder + denoiser + schedule -> texture sequences,
+  with the geometry's consistent noise sampler);
+- :mod:`.generate` — ``sample_textures`` (the pipeline's call) and ``generate_textured``
+  (textured OBJ+MTL+PNG, flipbook GLB, MP4);
 - :mod:`.metrics` — ``texture_metrics`` (PSNR per frame, temporal flicker), ``texture_scores``;
 - :mod:`.evaluate` — ``evaluate_texture`` (the evaluation report's "texture" section).
 
@@ -20,7 +22,7 @@ synthetic faces) is what ``load_texture_model(None)`` and ``animateme generate -
 """
 from __future__ import annotations
 
-__all__ = ["generate_textured", "sample_textures", "train_texture", "texture_metrics", "texture_scores",
+__all__ = ["TexturePipeline", "generate_textured", "sample_textures", "train_texture", "texture_metrics", "texture_scores",
            "synthesize_textures", "synthesize_texture_dataset", "read_texture_sequence",
            "load_texture_model", "export_texture_model", "shipped_texture_checkpoint", "layout_for_mesh",
            "evaluate_texture"]
@@ -29,6 +31,8 @@ __all__ = ["generate_textured", "sample_textures", "train_texture", "texture_met
 def __getattr__(name):
     if name in ("generate_textured", "sample_textures"):
         from . import generate as m
+    elif name == "TexturePipeline":
+        from . import pipeline as m
     elif name == "train_texture":
         from . import train as m
     elif name in ("texture_metrics", "texture_scores"):

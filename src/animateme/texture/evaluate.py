@@ -63,7 +63,8 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     JSON-ready report section."""
     import torch
 
-    from .generate import _load_model, default_texture_branch_step, sample_textures
+    from .generate import _load_model
+    from .pipeline import TexturePipeline
     from .ldm import SHIPPED_TEXTURE_MODEL
     from .metrics import texture_scores
     from .uv import UVRaster
@@ -72,8 +73,9 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     if samples < 1:
         raise AnimateMeError(f"texture samples: expected >= 1, found {samples}")
     model = _load_model(checkpoint, device)
-    settings = SamplingSettings(sampler, steps if sampler in FEW_STEP_SAMPLERS else None, branch_step).for_schedule(
-        model.schedule.num_steps, default_texture_branch_step(model))  # before any sampling
+    pipe = TexturePipeline.from_model(model)
+    settings = pipe.resolve(SamplingSettings(sampler, steps if sampler in FEW_STEP_SAMPLERS else None,
+                                             branch_step))  # before any sampling
     branch_step = settings.branch_step
     ck_name = (str(checkpoint) if isinstance(checkpoint, (str, Path)) else
                SHIPPED_TEXTURE_MODEL if checkpoint is None else "object")
@@ -94,8 +96,7 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     preds = np.empty((A, samples) + gt.shape[1:], np.uint8)
     t0 = time.perf_counter()
     for j in range(A):
-        preds[j] = sample_textures(model, gt[j, 0], sig[j], lab[j], samples=samples, settings=settings,
-                                   seed=seed + int(te[j]))
+        preds[j] = pipe(gt[j, 0], sig[j], lab[j], samples=samples, settings=settings, seed=seed + int(te[j]))
         if progress:
             progress("texture", j + 1, A)
     t_sample = time.perf_counter() - t0

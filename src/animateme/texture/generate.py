@@ -1,8 +1,9 @@
 """Texture sequences for a geometry animation, with the same consistent noise sampler as geometry.
 
-:func:`sample_textures` runs :func:`animateme.diffusion.samplers.sample` (the one sampler shared
-with the geometry model: ``consistent`` by default, ``ddim`` for speed) on the texture LDM's
-latents and decodes them with the autoencoder. :func:`generate_textured` pairs the textures with
+:func:`sample_textures` runs the :class:`~animateme.texture.pipeline.TexturePipeline` (the one
+sampler shared with the geometry model, :func:`animateme.diffusion.samplers.sample`:
+``consistent`` by default, ``ddim`` for speed, on the texture LDM's latents, decoded by the
+autoencoder). :func:`generate_textured` pairs the textures with
 a geometry animation (e.g. from :func:`animateme.generate.generate`) and writes per frame a
 textured OBJ + MTL + PNG, a textured animated GLB and a textured MP4 preview.
 """
@@ -17,27 +18,18 @@ from typing import Mapping, Sequence
 from ..utils import staged_dir
 
 import numpy as np
-import torch
 
-from ..diffusion.samplers import SamplerStats, sample
+from ..diffusion.samplers import SamplerStats
 from ..diffusion.settings import SamplingSettings
 from ..errors import AnimateMeError
 from ..expression import animation_signal, parse_expression, progression_curve, reorder_classes
+from .pipeline import (TEXTURE_BRANCH_STEP, TexturePipeline, default_texture_branch_step,  # noqa: F401
+                       label_from_signal)
 
-__all__ = ["TexturedResult", "sample_textures", "generate_textured", "write_textured_outputs",
+__all__ = ["TexturedResult", "TexturePipeline", "sample_textures", "generate_textured", "write_textured_outputs",
            "label_from_signal", "load_neutral_texture", "default_texture_branch_step", "TEXTURE_BRANCH_STEP"]
 
 FORMATS = ("obj", "glb", "mp4", "gif", "png")
-# Texture t_s of T = 1000 (0.8 T on another schedule): the texture LDM commits to a frame's content
-# earlier in the reverse process than the geometry (docs/NOTES.md "Default branch steps").
-TEXTURE_BRANCH_STEP = 800
-
-
-def default_texture_branch_step(model) -> int:
-    """:data:`TEXTURE_BRANCH_STEP` for the model's schedule (800 of T = 1000; the same fraction of
-    a shorter one)."""
-    T = int(model.schedule.num_steps)
-    return int(round(TEXTURE_BRANCH_STEP * T / 1000.0))
 
 
 @dataclass
@@ -55,15 +47,6 @@ class TexturedResult:
     signal: np.ndarray
     metadata: dict
     files: dict = field(default_factory=dict)
-
-
-def label_from_signal(signal: np.ndarray) -> np.ndarray:
-    """Class weights [.., M] from an expression signal [.., K, M]: the per-class maximum over
-    frames, scaled so the strongest class is 1 (all zeros for an all-zero signal)."""
-    s = np.asarray(signal, np.float32)
-    mx = np.abs(s).max(axis=-2)
-    top = mx.max(axis=-1, keepdims=True)
-    return np.where(top > 0, mx / np.maximum(top, 1e-12), 0.0).astype(np.float32)
 
 
 def _load_model(checkpoint, device=None):
@@ -84,7 +67,8 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
     """Sample texture sequences.
 
     Args:
-        model: a :class:`animateme.texture.ldm.TextureModel` (or a checkpoint path).
+        model: a :class:`animateme.texture.ldm.TextureModel`, a
+            :class:`~animateme.texture.pipeline.TexturePipeline` (this is its call) or a checkpoint path.
         neutral_texture: uint8 [H,W,3] (shared) or [S,H,W,3] (one per sample), H = W = model size.
         signal: float [K,M] (shared) or [S,K,M] expression signal (one-hot x progression x
             intensity, M = len(model.classes)).
@@ -96,61 +80,11 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
     Returns:
         uint8 [S,K,H,W,3] (and the latents [S,K,C,h,w] with ``return_latents``).
     """
-    model = _load_model(model)
+    pipe = model if isinstance(model, TexturePipeline) else TexturePipeline.from_model(_load_model(model))
     if settings is None:
         settings = SamplingSettings(sampler, steps, branch_step, eta)
-    settings = settings.for_schedule(model.schedule.num_steps, default_texture_branch_step(model))
-    size = model.size
-    nt = np.asarray(neutral_texture)
-    if nt.ndim == 3:
-        nt = nt[None]
-    if nt.ndim != 4 or nt.shape[1:] != (size, size, 3):
-        raise AnimateMeError(f"neutral texture: expected uint8 [{size},{size},3] (the model's size), found "
-                             f"shape {list(np.shape(neutral_texture))}")
-    if nt.dtype != np.uint8:
-        nt = np.clip(np.rint(nt * 255.0 if nt.max(initial=0) <= 1.0 else nt), 0, 255).astype(np.uint8)
-    sig = np.asarray(signal, np.float32)
-    m = len(model.classes)
-    if sig.ndim == 2:
-        sig = sig[None]
-    if sig.ndim != 3 or sig.shape[-1] != m or sig.shape[1] < 1:
-        raise AnimateMeError(f"signal: expected float [K,{m}] or [S,K,{m}], found shape {list(np.shape(signal))}")
-    if not np.all(np.isfinite(sig)):
-        raise AnimateMeError("signal: expected finite values, found NaN/inf")
-    lab = label_from_signal(sig) if label is None else np.asarray(label, np.float32)
-    if lab.ndim == 1:
-        lab = lab[None]
-    if lab.ndim != 2 or lab.shape[-1] != m:
-        raise AnimateMeError(f"label: expected float [{m}] or [S,{m}], found shape {list(np.shape(label))}")
-    S = samples or max(len(nt), len(sig), len(lab))
-    for name, arr in (("neutral texture", nt), ("signal", sig), ("label", lab)):
-        if len(arr) not in (1, S):
-            raise AnimateMeError(f"{name}: expected 1 or {S} samples, found {len(arr)}")
-    dev = model.device
-    with torch.inference_mode():
-        z0_all = model.autoencoder.encode_images(nt, device=dev).to(dev)              # [S|1,C,h,w]
-        z0 = z0_all.expand(S, *z0_all.shape[1:]) if len(z0_all) == 1 else z0_all
-        sig_t = torch.as_tensor(sig, device=dev)
-        sig_t = sig_t.expand(S, *sig_t.shape[1:]) if len(sig_t) == 1 else sig_t
-        lab_t = torch.as_tensor(lab, device=dev)
-        lab_t = lab_t.expand(S, m) if len(lab_t) == 1 else lab_t
-        cond = {"signal": sig_t.contiguous(), "label": lab_t[:, None].contiguous(),
-                "neutral": z0[:, None].contiguous()}
-        den = model.denoiser
-
-        def eps_fn(x, t, c):
-            return den.eps(x, t, c["signal"], c["label"], c["neutral"], schedule=model.schedule)
-
-        frame_shape = tuple(z0.shape[1:])
-        y = sample(eps_fn, cond, frame_shape, schedule=model.schedule, seed=seed, **settings.sample_kwargs(),
-                   sample_ids=sample_ids, device=dev,
-                   max_batch=max_batch, stats=stats, progress=progress)             # [S,K,C,h,w]
-        K = y.shape[1]
-        z = den.from_target(y.reshape(S * K, *frame_shape), z0.repeat_interleave(K, 0))
-        imgs = model.autoencoder.decode_latents(z).reshape(S, K, size, size, 3)
-    if return_latents:
-        return imgs, z.reshape(S, K, *frame_shape).float().cpu()
-    return imgs
+    return pipe(neutral_texture, signal, label, samples=samples, seed=seed, settings=settings, sample_ids=sample_ids,
+                max_batch=max_batch, stats=stats, progress=progress, return_latents=return_latents)
 
 
 def load_neutral_texture(spec, size: int, neutral_vertices=None, faces=None, layout=None) -> tuple[np.ndarray, str]:
@@ -269,8 +203,8 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     nt, nt_source = load_neutral_texture(neutral_texture, model.size, anims[0, 0], faces, layout)
     stats = SamplerStats()
     t0 = time.perf_counter()
-    textures = sample_textures(model, nt, signal, samples=S, seed=seed, settings=settings, stats=stats,
-                               progress=progress)
+    textures = TexturePipeline.from_model(model)(nt, signal, samples=S, seed=seed, settings=settings, stats=stats,
+                                                 progress=progress)
     elapsed = time.perf_counter() - t0
     metadata = {
         "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
