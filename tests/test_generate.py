@@ -192,17 +192,23 @@ def test_top_level_api_works_twice_in_one_process(trained):
 
 @pytest.mark.parametrize("sampler", ["ddim", "dpm++2m-sde", "consistent"])
 def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sampler):
-    """sample_deformations computes the neutral's share of each pass once per sample; a model
-    without that hook goes through LoadedModel.eps at every call: the same animation."""
+    """sample_deformations (the GeometryPipeline) computes the neutral's share of each pass once
+    per sample; a network without that hook is called on the neutral at every step: the same
+    animation."""
+    import torch
+
     from animateme.generation import sample_deformations
+    from animateme.pipelines import GeometryPipeline
 
     ds, _, m = trained
 
-    class Plain:  # the same model without Denoiser.prepare_neutral
-        model = object()
+    class Plain(torch.nn.Module):  # the same network without Denoiser.prepare_neutral
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
 
-        def __getattr__(self, k):
-            return getattr(m, k)
+        def eps(self, *args, **kw):
+            return self.net.eps(*args, **kw)
 
     neu = _neutral(ds)
     sig = np.zeros((4, len(m.classes)), np.float32)
@@ -210,6 +216,7 @@ def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sam
     kw = dict(samples=2, seed=3, sampler=sampler, branch_step=m.schedule.num_steps // 2,
               steps=None if sampler == "consistent" else 6)  # consistent: the full 50-step chain
     a = sample_deformations(m, neu.astype(np.float32), sig, **kw)
-    b = sample_deformations(Plain(), neu.astype(np.float32), sig, **kw)
+    b = sample_deformations(GeometryPipeline(Plain(m.model), m.schedule, m.normalisation),
+                            neu.astype(np.float32), sig, **kw)
     assert np.abs(a).max() > 1e-4
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * np.abs(a).max() + 1e-9)

@@ -552,6 +552,42 @@ def write_outputs(res: GenerationResult, out: str | os.PathLike, *,
     return files
 
 
+def read_animation(path: str | os.PathLike) -> GenerationResult:
+    """Read the ``animation.npz`` that :func:`write_outputs` writes back into a GenerationResult
+    (``animations`` and ``faces`` required; deformations, neutral, signal and metadata where
+    present: the deformations from frame 0, the neutral frame 0, no signal, empty metadata else).
+    Bad input is one AnimateMeError naming the file."""
+    import json
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateMeError(f"{path}: expected an animation.npz, found no such file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "animations" not in z or "faces" not in z:
+                raise AnimateMeError(f"{path}: expected arrays 'animations' and 'faces', found {', '.join(z.files)}")
+            anims, faces = np.asarray(z["animations"], np.float32), np.asarray(z["faces"], np.int64)
+            sig = z["signal"] if "signal" in z else None
+            meta = json.loads(str(z["metadata"])) if "metadata" in z else {}
+            d = np.asarray(z["deformations"], np.float32) if "deformations" in z else None
+            neu = np.asarray(z["neutral"], np.float32) if "neutral" in z else None
+    except AnimateMeError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise AnimateMeError(f"{path}: expected an animation.npz of `animateme generate`, found "
+                             f"unreadable data ({type(exc).__name__}: {str(exc)[:80]})") from None
+    if not isinstance(meta, dict):
+        raise AnimateMeError(f"{path}: expected its 'metadata' to be a JSON object, found {type(meta).__name__}")
+    if anims.ndim == 3:
+        anims = anims[None]
+    if anims.ndim != 4 or anims.shape[-1] != 3:
+        raise AnimateMeError(f"{path}: expected 'animations' float [S,K,N,3], found shape {list(anims.shape)}")
+    neu = anims[0, 0] if neu is None else neu
+    d = (anims - anims[:, :1]) if d is None else d
+    return GenerationResult(anims, d, neu, faces, sig, meta)
+
+
 def _strip_title(meta: dict) -> str:
     if meta.get("timeline"):
         keys = ", ".join(f"{k}:" + ("+".join(f"{c}={w:g}" for c, w in e.items()) or "neutral")

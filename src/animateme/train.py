@@ -207,6 +207,25 @@ class TrainConfig:
             raise AnimateMeError(f"{p}: expected TrainConfig fields, found {exc}") from exc
         return cfg.replace(**(overrides or {}))
 
+    @classmethod
+    def for_run(cls, out: str | os.PathLike, *, preset: str | None = None, config: str | os.PathLike | None = None,
+                overrides: dict | None = None, resume: bool = False) -> "TrainConfig":
+        """The config of a ``train`` run into ``out``: the ``preset`` (None = the defaults) under a
+        TOML ``config``; or, resuming without one, the run's own ``out/config.json`` (defaults may
+        have changed since); ``overrides`` (non-None values; ``model`` / ``schedule`` dicts merge)
+        win. What ``animateme train`` does with its flags."""
+        base = cls.preset(preset)
+        if config:
+            return cls.from_toml(config, overrides, base=base)
+        stored = Path(out) / "config.json"
+        if resume and stored.is_file():
+            try:
+                d = json.loads(stored.read_text("utf-8"))
+            except (OSError, ValueError) as exc:
+                raise AnimateMeError(f"{stored}: expected the run's JSON config, found {exc}") from exc
+            return cls.from_dict(d).replace(**(overrides or {}))
+        return base.replace(**(overrides or {}))
+
     def replace(self, **kw) -> "TrainConfig":
         d = self.to_dict()
         for k, v in kw.items():

@@ -13,50 +13,10 @@ from .progress import progress_reporter
 
 
 def _landmarks_arg(text: Optional[str]):
-    """--landmarks: a .npy / .txt / .json file or a comma list of vertex indices -> int64 [L]."""
-    if text is None:
-        return None
-    import numpy as np
+    """--landmarks -> int64 [L] (:func:`animateme.data.landmarks.read_landmarks`), or None."""
+    from ..data.landmarks import read_landmarks
 
-    expected = "a file (.npy, .txt, a JSON object with a 'landmarks' list) or a comma list of vertex indices"
-    p = Path(text)
-    if p.exists():
-        if not p.is_file():
-            raise AnimateMeError(f"--landmarks {p}: expected {expected}, found a folder")
-        try:
-            if p.suffix == ".json":  # e.g. the synthetic dataset's meta.json
-                import json
-
-                obj = json.loads(p.read_text("utf-8"))
-                if not isinstance(obj, dict) or "landmarks" not in obj:
-                    raise AnimateMeError(f"{p}: expected a JSON object with a 'landmarks' list, found none")
-                values = np.asarray(obj["landmarks"])
-            elif p.suffix == ".npy":
-                values = np.load(p, allow_pickle=False)
-            else:
-                tokens = p.read_text("utf-8").replace(",", " ").split()
-                values = np.array([int(t) for t in tokens], dtype=np.int64)
-        except AnimateMeError:
-            raise
-        except (ValueError, TypeError, OSError, UnicodeDecodeError, EOFError) as exc:
-            raise AnimateMeError(f"{p}: expected landmark vertex indices ({expected}), found unreadable data "
-                                 f"({type(exc).__name__}: {str(exc).splitlines()[0][:80] if str(exc) else ''})") from None
-        source = str(p)
-    else:
-        try:
-            values = np.array([int(t) for t in text.split(",") if t.strip()], dtype=np.int64)
-        except ValueError:
-            raise AnimateMeError(f"--landmarks: expected {expected}, found {text!r}") from None
-        source = "--landmarks"
-    values = np.asarray(values)
-    if values.dtype.kind not in "iu" and not (values.dtype.kind == "f" and np.all(np.isfinite(values))
-                                             and np.all(values == np.round(values))):
-        raise AnimateMeError(f"{source}: expected integer vertex indices, found values of type {values.dtype}")
-    values = values.astype(np.int64).reshape(-1)
-    if values.size == 0 or values.min() < 0:
-        raise AnimateMeError(f"{source}: expected at least one vertex index >= 0, found "
-                             f"{'none' if values.size == 0 else values.min()}")
-    return values
+    return None if text is None else read_landmarks(text)
 
 
 def _set_threads(threads: Optional[int]) -> None:

@@ -100,13 +100,9 @@ def register(app: typer.Typer) -> None:
         from ..generation import check_formats
 
         if preset is not None:
-            if preset != "paper":
-                raise AnimateMeError(f"--preset: expected paper, found {preset!r}")
-            if sampler not in ("dpm++2m-sde", "consistent") or steps is not None:
-                raise AnimateMeError("--preset paper: sets --sampler consistent (all T steps); "
-                                     f"found --sampler {sampler} --steps {steps}")
-            sampler = "consistent"
-            branch_step = branch_step if branch_step is not None else "paper"
+            from ..diffusion.settings import sampling_preset
+
+            sampler, steps, branch_step = sampling_preset(preset, sampler, steps, branch_step)
 
         if mesh_format not in ("ply", "obj"):
             raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")

@@ -62,21 +62,14 @@ def register_data(data_app: typer.Typer) -> None:
         names = None
         if test_subjects is not None:
             names = [s.strip() for s in test_subjects.split(",") if s.strip()]
-        import numpy as np
-
         lm = None
         if landmarks is not None and extremeness != "landmarks":
             raise AnimateMeError(f"--landmarks: expected only with --extremeness landmarks, found --extremeness "
                                  f"{extremeness}")
         if extremeness == "landmarks":
-            from .evaluate import _landmarks_arg
+            from ..data.landmarks import dataset_landmarks
 
-            meta = Path(data_root) / "meta.json"
-            if landmarks is None and not meta.is_file():
-                raise AnimateMeError(f"--extremeness landmarks: expected --landmarks or {meta} with a 'landmarks' "
-                                     "list, found neither")
-            lm = _landmarks_arg(landmarks if landmarks is not None else str(meta))
-            lm = [int(v) for v in np.asarray(lm).reshape(-1)]
+            lm = dataset_landmarks(data_root, landmarks)
         config = PrepareConfig(
             frames=frames, align=align, test_subjects=names,
             test_fraction=0.25 if test_fraction is None else test_fraction, seed=seed,

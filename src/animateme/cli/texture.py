@@ -123,9 +123,6 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
-        import numpy as np
-
-        from ..errors import AnimateMeError
         from ..texture.generate import generate_textured
         from ..threads import set_threads
 
@@ -137,29 +134,9 @@ def register(app: typer.Typer) -> None:
         resolve_device(device)
         check_output_dir(out, overwrite=overwrite)
         if animation is not None:
-            import json
-            import zipfile
+            from ..generation import read_animation
 
-            if not animation.is_file():
-                raise AnimateMeError(f"{animation}: expected an animation.npz, found no such file")
-            try:
-                with np.load(animation, allow_pickle=False) as z:
-                    if "animations" not in z or "faces" not in z:
-                        raise AnimateMeError(f"{animation}: expected arrays 'animations' and 'faces', found "
-                                             f"{', '.join(z.files)}")
-                    anims, faces = z["animations"], z["faces"]
-                    sig = z["signal"] if "signal" in z else None
-                    meta = json.loads(str(z["metadata"])) if "metadata" in z else {}
-            except AnimateMeError:
-                raise
-            except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-                raise AnimateMeError(f"{animation}: expected an animation.npz of `animateme generate`, found "
-                                     f"unreadable data ({type(exc).__name__}: {str(exc)[:80]})") from None
-            if not isinstance(meta, dict):
-                raise AnimateMeError(f"{animation}: expected its 'metadata' to be a JSON object, found {type(meta).__name__}")
-            from types import SimpleNamespace
-
-            geo = SimpleNamespace(animations=anims, faces=faces, signal=sig, metadata=meta)
+            geo = read_animation(animation)
         else:
             from ..generation import generate
 

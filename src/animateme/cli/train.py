@@ -14,7 +14,7 @@ def register(app: typer.Typer) -> None:
     def train_cmd(
         data: Path = typer.Option(..., "--data", help="Prepared dataset (.npz from `animateme data prepare`)."),
         out: Path = typer.Option(..., "--out", help="Run folder (checkpoint.pt, metrics.csv, config.json)."),
-        config: Optional[Path] = typer.Option(None, "--config", help="TOML file: TrainConfig keys, [model] table."),
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML file: TrainConfig keys, [model] and [schedule] tables."),
         steps: Optional[int] = typer.Option(None, "--steps", help="Optimisation steps."),
         batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Frames per step (global)."),
         lr: Optional[float] = typer.Option(None, "--lr", help="Initial learning rate."),
@@ -64,22 +64,7 @@ def register(app: typer.Typer) -> None:
                  if v is not None}
         if model:
             over["model"] = model
-        base = TrainConfig.preset(preset)
-        if config:
-            cfg = TrainConfig.from_toml(config, over, base=base)
-        elif resume and (out / "config.json").is_file():
-            # resume with the run's own config (defaults may have changed since); flags still win
-            import json
-
-            from ..errors import AnimateMeError
-
-            try:
-                stored = json.loads((out / "config.json").read_text("utf-8"))
-            except (OSError, ValueError) as exc:
-                raise AnimateMeError(f"{out / 'config.json'}: expected the run's JSON config, found {exc}") from exc
-            cfg = TrainConfig.from_dict(stored).replace(**over)
-        else:
-            cfg = base.replace(**over)
+        cfg = TrainConfig.for_run(out, preset=preset, config=config, overrides=over, resume=resume)
         import os
 
         from ..train import TrainingInterrupted

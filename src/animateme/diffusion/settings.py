@@ -20,9 +20,26 @@ from dataclasses import asdict, dataclass, replace
 from ..errors import AnimateMeError
 from .samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS
 
-__all__ = ["SamplingSettings", "check_temperature", "PAPER_BRANCH_FRACTION"]
+__all__ = ["SamplingSettings", "check_temperature", "sampling_preset", "PAPER_BRANCH_FRACTION", "SAMPLING_PRESETS"]
 
 PAPER_BRANCH_FRACTION = 0.4  # the paper's t_s = 400 of T = 1,000 (``branch_step="paper"``)
+
+
+SAMPLING_PRESETS = ("paper",)
+
+
+def sampling_preset(name: str, sampler: str = DEFAULT_SAMPLER, steps: int | None = None,
+                    branch_step: int | str | None = None) -> tuple[str, int | None, int | str | None]:
+    """(sampler, steps, branch_step) of the named sampling preset over the given ones: ``"paper"``
+    is DDPM over all T steps with consistent noise and t_s = 0.4 T (``branch_step="paper"``, unless
+    a branch step is given); it takes no other sampler (the default aside) and no ``steps``.
+    What ``animateme generate --preset`` does."""
+    if name not in SAMPLING_PRESETS:
+        raise AnimateMeError(f"--preset: expected {' | '.join(SAMPLING_PRESETS)}, found {name!r}")
+    if sampler not in (DEFAULT_SAMPLER, "consistent") or steps is not None:
+        raise AnimateMeError("--preset paper: sets --sampler consistent (all T steps); "
+                             f"found --sampler {sampler} --steps {steps}")
+    return "consistent", None, branch_step if branch_step is not None else "paper"
 
 
 def check_temperature(temperature: float, flag: str = "temperature") -> float:
