@@ -72,14 +72,13 @@ class GenerationResult:
 # ----------------------------------------------------------------------------- inputs
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-# A neutral's size (RMS distance of its vertices from their centroid) against the template's: the
-# built-in identities span about 0.85-1.2x, real faces of the same topology somewhat more. Outside
-# [1/3, 3] the mesh is almost surely in other units (x1000: millimetres, x100: centimetres).
+# A neutral's size (RMS distance of its vertices from their centroid) against the template's:
+# faces of one topology differ by far less than [1/3, 3] (docs/NOTES.md), so outside it the mesh
+# is almost surely in other units (x1000: millimetres, x100: centimetres).
 SIZE_RATIO_RANGE = (1.0 / 3.0, 3.0)
 # A neutral rotated against the template by more than this is rigidly aligned for sampling (the
-# model only saw neutrals in the template's orientation) and the result rotated back. The built-in
-# identities differ from the template by 0.2-2.4 deg of best-fit rotation (their own shape), so
-# below 5 deg the neutral is used as given.
+# model only saw neutrals in the template's orientation) and the result rotated back; below it
+# the best-fit rotation is the face's own shape, not a pose (docs/NOTES.md), so it is used as given.
 ALIGN_MIN_DEG = 5.0
 
 

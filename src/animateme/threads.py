@@ -19,9 +19,8 @@ from typing import Sequence
 
 from .errors import AnimateMeError
 
-# chosen by benchmarks/bench_contention.py on the 2-core development machine (README, "Threads"):
-# all cores with the passive wait policy was fastest both idle and with one other busy process;
-# all cores with the default (spinning) policy was 2.4-13x slower than that under contention.
+# all cores with the passive wait policy: the fastest both idle and beside another busy process
+# (benchmarks/bench_contention.py; docs/NOTES.md "Measurements moved from code comments")
 MAX_DEFAULT_THREADS = 8
 _ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 THREADS_HELP = "torch CPU threads, >= 1 (default: the cores, at most 8; OMP_NUM_THREADS if set)."

@@ -331,9 +331,9 @@ def _init_distributed(device_str: str | None) -> _Dist:
 
 class _ThreadTuner:
     """``threads = 0``: time one step with 1 and one with all intra-op threads every ``period``
-    steps (after a 1-thread warm-up step) and keep the faster. On an oversubscribed CPU two
-    OpenMP threads can be 25x slower than one (measured on this 2-core box at load ~6.7: 3.1 vs
-    77 frames/s for the default 5k-vertex model); on an idle machine all threads win."""
+    steps (after a 1-thread warm-up step) and keep the faster: on an oversubscribed CPU more
+    OpenMP threads can be far slower than one, on an idle machine all threads win (docs/NOTES.md
+    "Measurements moved from code comments")."""
 
     def __init__(self, max_threads: int, period: int = 1000):
         self.cands = [1, max_threads] if max_threads > 1 else [1]

@@ -10,9 +10,8 @@ so the head pose is removed while the expression (which moves the mouth, cheeks,
    the rest 0;
 3. refit every frame (from the raw frames) with those weights; repeat steps 2-3 until the static
    set stops changing or a refit moves no vertex by more than 20 microns, at most
-   ``iterations`` times (default 10: on the synthetic faces, with 0.15 mm capture noise, the
-   residual head rotation falls from ~0.3 deg after 1 refit to ~0.09 after 3 and its ~0.05
-   deg noise floor after 5-8). Steps 1-3 use at most 32 evenly spaced frames; the final
+   ``iterations`` times (default 10: enough to reach the noise floor of the residual head
+   rotation, docs/NOTES.md "Measurements moved from code comments"). Steps 1-3 use at most 32 evenly spaced frames; the final
    weighted fit covers every frame.
 
 Fits (centroids, covariances, SVD) are float64; frames are transformed in float32. Metres.

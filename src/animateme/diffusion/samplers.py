@@ -51,11 +51,10 @@ calls) before the order-2 predictor moves on. Consistent noise and branching as 
 ``ddim`` evaluates at ``ddim_timesteps(T, steps)`` (evenly spaced indices from T-1 down to 0);
 the multistep solvers at ``logsnr_timesteps(schedule, steps)`` (evenly spaced in log-SNR from T-1
 down to 0). Each takes a final first-order step from t = 0 (sigma ~ 0.01) to the clean sample, so
-``steps`` is the number of network calls. On Gaussian data (exact eps known, see the tests) the
-log-SNR spacing keeps the 10-step solvers within ~3% of the exact flow for data std 0.1 .. 1,
-while time-uniform spacing errs by 20-70% at small std (its last steps span a large log-SNR
-range); diffusers' "linspace" spacing, which stops at about T/steps and jumps to sigma = 0 from
-there, shrinks the spread of data of std 0.3 by ~0.66 at 10 steps.
+``steps`` is the number of network calls. Log-SNR spacing because time-uniform spacing's last
+steps span a large log-SNR range and err at small data std, and diffusers' "linspace" spacing
+stops at about T/steps and jumps to sigma = 0 from there, shrinking the data's spread (measured
+on Gaussian data with the exact eps: docs/NOTES.md "Measurements moved from code comments").
 
 Whenever the branch step leaves no shared trunk (t_s >= T for ``consistent`` and every
 few-step sampler, i.e. the branch position is the very start of the trajectory) all K frames of

@@ -1,7 +1,7 @@
 """Mesh file I/O: PLY (ASCII, binary little/big endian) and OBJ, plus validation.
 
-The PLY reader is a small numpy parser (``np.frombuffer`` on the binary body): a binary PLY of
-5k vertices / 10k triangles reads in well under 1 ms. Vertex order is kept exactly; polygons
+The PLY reader is a small numpy parser (``np.frombuffer`` on the binary body), fast enough to read
+whole datasets frame by frame (docs/NOTES.md "Mesh core"). Vertex order is kept exactly; polygons
 with more than 3 corners are fan-triangulated ``(p0, p_i, p_{i+1})`` in file order.
 """
 from __future__ import annotations

@@ -115,18 +115,15 @@ class DenoiserConfig:
         (from identity_level down), its code (identity_dim) concatenated into c. Off by default.
     neutral_input: also feed the normalised neutral per vertex as 3 extra input channels. Off by
         default: like the paper's CoMA model, the default denoiser sees no identity, so it cannot
-        key a training subject's performance style to its face. With both on, a 1,300-vertex model
-        trained 8,000 steps on the varied synthetic set scored 0.70x mean interpolation on its
-        training subjects and 1.03x on held-out ones (held-out / training 1.53); with both off
-        0.91x and 0.90x (1.02). On that set the neutral carries no usable information about how a
-        face moves (``benchmarks/bench_oracle.py``); see docs/NOTES.md.
+        key a training subject's performance style to its face: with identity inputs the model
+        fitted its training subjects and generalised worse to held-out ones (docs/NOTES.md
+        "Measurements moved from code comments").
     prior_skip: predict eps = sqrt(1 - alpha_bar_t) * x_t + network(...) (the first term added by
         :meth:`Denoiser.eps` from the schedule: ``DiffusionSchedule.prior_skip``). It is the exact
         E[eps | x_t] under a unit-Gaussian prior on the (normalised) deformation, so the network only
         learns the residual. Without it the network must reproduce x_t through its narrow level-0
-        path at high t, where any error is amplified by 1/sqrt(alpha_bar_t) (~150x at t = T-1) into
-        the clean estimate; on the synthetic face that left a few low-degree boundary vertices
-        diverging by centimetres during sampling.
+        path at high t, where any error is amplified by 1/sqrt(alpha_bar_t) into the clean estimate
+        (boundary vertices diverged during sampling without it: docs/NOTES.md "Denoiser and training").
     architecture: "unet" (the multi-resolution spiral U-Net above, the default) or "scn" (the
         paper's network: full resolution throughout, no down-sampling; ``scn_channels[i]`` filters
         and spirals of ``scn_lengths[i]`` vertices at layer i, both growing with depth; the first

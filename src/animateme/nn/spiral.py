@@ -95,8 +95,8 @@ class SpiralConv(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [N, B, in_ch] -> [N, B, out_ch]. A loop over the L spiral slots (not over samples):
-        per slot one row gather of whole [B*C] rows and one matmul, accumulated in place —
-        2-4x faster on CPU than materialising the [N, B, L*C] gather and permuting it."""
+        per slot one row gather of whole [B*C] rows and one matmul, accumulated in place — faster
+        on CPU than materialising the [N, B, L*C] gather and permuting it (docs/NOTES.md)."""
         return self._conv(x, self.weight.view(self.length, self.in_ch, self.out_ch), self.bias, self.mode)
 
     def forward_channels(self, x: torch.Tensor, start: int, bias: bool = True) -> torch.Tensor:
