@@ -95,3 +95,13 @@ def test_ruff_lint_is_clean():
     res = subprocess.run([ruff, "check", "--select", "F,E9", "--output-format", "concise", "src", "tests", "benchmarks"],
                          cwd=ROOT, capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_the_documented_layers_are_the_checked_ones():
+    """docs/ARCHITECTURE.md's layer table lists exactly LAYERS, layer by layer."""
+    import re
+
+    text = (ROOT / "docs" / "ARCHITECTURE.md").read_text("utf-8")
+    rows = re.findall(r"^\| (\d+) \| ([^|]+) \|", text, flags=re.M)
+    documented = {int(n): set(re.findall(r"`([A-Za-z_]+)`", units)) for n, units in rows}
+    assert documented == dict(enumerate(LAYERS)), documented
