@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from animateme.cli import main
+from animateme.diffusion.schedule import ScheduleConfig
 from animateme.errors import AnimateMeError
 from animateme.export.gltf import read_glb_morph_targets
 from animateme.generation import generate, load_checkpoint, parse_expression, progression_curve
@@ -18,7 +19,8 @@ from animateme.train import TrainConfig, train
 from _nn_fixtures import tiny_dataset
 
 SMALL = DenoiserConfig(channels=(8, 16, 16), identity_dim=8, identity_channels=(8, 8), time_dim=16,
-                       index_embedding_dim=4, diffusion_steps=50)  # a 50-step schedule: full chains stay fast
+                       index_embedding_dim=4)
+SCHEDULE = ScheduleConfig(num_steps=50)  # a 50-step schedule: full chains stay fast
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +28,7 @@ def trained(tmp_path_factory):
     ds = tiny_dataset(n=12, subjects=3, classes=3, frames=8)
     run = tmp_path_factory.mktemp("run")
     cfg = TrainConfig(steps=40, batch_size=8, log_every=10, checkpoint_every=0, warmup_steps=5, seed=0,
-                      threads=1, model=SMALL)
+                      threads=1, model=SMALL, schedule=SCHEDULE)
     ckpt = train(ds, run, cfg)
     return ds, ckpt, load_checkpoint(ckpt)
 
@@ -190,17 +192,23 @@ def test_top_level_api_works_twice_in_one_process(trained):
 
 @pytest.mark.parametrize("sampler", ["ddim", "dpm++2m-sde", "consistent"])
 def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sampler):
-    """sample_deformations computes the neutral's share of each pass once per sample; a model
-    without that hook goes through LoadedModel.eps at every call: the same animation."""
+    """sample_deformations (the GeometryPipeline) computes the neutral's share of each pass once
+    per sample; a network without that hook is called on the neutral at every step: the same
+    animation."""
+    import torch
+
     from animateme.generation import sample_deformations
+    from animateme.pipelines import GeometryPipeline
 
     ds, _, m = trained
 
-    class Plain:  # the same model without Denoiser.prepare_neutral
-        model = object()
+    class Plain(torch.nn.Module):  # the same network without Denoiser.prepare_neutral
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
 
-        def __getattr__(self, k):
-            return getattr(m, k)
+        def eps(self, *args, **kw):
+            return self.net.eps(*args, **kw)
 
     neu = _neutral(ds)
     sig = np.zeros((4, len(m.classes)), np.float32)
@@ -208,6 +216,7 @@ def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sam
     kw = dict(samples=2, seed=3, sampler=sampler, branch_step=m.schedule.num_steps // 2,
               steps=None if sampler == "consistent" else 6)  # consistent: the full 50-step chain
     a = sample_deformations(m, neu.astype(np.float32), sig, **kw)
-    b = sample_deformations(Plain(), neu.astype(np.float32), sig, **kw)
+    b = sample_deformations(GeometryPipeline(Plain(m.model), m.schedule, m.normalisation),
+                            neu.astype(np.float32), sig, **kw)
     assert np.abs(a).max() > 1e-4
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * np.abs(a).max() + 1e-9)

@@ -12,23 +12,22 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-import torch
 
-from .diffusion.samplers import DEFAULT_SAMPLER, SamplerStats, sample
+from .diffusion.samplers import DEFAULT_SAMPLER, SamplerStats
 from .diffusion.settings import SamplingSettings, check_temperature  # noqa: F401  (check_temperature: re-export)
 from .errors import AnimateMeError
 # the expression signal lives in animateme.expression; these names stay importable from here
 from .expression import (NEUTRAL, PROGRESSIONS, animation_signal, parse_expression, parse_timeline,  # noqa: F401
                          progression_curve, timeline_signal)
 from .expression import animation_signal as expression_signal  # noqa: F401  (the old name)
+from .checkpoint import SHIPPED_MODEL, load_checkpoint, shipped_checkpoint  # noqa: F401  (also importable from here)
+from .pipelines import GeometryPipeline, as_pipeline  # noqa: F401  (GeometryPipeline: also importable from here)
 from .utils import dumps_json, staged_dir
 
-SHIPPED_MODEL = "animateme_synthetic.pt"
 # t_s = T by default (every frame from the shared initial noise, each under its own signal): with
 # unit-variance deformations any shared trunk (the paper's 400, or 900) costs expression
 # (docs/NOTES.md "Default branch steps").
@@ -72,23 +71,14 @@ class GenerationResult:
 
 # ----------------------------------------------------------------------------- inputs
 
-def shipped_checkpoint() -> Path:
-    """Path of the model shipped with the package (trained on the built-in synthetic faces)."""
-    p = Path(str(resources.files("animateme") / "assets" / SHIPPED_MODEL))
-    if not p.exists():
-        raise AnimateMeError(f"{p}: the shipped model is missing from this installation; pass --ckpt")
-    return p
-
-
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-# A neutral's size (RMS distance of its vertices from their centroid) against the template's: the
-# built-in identities span about 0.85-1.2x, real faces of the same topology somewhat more. Outside
-# [1/3, 3] the mesh is almost surely in other units (x1000: millimetres, x100: centimetres).
+# A neutral's size (RMS distance of its vertices from their centroid) against the template's:
+# faces of one topology differ by far less than [1/3, 3] (docs/NOTES.md), so outside it the mesh
+# is almost surely in other units (x1000: millimetres, x100: centimetres).
 SIZE_RATIO_RANGE = (1.0 / 3.0, 3.0)
 # A neutral rotated against the template by more than this is rigidly aligned for sampling (the
-# model only saw neutrals in the template's orientation) and the result rotated back. The built-in
-# identities differ from the template by 0.2-2.4 deg of best-fit rotation (their own shape), so
-# below 5 deg the neutral is used as given.
+# model only saw neutrals in the template's orientation) and the result rotated back; below it
+# the best-fit rotation is the face's own shape, not a pose (docs/NOTES.md), so it is used as given.
 ALIGN_MIN_DEG = 5.0
 
 
@@ -250,17 +240,6 @@ def write_template(out: str | os.PathLike, *, builtin: int | None = None, checkp
     return {"path": str(out), "vertices": int(len(v)), "faces": int(len(f)), "source": source}
 
 
-def load_checkpoint(checkpoint=None, device=None):
-    """A LoadedModel from a path (default: the shipped model) or pass one through."""
-    from .checkpoint import load_model
-
-    if checkpoint is None:
-        checkpoint = shipped_checkpoint()
-    if isinstance(checkpoint, (str, os.PathLike)):
-        return load_model(checkpoint, device=device)
-    return checkpoint
-
-
 # ----------------------------------------------------------------------------- sampling
 
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
@@ -274,41 +253,13 @@ def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, sampl
     [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``. ``progress``:
     the sampler's ``progress(network calls done, total)`` callback. ``settings``: a
     :class:`SamplingSettings` instead of sampler / steps / branch_step / eta / temperature.
+    ``model``: a LoadedModel, a :class:`~animateme.pipelines.GeometryPipeline` or a checkpoint
+    path; this is ``GeometryPipeline(...)(neutral, signal, ...)``.
     """
     if settings is None:
         settings = SamplingSettings(sampler, steps, branch_step, eta, temperature)
-    settings = settings.for_schedule(model.schedule.num_steps)
-    dev = model.device
-    neu = model.normalise_neutral(np.asarray(neutral, np.float32)).to(dev)
-    sig = torch.as_tensor(np.asarray(signal, np.float32), device=dev)
-    if neu.dim() == 2:
-        neu = neu.expand(samples, *neu.shape)
-    if sig.dim() == 2:
-        sig = sig.expand(samples, *sig.shape)
-    cond = {"signal": sig.contiguous(), "neutral": neu[:, None].contiguous()}
-    frame_shape = tuple(neu.shape[1:])
-    with torch.inference_mode():
-        net = getattr(model, "model", None)
-        if hasattr(net, "prepare_neutral"):
-            # the neutral's share of every pass (identity code, its input-conv response) once per
-            # sample instead of at every step for every frame: the same eps to float rounding
-            shared = np.asarray(neutral).ndim == 2  # one neutral for all samples: prepare it once
-            prep = net.prepare_neutral(neu[:1] if shared else neu)
-            keys = sorted(prep)
-            cond = {"signal": cond["signal"],
-                    **{k: (v.expand(samples, *v.shape[1:]) if shared else v)[:, None] for k, v in prep.items()}}
-
-            def eps_fn(x, t, c):
-                return net(x, t, c["signal"], prepared={k: c[k] for k in keys})
-        else:
-            def eps_fn(x, t, c):
-                return model.eps(x, t, c["signal"], c["neutral"])
-
-        x = sample(eps_fn, cond, frame_shape, schedule=model.schedule, seed=seed, **settings.sample_kwargs(),
-                   sample_ids=sample_ids, device=dev,
-                   max_batch=max_batch, stats=stats, progress=progress)
-        d = model.denormalise(x)
-    return d.float().cpu().numpy()
+    return as_pipeline(model)(neutral, signal, samples=samples, seed=seed, settings=settings,
+                              sample_ids=sample_ids, max_batch=max_batch, stats=stats, progress=progress)
 
 
 def check_formats(formats, flag: str = "formats") -> tuple[str, ...]:
@@ -444,8 +395,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     neu_model = (neu.astype(np.float64) @ R.T).astype(np.float32) if aligned else neu
     stats = SamplerStats()
     t0 = time.perf_counter()
-    d = sample_deformations(model, neu_model, signal, samples=samples, seed=seed, settings=geo, stats=stats,
-                            progress=_stage(progress, "sampling"))
+    d = as_pipeline(model)(neu_model, signal, samples=samples, seed=seed, settings=geo, stats=stats,
+                           progress=_stage(progress, "sampling"))
     elapsed = time.perf_counter() - t0
     if not np.all(np.isfinite(d)):
         where = checkpoint if isinstance(checkpoint, (str, os.PathLike)) else (
@@ -598,6 +549,42 @@ def write_outputs(res: GenerationResult, out: str | os.PathLike, *,
         (stage / "metadata.json").write_text(dumps_json(res.metadata, indent=2) + "\n")
         files["metadata"] = ["metadata.json"]
     return files
+
+
+def read_animation(path: str | os.PathLike) -> GenerationResult:
+    """Read the ``animation.npz`` that :func:`write_outputs` writes back into a GenerationResult
+    (``animations`` and ``faces`` required; deformations, neutral, signal and metadata where
+    present: the deformations from frame 0, the neutral frame 0, no signal, empty metadata else).
+    Bad input is one AnimateMeError naming the file."""
+    import json
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise AnimateMeError(f"{path}: expected an animation.npz, found no such file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "animations" not in z or "faces" not in z:
+                raise AnimateMeError(f"{path}: expected arrays 'animations' and 'faces', found {', '.join(z.files)}")
+            anims, faces = np.asarray(z["animations"], np.float32), np.asarray(z["faces"], np.int64)
+            sig = z["signal"] if "signal" in z else None
+            meta = json.loads(str(z["metadata"])) if "metadata" in z else {}
+            d = np.asarray(z["deformations"], np.float32) if "deformations" in z else None
+            neu = np.asarray(z["neutral"], np.float32) if "neutral" in z else None
+    except AnimateMeError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise AnimateMeError(f"{path}: expected an animation.npz of `animateme generate`, found "
+                             f"unreadable data ({type(exc).__name__}: {str(exc)[:80]})") from None
+    if not isinstance(meta, dict):
+        raise AnimateMeError(f"{path}: expected its 'metadata' to be a JSON object, found {type(meta).__name__}")
+    if anims.ndim == 3:
+        anims = anims[None]
+    if anims.ndim != 4 or anims.shape[-1] != 3:
+        raise AnimateMeError(f"{path}: expected 'animations' float [S,K,N,3], found shape {list(anims.shape)}")
+    neu = anims[0, 0] if neu is None else neu
+    d = (anims - anims[:, :1]) if d is None else d
+    return GenerationResult(anims, d, neu, faces, sig, meta)
 
 
 def _strip_title(meta: dict) -> str:
