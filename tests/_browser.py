@@ -107,6 +107,11 @@ class Browser:
             except TimeoutError:
                 break
 
+    def settle(self, frames: int = 3) -> None:
+        """Wait until the page has painted ``frames`` more animation frames (a render after a change)."""
+        self.eval("new Promise(r => { let n = %d; const f = () => (--n > 0 ? requestAnimationFrame(f) : r(1)); "
+                  "requestAnimationFrame(f); })" % int(frames))
+
     def goto(self, url: str, ready: str | None = None, timeout: float = 60) -> None:
         """Load ``url``; with ``ready`` (a JS expression), wait until it is true."""
         self.call("Page.navigate", url=url)
@@ -135,12 +140,9 @@ class Browser:
             if getattr(self, "_conn", None) is not None:
                 self._conn.__exit__(None, None, None) if hasattr(self._conn, "__exit__") else self._conn.close()
         finally:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
+            try:  # SIGKILL: a WebGL page makes chromium's orderly shutdown take seconds, and nothing is kept
+                os.killpg(self.proc.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
             shutil.rmtree(self.profile, ignore_errors=True)

@@ -135,9 +135,9 @@ def test_denoiser_overfits_fixed_batch(template):
     t = torch.randint(100, 1000, (8,), generator=g)
     s = torch.rand(8, 3, generator=g)
     xt = sch.q_sample(x0, t, noise).float()
-    opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(m.parameters(), lr=6e-3)
     losses = []
-    for _ in range(300):
+    for _ in range(150):
         loss = torch.nn.functional.mse_loss(m(xt, t, s, None), noise)
         opt.zero_grad()
         loss.backward()

@@ -47,20 +47,20 @@ def dataset_path(dataset, tmp_path_factory):
 
 def test_training_reduces_loss_and_writes_run_folder(dataset, tmp_path):
     # prior_skip off: the loss then starts near E|eps|^2 = 1, so a 2.5x fall is a real bound
-    cfg = _cfg(steps=250, batch_size=16, log_every=25, checkpoint_every=100, eval_every=125,
+    cfg = _cfg(steps=150, batch_size=16, log_every=15, checkpoint_every=100, eval_every=75, lr=2e-3,
                model=DenoiserConfig(channels=(16, 32, 32), identity_dim=8, time_dim=32, prior_skip=False))
     ck = train(dataset, tmp_path, cfg, progress=False)
     assert ck == tmp_path / "checkpoint.pt" and ck.is_file()
     assert (tmp_path / "config.json").is_file()
     steps, losses = _losses(tmp_path)
-    assert steps == list(range(25, 251, 25))
+    assert steps == list(range(15, 151, 15))
     assert losses[0] / losses[-1] >= 2.5, losses
     with open(tmp_path / "metrics.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == ["step", "loss", "lr", "frames_per_s", "time", "heldout_loss"]
     held = [float(r["heldout_loss"]) for r in rows if r["heldout_loss"]]
     assert len(held) == 2 and held[1] < held[0] < 1.0
-    assert float(rows[-1]["lr"]) == pytest.approx(1e-4, rel=1e-3)
+    assert float(rows[-1]["lr"]) == pytest.approx(1e-4, rel=5e-3)  # lr_final at the end (from lr 2e-3)
     assert float(rows[0]["frames_per_s"]) > 0
 
 
@@ -258,6 +258,7 @@ def _free_port() -> int:
 
 
 def _ddp_worker(rank, world, port, data_path, out_dir):
+    torch.set_num_threads(1)  # a forked child: no OpenMP pool inherited from the parent
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
                       LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world))
     cfg = _cfg(steps=6, batch_size=8, checkpoint_every=3)
@@ -273,7 +274,9 @@ def _ddp_worker(rank, world, port, data_path, out_dir):
 def test_ddp_two_processes_gloo_identical_parameters(dataset_path, tmp_path):
     import torch.multiprocessing as mp
 
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(dataset_path), str(tmp_path)), nprocs=2, join=True)
+    # fork: the workers start from this process (torch already imported) instead of two fresh interpreters
+    mp.start_processes(_ddp_worker, args=(2, _free_port(), str(dataset_path), str(tmp_path)), nprocs=2, join=True,
+                       start_method="fork")
     p0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
     p1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
     for k in p0:

@@ -44,7 +44,7 @@ def test_viewer_shows_the_face_and_plays_in_headless_chromium(output):
         frames = {}
         for k in (0, 5):
             browser.eval(f"window.animatemeViewer.stopAutoPlay(); window.animatemeViewer.setTime({k / 24}); 1")
-            browser.pump(1.5)
+            browser.settle()
             frames[k] = browser.screenshot()
     finally:
         browser.close()
