@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from animateme.evaluate import metrics as M
-from animateme.evaluate.data import load_eval_data
+from animateme.data.prepare import PreparedDataset
 from animateme.generation import load_checkpoint, sample_deformations
 
 
@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    data = load_eval_data(args.data)
+    data = PreparedDataset.load(args.data)
     model = load_checkpoint(args.ckpt, None)
     bss = [int(b) for b in args.branch_steps.split(",")]
     taus = [float(t) for t in args.temperatures.split(",")]

@@ -45,7 +45,7 @@ def main() -> None:
     from animateme.evaluate import metrics as M
     from animateme.evaluate.baselines import make_config, train_lstm, train_mo3dgan
     from animateme.evaluate.classifier import ClassifierConfig, train_classifier
-    from animateme.evaluate.data import EvalData
+    from animateme.data.prepare import PreparedDataset
     from animateme.evaluate.toy import toy_eval_data
     from animateme.evaluate.pipeline import evaluate
 
@@ -107,7 +107,7 @@ def main() -> None:
           f"-> {t_item * args.test_items:.0f} s per stochastic method over {args.test_items} test items")
 
     # 3. baseline step times at N≈5000 ----------------------------------------------------
-    ed = EvalData(deformations=deform, label=lab, subject=np.arange(a_train) // 12, neutral=np.repeat(tpl.vertices[None], a_train, 0),
+    ed = PreparedDataset.from_arrays(deformations=deform, label=lab, subject=np.arange(a_train) // 12, neutral=np.repeat(tpl.vertices[None], a_train, 0),
                   progression=np.repeat(prog[None], a_train, 0), extremeness=np.ones(a_train), classes=[str(i) for i in range(12)],
                   train_indices=np.arange(a_train), test_indices=np.arange(2), template=tpl)
     few = 4

@@ -12,7 +12,7 @@ from animateme.evaluate import metrics as M
 from animateme.evaluate.baselines import (fit_mean, load_baseline, make_config, train_baseline, train_lstm,
                                           train_mo3dgan)
 from animateme.evaluate.baselines.mo3dgan import farthest_point_sampling, select_landmarks
-from animateme.evaluate.data import EvalData
+from animateme.data.prepare import PreparedDataset
 from animateme.evaluate.toy import toy_eval_data
 
 
@@ -37,13 +37,13 @@ def test_mean_is_exact_with_one_training_animation_per_class(data):
     # training = the first animation of each class; test = exact copies of them for another subject
     train = np.array([np.flatnonzero(data.label == c)[0] for c in range(3)])
     test = np.arange(3) + data.label.size
-    d = EvalData(deformations=np.concatenate([data.deformations, data.deformations[train]]),
-                 label=np.concatenate([data.label, data.label[train]]),
-                 subject=np.concatenate([data.subject, np.full(3, 99)]),
-                 neutral=np.concatenate([data.neutral, data.neutral[train] + 0.01]),
-                 progression=np.concatenate([data.progression, data.progression[train]]),
-                 extremeness=np.concatenate([data.extremeness, data.extremeness[train]]),
-                 classes=data.classes, train_indices=train, test_indices=test)
+    d = PreparedDataset.from_arrays(deformations=np.concatenate([data.deformations, data.deformations[train]]),
+                                    label=np.concatenate([data.label, data.label[train]]),
+                                    subject=np.concatenate([data.subject, np.full(3, 99)]),
+                                    neutral=np.concatenate([data.neutral, data.neutral[train] + 0.01]),
+                                    progression=np.concatenate([data.progression, data.progression[train]]),
+                                    extremeness=np.concatenate([data.extremeness, data.extremeness[train]]),
+                                    classes=data.classes, train_indices=train, test_indices=test)
     m = fit_mean(d)
     for a in test:
         g = m.generate(d.neutral[a], d.label[a], d.progression[a], 1.0, 2, 0)
@@ -134,7 +134,7 @@ def test_cli_baseline_train_lstm(data, tmp_path):
     from animateme.cli import app
 
     prepared = tmp_path / "toy.npz"
-    data.to_prepared().save(prepared)
+    data.save(prepared)
     r = CliRunner().invoke(app, ["baseline", "train", "lstm", "--data", str(prepared), "--out", str(tmp_path / "l"),
                                  "--steps", "3"])
     assert r.exit_code == 0, r.output

@@ -216,7 +216,7 @@ def test_cli_evaluate_and_baseline_train(data, tmp_path):
     from animateme.cli import app
 
     prepared = tmp_path / "toy.npz"
-    data.to_prepared().save(prepared)
+    data.save(prepared)
     runner = CliRunner()
     r = runner.invoke(app, ["baseline", "train", "mean", "--data", str(prepared), "--out", str(tmp_path / "mean")])
     assert r.exit_code == 0, r.output
@@ -275,7 +275,7 @@ def test_ours_end_to_end_with_a_tiny_checkpoint(data, clf, tmp_path):
     cfg = TrainConfig(steps=10, batch_size=8, log_every=10, threads=1,
                       model=DenoiserConfig(channels=(8, 8, 8), encoder_convs=(1, 1, 1), decoder_convs=(1, 1, 1),
                                            signal_dim=3, identity_encoder=False))
-    ckpt = train(data.to_prepared(), tmp_path / "run", cfg, progress=False)
+    ckpt = train(data, tmp_path / "run", cfg, progress=False)
     one = generate(data.neutral[0], data.classes[0], 1.0, frames=data.num_frames, samples=1, sampler="ddim",
                    steps=2, checkpoint=ckpt)
     assert one.animations.shape == (1, data.num_frames, data.num_vertices, 3)

@@ -129,7 +129,7 @@ def _evaluation(tmp: Path) -> dict:
                       model=DenoiserConfig(channels=(8, 8, 8), encoder_convs=(1, 1, 1), decoder_convs=(1, 1, 1),
                                            signal_dim=3, identity_encoder=False, neutral_input=True,
                                            diffusion_steps=50))
-    ckpt = train(data.to_prepared(), tmp / "erun", cfg, progress=False)
+    ckpt = train(data, tmp / "erun", cfg, progress=False)
     res = evaluate(data, tmp / "rep", ckpt=ckpt, methods="ours-extreme,ours-varying,lstm,mean", samples=2,
                    sampler="ddim", steps=3, classifier_config=ClassifierConfig(pca_dim=8, hidden=16, fc_hidden=16,
                                                                                steps=30, seed=0),

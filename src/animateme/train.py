@@ -219,6 +219,8 @@ def _load_data(data):
         from .data.prepare import PreparedDataset
 
         return PreparedDataset.load(data)
+    if getattr(data, "template", None) is None:
+        raise AnimateMeError("data.template: expected a dataset with a mesh template to train on, found none")
     return data
 
 

@@ -525,11 +525,10 @@ _REQUIRED_KEYS = ("format", "format_version", "config_json", "stats_json") + _AR
 
 
 class AnimationArrays:
-    """What every dataset type of the package shares (:class:`PreparedDataset` for training and
-    the texture / baseline loaders, ``evaluate.data.EvalData`` for evaluation): sizes, names and
-    the expression signal, computed from the fields ``deformations`` [A,K,N,3], ``neutral``
-    [A,N,3], ``progression`` [A,K], ``extremeness`` [A], ``label`` [A], ``subject`` [A],
-    ``classes`` and ``subjects``."""
+    """Sizes, names and the expression signal of :class:`PreparedDataset` (the one dataset type of
+    training, evaluation, the baselines and the textures), computed from the fields
+    ``deformations`` [A,K,N,3], ``neutral`` [A,N,3], ``progression`` [A,K], ``extremeness`` [A],
+    ``label`` [A], ``subject`` [A], ``classes`` and ``subjects``."""
 
     @property
     def num_animations(self) -> int:
@@ -567,16 +566,24 @@ class AnimationArrays:
 
 @dataclass(eq=False)
 class PreparedDataset(AnimationArrays):
-    """Prepared animations, A of them, each K frames of N vertices (metres).
+    """Prepared animations, A of them, each K frames of N vertices (metres): the one dataset type
+    of training, evaluation, the baselines and the textures.
 
-    template: :class:`animateme.mesh.template.Template` (spirals, D/U hierarchy).
+    template: :class:`animateme.mesh.template.Template` (spirals, D/U hierarchy), or None for
+    arrays without one (``faces`` then; training, saving and the spiral baselines need it).
     classes [M] / subjects [S]: names; ``label`` int64 [A] indexes ``classes``,
     ``subject`` int64 [A] indexes ``subjects``.
     neutral float32 [A,N,3]; deformations float32 [A,K,N,3] (d_k = x_k - x_0);
     progression float32 [A,K] in [0,1] (p_0 = 0, apex 1); extremeness float32 [A] (max 1 per
-    class, over the training animations); is_test bool [A]; config: :class:`PrepareConfig`; stats: dict.
+    class, over the training animations); is_test bool [A]; config: :class:`PrepareConfig`
+    (default: one for K frames); stats: dict.
     apex_frame int64 [A] / source_frames int64 [A]: apex index and length of the source sequence;
     apex_magnitude float32 [A]: mean vertex displacement of the apex frame (metres).
+    landmarks int64 [L] or None: landmark vertex indices (the MO3DGAN baseline's; None = its own
+    choice). faces int64 [F,3]: the template's (given where there is no template).
+    index_sets: None (``train_indices`` / ``test_indices`` follow ``is_test``) or explicit
+    (train int64 [*], test int64 [*]) sets, which may overlap or leave animations out:
+    :meth:`view` / :meth:`from_arrays` set them (e.g. the report's training-subject view).
     """
 
     template: Any
@@ -589,14 +596,19 @@ class PreparedDataset(AnimationArrays):
     label: np.ndarray
     subject: np.ndarray
     is_test: np.ndarray
-    config: PrepareConfig
+    config: PrepareConfig | None = None
     stats: dict = field(default_factory=dict)
     apex_frame: np.ndarray | None = None
     source_frames: np.ndarray | None = None
     apex_magnitude: np.ndarray | None = None
+    landmarks: np.ndarray | None = None
+    faces: np.ndarray | None = None
+    index_sets: tuple | None = None
 
     def __post_init__(self) -> None:
         a = self.neutral.shape[0]
+        if self.config is None:
+            self.config = PrepareConfig(frames=max(2, int(self.deformations.shape[1])))
         if self.apex_frame is None:
             self.apex_frame = np.full(a, -1, dtype=np.int64)
         if self.source_frames is None:
@@ -604,27 +616,107 @@ class PreparedDataset(AnimationArrays):
         if self.apex_magnitude is None:
             self.apex_magnitude = np.mean(
                 np.linalg.norm(self.deformations[:, -1], axis=-1), axis=-1).astype(np.float32)
+        if self.faces is None and self.template is not None:
+            self.faces = self.template.faces
+        if self.faces is not None:
+            self.faces = np.asarray(self.faces, dtype=np.int64)
+        if self.landmarks is None:
+            self.landmarks = _dataset_landmarks(self.template, self.stats)
+        if self.landmarks is not None:
+            self.landmarks = np.asarray(self.landmarks, dtype=np.int64).reshape(-1)
+        if self.index_sets is not None:
+            sets = tuple(np.asarray(i, dtype=np.int64).reshape(-1) for i in self.index_sets)
+            for name, idx in zip(("train_indices", "test_indices"), sets):
+                if idx.size and (idx.min() < 0 or idx.max() >= a):
+                    raise AnimateMeError(f"{name}: expected indices in [0, {a}), found [{idx.min()}, {idx.max()}]")
+            self.index_sets = sets
+
+    @classmethod
+    def from_arrays(cls, deformations, label, subject, neutral, progression, extremeness, classes,
+                    train_indices, test_indices, subjects=(), faces=None, template=None,
+                    landmarks=None) -> "PreparedDataset":
+        """A dataset from plain arrays (what ``evaluate.data.EvalData`` took): deformations
+        [A,K,N,3] metres, label [A], subject [A], neutral [A,N,3], progression [A,K], extremeness
+        [A], classes, train / test indices (given sets, which may overlap), subject names
+        (default "0", "1", ...), faces or a template, landmarks. Arrays are cast to the
+        dataset's dtypes and checked (one AnimateMeError naming the field)."""
+        deformations = np.asarray(deformations, dtype=np.float32)
+        if deformations.ndim != 4 or deformations.shape[-1] != 3:
+            raise AnimateMeError(f"deformations: expected [A,K,N,3], found shape {list(deformations.shape)}")
+        a, k, n, _ = deformations.shape
+        label = np.asarray(label, dtype=np.int64).reshape(-1)
+        subject = np.asarray(subject, dtype=np.int64).reshape(-1)
+        neutral = np.asarray(neutral, dtype=np.float32)
+        progression = np.asarray(progression, dtype=np.float32)
+        extremeness = np.asarray(extremeness, dtype=np.float32).reshape(-1)
+        classes = [str(c) for c in classes]
+        subjects = [str(s) for s in subjects] or [str(s) for s in range(int(subject.max(initial=-1)) + 1)]
+        for name, arr, shape in (("label", label, (a,)), ("subject", subject, (a,)), ("neutral", neutral, (a, n, 3)),
+                                 ("progression", progression, (a, k)), ("extremeness", extremeness, (a,))):
+            if arr.shape != shape:
+                raise AnimateMeError(f"{name}: expected shape {list(shape)}, found {list(arr.shape)}")
+        if a and (label.min() < 0 or label.max() >= len(classes)):
+            raise AnimateMeError(f"label: expected values in [0, {len(classes)}), found [{label.min()}, {label.max()}]")
+        if a and (subject.min() < 0 or subject.max() >= len(subjects)):
+            raise AnimateMeError(f"subject: expected values in [0, {len(subjects)}), "
+                                 f"found [{subject.min()}, {subject.max()}]")
+        train = np.asarray(train_indices, dtype=np.int64).reshape(-1)
+        test = np.asarray(test_indices, dtype=np.int64).reshape(-1)
+        for name, idx in (("train_indices", train), ("test_indices", test)):
+            if idx.size and (idx.min() < 0 or idx.max() >= a):
+                raise AnimateMeError(f"{name}: expected indices in [0, {a}), found [{idx.min()}, {idx.max()}]")
+        is_test = np.zeros(a, bool)
+        is_test[test] = True
+        partition = (np.array_equal(train, np.flatnonzero(~is_test))
+                     and np.array_equal(test, np.flatnonzero(is_test)))
+        if template is not None and int(np.asarray(template.vertices).shape[0]) != n:
+            raise AnimateMeError(f"template: expected {n} vertices, found {np.asarray(template.vertices).shape[0]}")
+        return cls(template=template, classes=classes, subjects=subjects, neutral=neutral,
+                   deformations=deformations, progression=progression, extremeness=extremeness, label=label,
+                   subject=subject, is_test=is_test, faces=faces, landmarks=landmarks,
+                   index_sets=None if partition else (train, test))
+
+    def view(self, train_indices=None, test_indices=None) -> "PreparedDataset":
+        """The same arrays (not copied) with other index sets: ``train_indices`` / ``test_indices``
+        (int [*], None = this dataset's), e.g. the report's held-out protocol run on training
+        subjects. The result is a PreparedDataset; ``is_test`` (the file's split) is kept."""
+        from dataclasses import replace
+
+        train = self.train_indices if train_indices is None else train_indices
+        test = self.test_indices if test_indices is None else test_indices
+        return replace(self, index_sets=(train, test))
 
     # -- views (sizes, names, the signal: AnimationArrays)
     @property
     def train_indices(self) -> np.ndarray:
-        """int64 [A_train]: animations of training subjects."""
+        """int64 [A_train]: animations of training subjects (or the view's training set)."""
+        if self.index_sets is not None:
+            return self.index_sets[0]
         return np.flatnonzero(~self.is_test).astype(np.int64)
 
     @property
     def test_indices(self) -> np.ndarray:
-        """int64 [A_test]: animations of held-out subjects."""
+        """int64 [A_test]: animations of held-out subjects (or the view's test set)."""
+        if self.index_sets is not None:
+            return self.index_sets[1]
         return np.flatnonzero(self.is_test).astype(np.int64)
 
     @property
     def train_subjects(self) -> list[str]:
-        return sorted({self.subjects[i] for i in self.subject[~self.is_test]},
+        return sorted({self.subjects[i] for i in self.subject[self.train_indices]},
                       key=self.subjects.index)
 
     @property
     def test_subjects(self) -> list[str]:
-        return sorted({self.subjects[i] for i in self.subject[self.is_test]},
+        return sorted({self.subjects[i] for i in self.subject[self.test_indices]},
                       key=self.subjects.index)
+
+    def signal_for(self, label: int, progression, intensity: float) -> np.ndarray:
+        """float32 [K,M]: the expression signal of one requested animation of class ``label``
+        (``expression.class_signal``)."""
+        from ..expression import class_signal
+
+        return class_signal(label, progression, intensity, self.num_classes)
 
     # -- persistence
     @staticmethod
@@ -638,9 +730,16 @@ class PreparedDataset(AnimationArrays):
                 "config": self.config.to_dict(), "stats": self.stats}
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write one .npz (no pickled objects) and ``<path>.json`` (config + stats). Atomic."""
+        """Write one .npz (no pickled objects) and ``<path>.json`` (config + stats). Atomic.
+        The landmarks and a view's index sets are kept (optional keys)."""
         path = Path(path)
+        if self.template is None:
+            raise AnimateMeError(f"{path}: expected a dataset with a mesh template to save, found none")
         arrays: dict[str, np.ndarray] = dict(self.template.to_arrays(prefix="template/"))
+        if self.landmarks is not None:
+            arrays["landmarks"] = np.asarray(self.landmarks, dtype=np.int64)
+        if self.index_sets is not None:
+            arrays["train_indices"], arrays["test_indices"] = (np.asarray(i, dtype=np.int64) for i in self.index_sets)
         arrays.update(
             format=np.array(FORMAT_NAME),
             format_version=np.array(FORMAT_VERSION, dtype=np.int64),
@@ -716,9 +815,46 @@ class PreparedDataset(AnimationArrays):
             label=data["label"], subject=data["subject"], is_test=data["is_test"],
             config=config, stats=stats, apex_frame=data["apex_frame"],
             source_frames=data["source_frames"], apex_magnitude=data["apex_magnitude"],
+            landmarks=data.get("landmarks"),
+            index_sets=(data["train_indices"], data["test_indices"]) if "train_indices" in data else None,
         )
         _validate(ds, str(path))
         return ds
+
+
+def as_dataset(obj: Any) -> PreparedDataset:
+    """A :class:`PreparedDataset` from a PreparedDataset (returned as is), a path to a prepared
+    file, or any object with its array fields (``deformations``, ``label``, ``subject``,
+    ``neutral``, ``progression``, ``extremeness``, ``classes``, ``train_indices``,
+    ``test_indices``; optional ``subjects``, ``template`` / ``faces``, ``landmarks``)."""
+    if isinstance(obj, PreparedDataset):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        return PreparedDataset.load(obj)
+    template = getattr(obj, "template", None)
+    try:
+        return PreparedDataset.from_arrays(
+            deformations=obj.deformations, label=obj.label, subject=obj.subject, neutral=obj.neutral,
+            progression=obj.progression, extremeness=obj.extremeness, classes=list(obj.classes),
+            train_indices=obj.train_indices, test_indices=obj.test_indices,
+            subjects=list(getattr(obj, "subjects", []) or []),
+            faces=getattr(template, "faces", None) if template is not None else getattr(obj, "faces", None),
+            template=template,
+            landmarks=getattr(obj, "landmarks", None))
+    except AttributeError as exc:
+        raise AnimateMeError(f"data: expected a PreparedDataset, found {type(obj).__name__} ({exc})") from None
+
+
+def _dataset_landmarks(template: Any, stats: Any) -> Any:
+    """Landmark vertex indices a dataset carries (the template's ``landmarks`` attribute or
+    config entry, or ``stats["landmarks"]``), else None (the MO3DGAN baseline then picks its own)."""
+    lm = getattr(template, "landmarks", None) if template is not None else None
+    if lm is None and template is not None:
+        cfg = getattr(template, "config", None) or {}
+        lm = cfg.get("landmarks") if isinstance(cfg, dict) else None
+    if lm is None and isinstance(stats, dict):
+        lm = stats.get("landmarks")
+    return lm
 
 
 def _validate(ds: PreparedDataset, source: str) -> None:
@@ -747,6 +883,9 @@ def _validate(ds: PreparedDataset, source: str) -> None:
              f"indices < {len(ds.subjects)} subjects", (ds.subject.min(), ds.subject.max()))
     tn = int(np.asarray(ds.template.vertices).shape[0])
     need(tn == n, "template", f"{n} vertices", tn)
+    if ds.landmarks is not None and ds.landmarks.size:
+        need(0 <= ds.landmarks.min() and ds.landmarks.max() < n, "landmarks", f"vertex indices < {n}",
+             (ds.landmarks.min(), ds.landmarks.max()))
 
 
 def _str_array(names: Sequence[str]) -> np.ndarray:

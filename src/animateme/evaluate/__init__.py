@@ -9,7 +9,7 @@
 """
 from __future__ import annotations
 
-from .data import EvalData, as_eval_data  # noqa: F401
+from .data import EvalData, as_eval_data  # noqa: F401  (deprecated names; the type is data.prepare.PreparedDataset)
 
 
 def evaluate(*args, **kwargs):

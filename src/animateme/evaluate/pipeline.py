@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import AnimateMeError
 from .classifier import ClassifierConfig, load_classifier, save_classifier, train_classifier
-from .data import as_eval_data
+from ..data.prepare import as_dataset
 from .methods import METHOD_NAMES, Method, from_baseline, ours_method
 from .report import write_report
 from .run import run_evaluation
@@ -66,7 +66,7 @@ def _training_gap(data, methods, clf, samples, seed, max_items, results) -> dict
     keep = [m for m in methods if m.key.startswith("ours") or m.key == "mean"]
     if not keep or items.size == 0:
         return None
-    view = dc_replace(data, test_indices=items)
+    view = data.view(test_indices=items)
     res, _ = run_evaluation(view, keep, clf, samples=samples, seed=seed, max_items=max_items)
     held = {r["key"]: r for r in results["rows"]}
     out = {"subjects": [data.subjects[s] for s in train_subj], "animations": int(res["dataset"]["test_animations"]),
@@ -119,7 +119,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
              **options) -> dict:
     """Run the full evaluation and write ``out/report.{md,json}``, figures and the classifier.
 
-    data: PreparedDataset, EvalData or path. ckpt / local_ckpt: "ours" checkpoints (global /
+    data: a PreparedDataset or a path to one. ckpt / local_ckpt: "ours" checkpoints (global /
     ``--scaling local``). methods: keys (default all). baseline_ckpts: {kind: path}; missing
     baselines are trained into ``out/baselines/<kind>`` when ``train_baselines`` (``baseline_steps``
     per stage), else their rows are skipped with a note — except ``mean``, which is fitted on the
@@ -156,7 +156,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
 
     resolve_device(device)
     check_output_location(out, "--out", folder=True)
-    data = as_eval_data(data)
+    data = as_dataset(data)
     out = Path(out)
     keys = parse_methods(methods)
     bck = parse_baseline_ckpts(baseline_ckpts)

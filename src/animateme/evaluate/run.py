@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import AnimateMeError
 from . import metrics as M
-from .data import EvalData, as_eval_data
+from ..data.prepare import PreparedDataset, as_dataset
 from .methods import Method
 
 __all__ = ["run_evaluation", "heatmap_items"]
@@ -38,7 +38,7 @@ PAPER_COMA = {  # Table 1 of the paper (CoMA): accuracy %, specificity mm
 }
 
 
-def heatmap_items(data: EvalData, test: np.ndarray, count: int = 3) -> list[int]:
+def heatmap_items(data: PreparedDataset, test: np.ndarray, count: int = 3) -> list[int]:
     """Up to ``count`` test animations of distinct classes (first of each class, in class order)."""
     out, seen = [], set()
     for a in sorted(test.tolist(), key=lambda i: (data.label[i], i)):
@@ -71,7 +71,7 @@ def paired_ratio(num, den, n: int = BOOTSTRAP, seed: int = 0) -> dict | None:
     return {"ratio": float(a.mean() / b.mean()), "ci95": [float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))]}
 
 
-def training_mean_signal(data: EvalData) -> tuple[np.ndarray, np.ndarray]:
+def training_mean_signal(data: PreparedDataset) -> tuple[np.ndarray, np.ndarray]:
     """Per class the training animations' mean progression float32 [C,K] and mean extremeness [C]."""
     tr = data.train_indices
     c, k = data.num_classes, data.num_frames
@@ -122,7 +122,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
     ``arrays`` holds figure data: per key ``final_vertex_mm`` [N] (mean over test items),
     ``examples_mm`` [E,N] for ``heatmap_items``, plus ``example_items`` and ``example_meshes`` [E,N,3].
     """
-    data = as_eval_data(data)
+    data = as_dataset(data)
     test = data.test_indices
     if max_items is not None:
         test = test[: int(max_items)]

@@ -1,21 +1,21 @@
 """A tiny synthetic evaluation dataset: a public helper for tests, benchmarks and trying the
 evaluation without data (like scikit-learn's ``make_*`` generators), not used by the pipeline.
 
-``toy_eval_data()`` -> :class:`animateme.evaluate.data.EvalData` of a grid "face" with three
-expressions (moved out of ``evaluate/data.py``, issue #14).
+``toy_eval_data()`` -> :class:`animateme.data.prepare.PreparedDataset` of a grid "face" with
+three expressions (moved out of ``evaluate/data.py``, issue #14).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .data import EvalData
+from ..data.prepare import PreparedDataset
 
 __all__ = ["toy_eval_data"]
 
 
 def toy_eval_data(subjects: int = 6, test_subjects: int = 2, frames: int = 10, nx: int = 10, ny: int = 10,
                   reps: int = 2, noise: float = 2e-4, seed: int = 0, with_template: bool = True,
-                  factors=(2, 2)) -> EvalData:
+                  factors=(2, 2)) -> PreparedDataset:
     """A tiny, fast dataset for tests and benchmarks: a ``nx*ny``-vertex grid "face" (0.15 m wide)
     and 3 expressions with distinct deformation patterns — "open" (lower part moves down),
     "brows" (upper part moves up), "smile" (lower corners move out and up).
@@ -74,8 +74,8 @@ def toy_eval_data(subjects: int = 6, test_subjects: int = 2, frames: int = 10, n
         from ..mesh.template import Template
 
         template = Template.build(grid, faces, factors=factors)
-    return EvalData(deformations=np.asarray(deform, np.float32), label=label, subject=subj,
-                    neutral=np.asarray(neutral, np.float32), progression=np.asarray(prog, np.float32),
-                    extremeness=ext.astype(np.float32), classes=classes,
-                    train_indices=np.flatnonzero(~is_test), test_indices=np.flatnonzero(is_test),
-                    subjects=[f"S{s}" for s in range(subjects)], faces=faces, template=template)
+    return PreparedDataset.from_arrays(deformations=np.asarray(deform, np.float32), label=label, subject=subj,
+                                       neutral=np.asarray(neutral, np.float32), progression=np.asarray(prog, np.float32),
+                                       extremeness=ext.astype(np.float32), classes=classes,
+                                       train_indices=np.flatnonzero(~is_test), test_indices=np.flatnonzero(is_test),
+                                       subjects=[f"S{s}" for s in range(subjects)], faces=faces, template=template)

@@ -50,13 +50,13 @@ def make_config(kind: str, steps: int | None = None, seed: int = 0, **overrides)
 
 def train_baseline(kind: str, data, out_dir, steps: int | None = None, seed: int = 0, device=None,
                    progress=None, config=None, **kwargs) -> Path:
-    """Train baseline ``kind`` on ``data`` (PreparedDataset, EvalData or path) and write
+    """Train baseline ``kind`` on ``data`` (a PreparedDataset or a path to one) and write
     ``out_dir/baseline.pt`` + ``out_dir/baseline.json``. Returns the checkpoint path."""
-    from ..data import as_eval_data
+    from ...data.prepare import as_dataset
 
     if kind not in KINDS:
         raise AnimateMeError(f"baseline: expected one of {', '.join(KINDS)}, found {kind!r}")
-    data = as_eval_data(data)
+    data = as_dataset(data)
     cfg = config if config is not None else make_config(kind, steps, seed)
     trainer = {"lstm": train_lstm, "mo3dgan": train_mo3dgan, "mean": fit_mean}[kind]
     model = trainer(data, cfg, device=device, progress=progress, **kwargs)

@@ -20,7 +20,7 @@ from torch import nn
 from ...errors import AnimateMeError
 from ...expression import class_signal
 from ...utils import from_known_fields, resolve_device
-from ..data import EvalData, as_eval_data
+from ...data.prepare import PreparedDataset, as_dataset
 from .common import (Baseline, SpiralDecoder, SpiralEncoder, blob_array, check_template, module_state,
                      rng, save_blob, template_from_blob)
 
@@ -114,7 +114,7 @@ class LSTMBaseline(Baseline):
 
 def train_lstm(data, config: LSTMConfig | None = None, device=None, progress=None) -> LSTMBaseline:
     """Train the LSTM baseline on ``data.train_indices``. ``progress(stage, step, total)``."""
-    data: EvalData = as_eval_data(data)
+    data: PreparedDataset = as_dataset(data)
     config = config or LSTMConfig()
     template = check_template(data.template, "lstm")
     if template.vertices.shape[0] != data.num_vertices:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import AnimateMeError
-from ..data import EvalData, as_eval_data
+from ...data.prepare import PreparedDataset, as_dataset
 from .common import Baseline, blob_array, save_blob
 
 __all__ = ["MeanBaseline", "fit_mean"]
@@ -54,7 +54,7 @@ class MeanBaseline(Baseline):
 
 def fit_mean(data, config=None, device=None, progress=None) -> MeanBaseline:
     """Per-class mean of the training deformations."""
-    data: EvalData = as_eval_data(data)
+    data: PreparedDataset = as_dataset(data)
     c = data.num_classes
     k, n = data.num_frames, data.num_vertices
     sums = np.zeros((c, k, n, 3), np.float64)

@@ -23,7 +23,7 @@ from torch import nn
 
 from ...errors import AnimateMeError
 from ...utils import from_known_fields, resolve_device
-from ..data import EvalData, as_eval_data
+from ...data.prepare import PreparedDataset, as_dataset
 from .common import (Baseline, SpiralDecoder, blob_array, check_template, module_state, rng, save_blob,
                      template_from_blob)
 
@@ -68,7 +68,7 @@ def farthest_point_sampling(points: np.ndarray, count: int, start: int = 0) -> n
     return np.asarray(chosen, dtype=np.int64)
 
 
-def select_landmarks(data: EvalData, count: int = 68, landmarks=None) -> tuple[np.ndarray, str]:
+def select_landmarks(data: PreparedDataset, count: int = 68, landmarks=None) -> tuple[np.ndarray, str]:
     """(indices int64 [L], source) — user-supplied, the data's own, or motion-aware FPS."""
     n = data.num_vertices
     for src, lm in (("user", landmarks), ("dataset", data.landmarks)):
@@ -230,7 +230,7 @@ def train_mo3dgan(data, config: MO3DGANConfig | None = None, device=None, progre
                   landmarks=None) -> MO3DGANBaseline:
     """Train the WGAN-GP and the sparse-to-dense decoder on ``data.train_indices``.
     ``progress(stage, step, total)``; ``landmarks``: optional user vertex indices."""
-    data: EvalData = as_eval_data(data)
+    data: PreparedDataset = as_dataset(data)
     config = config or MO3DGANConfig()
     template = check_template(data.template, "mo3dgan")
     idx = data.train_indices
