@@ -76,3 +76,49 @@ def test_evaluation_names_are_the_one_type(data, tmp_path):
     assert isinstance(load_eval_data(p), PreparedDataset) and isinstance(as_dataset(str(p)), PreparedDataset)
     with pytest.raises(AnimateMeError, match="expected a PreparedDataset, found int"):
         as_dataset(3)
+
+
+def test_fill_frame_gaps_fills_any_trailing_shape():
+    from animateme.data.prepare import fill_frame_gaps
+
+    t = np.arange(3, dtype=np.float32)[:, None, None, None] * np.ones((3, 2, 2, 3), np.float32) * 10
+    out = fill_frame_gaps(t, np.array([1, 2, 4]))           # frame 3 missing: halfway between 2 and 4
+    assert out.shape == (4, 2, 2, 3) and np.allclose(out[:, 0, 0, 0], [0, 10, 15, 20])
+
+
+def test_texture_data_is_the_geometry_preparation_plus_textures(tmp_path):
+    """load_texture_data = prepare_dataset's split, progression, extremeness and signal; the textures
+    are sampled at the source times of the geometry's K frames (each frame's texture encodes its
+    frame number, so the texture of frame k must read back its time)."""
+    from PIL import Image
+
+    from animateme.data.coma import read_dataset
+    from animateme.data.prepare import PrepareConfig, prepare_dataset
+    from animateme.data.synthetic import synthesize_dataset
+    from animateme.texture.train import TextureTrainConfig, load_texture_data
+
+    root = tmp_path / "ds"
+    synthesize_dataset(root, subjects=3, vertices=300, expressions=["eyebrow", "mouth_open"], frames=14,
+                       head_motion=False)
+    raw = read_dataset(root, cache=False)
+    for seq in raw.sequences:
+        for j, p in enumerate(seq.frame_paths):
+            Image.fromarray(np.full((8, 8, 3), 10 * j, np.uint8)).save((root / p).with_suffix(".png"))
+    cfg = TextureTrainConfig(size=8, frames=5, scaling="global")
+    td = load_texture_data(root, cfg, raw=raw)
+    times = []
+    geo = prepare_dataset(raw, PrepareConfig(frames=5, seed=cfg.seed, test_fraction=cfg.test_fraction),
+                          template=False, on_sequence=lambda seq, ps: times.append(ps.times))
+    assert td.dataset.template is None and np.array_equal(td.faces, raw.faces)
+    for name in ("progression", "extremeness", "is_test", "label", "neutral"):
+        assert np.array_equal(getattr(td.dataset, name), getattr(geo, name)), name
+    assert td.names == geo.names and td.test_indices.tolist() == geo.test_indices.tolist()
+    assert np.array_equal(td.signal, geo.expression_signal("global"))
+    assert np.array_equal(td.label, np.eye(2, dtype=np.float32)[geo.label])
+    # extremeness against the training animations only: each class's training maximum is exactly 1
+    for c in range(2):
+        assert td.extremeness[(geo.label == c) & ~geo.is_test].max() == 1.0
+    # textures at the geometry's frames (the default "distinct" resampling: not the uniform grid)
+    times = np.stack(times)
+    assert np.abs(td.textures[..., 0, 0, 0] - np.rint(10 * times)).max() <= 1
+    assert not np.allclose(times, np.linspace(0, times[:, -1:], 5, axis=1).squeeze(-1))

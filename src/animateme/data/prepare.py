@@ -282,16 +282,17 @@ def frame_gaps(numbers: np.ndarray) -> tuple[int, int, int] | None:
 
 
 def fill_frame_gaps(frames: np.ndarray, numbers: np.ndarray) -> np.ndarray:
-    """Frames [T,N,3] at frame numbers ``numbers`` -> frames on the uniform grid of the most common
-    step from the first to the last number, linearly interpolated across gaps (float32)."""
+    """Frames [T,N,3] (or any [T,...], e.g. textures) at frame numbers ``numbers`` -> frames on the
+    uniform grid of the most common step from the first to the last number, linearly interpolated
+    across gaps (float32)."""
     n = np.asarray(numbers, np.float64)
     d = np.diff(n)
     vals, counts = np.unique(d, return_counts=True)
     step = float(vals[np.argmax(counts)])
     grid = np.arange(n[0], n[-1] + 0.5 * step, step)
     j = np.clip(np.searchsorted(n, grid, side="right") - 1, 0, len(n) - 2)
-    w = ((grid - n[j]) / (n[j + 1] - n[j])).reshape(-1, 1, 1)
     f = np.asarray(frames, np.float64)
+    w = ((grid - n[j]) / (n[j + 1] - n[j])).reshape((-1,) + (1,) * (f.ndim - 1))
     return (f[j] * (1.0 - w) + f[j + 1] * w).astype(np.float32)
 
 
@@ -925,13 +926,18 @@ def _template_vertices(neutrals: np.ndarray) -> np.ndarray:
 
 
 def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
-                    progress: Callable[[int, int, str], None] | None = None) -> PreparedDataset:
+                    progress: Callable[[int, int, str], None] | None = None, *, template: bool = True,
+                    on_sequence: Callable[[Any, PreparedSequence], None] | None = None) -> PreparedDataset:
     """Turn a :class:`animateme.data.coma.RawDataset` (``faces`` int64 [F,3], ``sequences`` of
     RawSequence(subject, expression, frames [T,N,3] metres)) into a :class:`PreparedDataset`.
 
     ``progress(i, n, name)`` is called after each sequence. Degenerate sequences are skipped with
     a ``UserWarning`` naming them (listed in ``stats["skipped"]``) unless
-    ``config.on_degenerate == "error"``.
+    ``config.on_degenerate == "error"``. ``template=False`` skips the mesh hierarchy (the dataset
+    then has ``faces`` and no template: the texture loader's case). ``on_sequence(seq, prepared)``
+    is called for every kept sequence, in the dataset's order, with its
+    :class:`PreparedSequence` (apex, source ``times`` of the K frames; its arrays are already
+    moved into the dataset): what the texture loader needs to sample textures at the same frames.
     """
     config = config or PrepareConfig()
     config.validate()
@@ -994,6 +1000,8 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
         prog[j] = ps.progression
         ps.neutral = ps.deformations = None  # copied into the stacked arrays; free them
         kept.append((seq, ps))
+        if on_sequence is not None:
+            on_sequence(seq, ps)
         rot_all.append(ps.rotation_deg[1:])
         trans_all.append(ps.translation_m[1:])
         corr_all.append(ps.correction_m[1:])
@@ -1022,10 +1030,13 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     from ..mesh.template import Template
 
     t_tpl = time.perf_counter()
-    template_vertices = _template_vertices(neutral[train_idx])
-    template = Template.build(template_vertices, faces, factors=tuple(config.hierarchy_factors),
-                              spiral_length=int(config.spiral_length),
-                              dilation=int(config.spiral_dilation))
+    build = bool(template)
+    template = None
+    if build:
+        template = Template.build(_template_vertices(neutral[train_idx]), faces,
+                                  factors=tuple(config.hierarchy_factors),
+                                  spiral_length=int(config.spiral_length),
+                                  dilation=int(config.spiral_dilation))
     template_s = time.perf_counter() - t_tpl
 
     def summary(values: list[np.ndarray], scale: float) -> dict:
@@ -1068,11 +1079,11 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
                         else "apex mean-vertex displacement") + " / max over the training animations of the class",
         "class_apex_max_mm": {c: float(apex_mag[label == i].max() * 1e3)
                               for i, c in enumerate(classes)},
-        "template": {"source": f"mean neutral of {train_idx.size} train animations "
-                               "(each rigidly aligned to the first)",
-                     "levels": [int(np.asarray(v).shape[0]) for v in
-                                getattr(template, "level_vertices", [])],
-                     "build_s": round(template_s, 3)},
+        "template": ({"source": f"mean neutral of {train_idx.size} train animations "
+                                "(each rigidly aligned to the first)",
+                      "levels": [int(np.asarray(v).shape[0]) for v in
+                                 getattr(template, "level_vertices", [])],
+                      "build_s": round(template_s, 3)} if build else None),
         "per_animation": [
             {"sequence": f"{s.subject}/{s.expression}", "source_frames": ps.source_frames,
              "apex_frame": ps.apex_frame, "apex_mm": round(ps.apex_magnitude * 1e3, 4),
@@ -1086,7 +1097,7 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
         template=template, classes=classes, subjects=subjects, neutral=neutral,
         deformations=deform, progression=prog, extremeness=extremeness, label=label,
         subject=subject, is_test=is_test, config=config, stats=stats, apex_frame=apex_frames,
-        source_frames=src_frames, apex_magnitude=apex_mag.astype(np.float32),
+        source_frames=src_frames, apex_magnitude=apex_mag.astype(np.float32), faces=None if build else faces,
     )
 
 

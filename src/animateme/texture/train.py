@@ -21,7 +21,6 @@ from __future__ import annotations
 import copy
 import json
 import time
-import warnings
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
@@ -31,7 +30,6 @@ import torch
 
 from ..errors import AnimateMeError
 from ..optim import ema_decay, ema_update_, warmup_lr
-from ..expression import dataset_signal, ordered_classes
 from ..utils import dumps_json, from_known_fields, renamed
 
 __all__ = ["TextureTrainConfig", "TextureData", "load_texture_data", "train_texture", "train_denoiser"]
@@ -166,43 +164,80 @@ class TextureTrainConfig:
 
 @dataclass
 class TextureData:
-    """Prepared texture animations.
+    """A textured dataset: the geometry preparation of its sequences plus their textures.
 
-    textures uint8 [A,K,H,W,3] (frame 0 = the neutral texture); signal float32 [A,K,M];
-    label float32 [A,M] (one-hot); progression float32 [A,K]; extremeness float32 [A];
-    is_test bool [A]; names ["subject/expression"]; classes; subjects; neutral float32 [A,N,3]
-    (aligned neutral meshes); faces int64 [F,3]; layout (UVLayout); stats.
+    dataset: the :class:`~animateme.data.prepare.PreparedDataset` of the same sequences
+    (``prepare_dataset`` without the mesh hierarchy: split, progression, extremeness, aligned
+    neutral meshes, faces); textures uint8 [A,K,H,W,3] at the geometry's K frames (frame 0 = the
+    neutral texture); layout (UVLayout); scaling ("global" | "local", the signal's); stats.
+    The rest are the dataset's: signal float32 [A,K,M] (``dataset.expression_signal(scaling)``),
+    label float32 [A,M] (one-hot), progression, extremeness, is_test, names, classes, subjects,
+    neutral, faces, train / test indices.
     """
 
+    dataset: object
     textures: np.ndarray
-    signal: np.ndarray
-    label: np.ndarray
-    progression: np.ndarray
-    extremeness: np.ndarray
-    is_test: np.ndarray
-    names: list
-    classes: list
-    subjects: list
-    neutral: np.ndarray
-    faces: np.ndarray
     layout: object
+    scaling: str = "global"
     stats: dict = field(default_factory=dict)
 
-    @property
-    def train_indices(self) -> np.ndarray:
-        return np.flatnonzero(~self.is_test)
+    def __post_init__(self):
+        self.signal = self.dataset.expression_signal(self.scaling)
 
     @property
-    def test_indices(self) -> np.ndarray:
-        return np.flatnonzero(self.is_test)
+    def label(self) -> np.ndarray:
+        return np.eye(self.dataset.num_classes, dtype=np.float32)[self.dataset.label]
+
+    progression = property(lambda self: self.dataset.progression)
+    extremeness = property(lambda self: self.dataset.extremeness)
+    is_test = property(lambda self: self.dataset.is_test)
+    names = property(lambda self: self.dataset.names)
+    classes = property(lambda self: self.dataset.classes)
+    subjects = property(lambda self: self.dataset.subjects)
+    neutral = property(lambda self: self.dataset.neutral)
+    faces = property(lambda self: self.dataset.faces)
+    train_indices = property(lambda self: self.dataset.train_indices)
+    test_indices = property(lambda self: self.dataset.test_indices)
+
+
+def _sequence_textures(seq, root: Path, texture_root, size: int, apex: int) -> np.ndarray:
+    """uint8 [apex+1,H,W,3]: the textures of source frames 0..apex of ``seq`` (on the geometry's
+    frame grid: across a gap in the frame numbers, interpolated as the geometry is)."""
+    from ..data.prepare import fill_frame_gaps, frame_gaps
+    from .synth import _frame_number, read_texture_image, read_texture_sequence, texture_path_for
+
+    name = f"{seq.subject}/{seq.expression}"
+    nums = getattr(seq, "frame_numbers", None)
+    gap = nums is not None and len(nums) == len(seq.frames) and frame_gaps(nums) is not None
+    last = len(seq.frames) if gap else apex + 1       # a gap: every frame, filled like the geometry's
+    if texture_root is not None:
+        numbers = [_frame_number(Path(p).name) for p in (seq.frame_paths or [])][:last]
+        t = read_texture_sequence(Path(texture_root) / seq.subject / seq.expression, size, frame_numbers=numbers)
+    else:
+        if not seq.frame_paths:
+            raise AnimateMeError(f"{name}: expected frame files to find the textures beside, found none")
+        files = []
+        for p in seq.frame_paths[:last]:
+            f = texture_path_for(root / p)
+            if not f.exists() and texture_path_for(root / p, ".jpg").exists():
+                f = texture_path_for(root / p, ".jpg")
+            files.append(f)
+        missing = [f for f in files if not f.exists()]
+        if missing:
+            raise AnimateMeError(f"{missing[0]}: expected a texture beside the frame's mesh, found none "
+                                 "(`animateme synth-texture DATA` adds procedural ones to synthetic data)")
+        t = np.stack([read_texture_image(f, size) for f in files])
+    if gap:
+        t = np.clip(np.rint(fill_frame_gaps(t, nums)), 0, 255).astype(np.uint8)[: apex + 1]
+    return t
 
 
 def load_texture_data(data_root, config: TextureTrainConfig | None = None, texture_root=None, raw=None,
                       progress: Callable[[int, int, str], None] | None = None) -> TextureData:
-    """Read a textured CoMA-layout dataset and prepare it like the geometry (see module doc)."""
-    from ..data.prepare import PrepareConfig, DegenerateSequence, class_extremeness, prepare_sequence, \
-        resample_linear, split_subjects
-    from .synth import read_texture_image, texture_path_for, read_texture_sequence, _frame_number
+    """Read a textured CoMA-layout dataset and prepare it with the geometry's
+    :func:`~animateme.data.prepare.prepare_dataset` (see the module doc); each animation's
+    textures are sampled at the source times of its K geometry frames."""
+    from ..data.prepare import PrepareConfig, prepare_dataset, resample_at
     from .uv import layout_for_mesh
 
     config = config or TextureTrainConfig()
@@ -216,66 +251,25 @@ def load_texture_data(data_root, config: TextureTrainConfig | None = None, textu
     pcfg = PrepareConfig(frames=int(config.frames), align=bool(config.align),
                          test_subjects=config.test_subjects, test_fraction=float(config.test_fraction),
                          seed=int(config.seed))
-    from ..data import EXPRESSIONS
-
-    classes = ordered_classes({s.expression for s in raw.sequences}, EXPRESSIONS)  # CoMA order, then sorted
-    subjects = sorted({s.subject for s in raw.sequences})
-    test = set(split_subjects(subjects, pcfg.test_subjects, pcfg.test_fraction, pcfg.seed))
-    K = int(config.frames)
+    kept = []
+    try:
+        ds = prepare_dataset(raw, pcfg, progress=progress, template=False,
+                             on_sequence=lambda seq, ps: kept.append((seq, int(ps.apex_frame), ps.times)))
+    except AnimateMeError as exc:
+        if "usable neutral->apex" in str(exc):
+            raise AnimateMeError(f"{root}: expected usable neutral->apex sequences, found none") from None
+        raise
     size = int(config.size)
-    tex_out, neu, prog, mags, lab, is_test, names = [], [], [], [], [], [], []
-    skipped = []
-    for i, seq in enumerate(raw.sequences):
-        name = f"{seq.subject}/{seq.expression}"
-        try:
-            ps = prepare_sequence(np.asarray(seq.frames), pcfg, name=name)
-        except DegenerateSequence as exc:
-            warnings.warn(f"skipping {exc}", UserWarning, stacklevel=2)
-            skipped.append(name)
-            continue
-        apex = int(ps.apex_frame)
-        nums = [_frame_number(Path(p).name) for p in (seq.frame_paths or [])][: apex + 1]
-        if texture_root is not None:
-            t = read_texture_sequence(Path(texture_root) / seq.subject / seq.expression, size, frame_numbers=nums)
-        else:
-            if not seq.frame_paths:
-                raise AnimateMeError(f"{name}: expected frame files to find the textures beside, found none")
-            files = []
-            for p in seq.frame_paths[: apex + 1]:
-                f = texture_path_for(root / p)
-                if not f.exists() and texture_path_for(root / p, ".jpg").exists():
-                    f = texture_path_for(root / p, ".jpg")
-                files.append(f)
-            missing = [f for f in files if not f.exists()]
-            if missing:
-                raise AnimateMeError(f"{missing[0]}: expected a texture beside the frame's mesh, found none "
-                                     "(`animateme synth-texture DATA` adds procedural ones to synthetic data)")
-            t = np.stack([read_texture_image(f, size) for f in files])
-        tex_out.append(np.clip(np.rint(resample_linear(t.astype(np.float32), K)), 0, 255).astype(np.uint8))
-        neu.append(np.asarray(ps.neutral, np.float32))
-        prog.append(np.asarray(ps.progression, np.float32))
-        mags.append(float(ps.apex_magnitude))
-        lab.append(classes.index(seq.expression))
-        is_test.append(seq.subject in test)
-        names.append(name)
-        if progress:
-            progress(i + 1, len(raw.sequences), name)
-    if not tex_out:
-        raise AnimateMeError(f"{root}: expected usable neutral->apex sequences, found none")
-    lab = np.asarray(lab, np.int64)
-    ext = class_extremeness(np.asarray(mags), lab)
-    prog = np.stack(prog)
-    onehot = np.eye(len(classes), dtype=np.float32)[lab]
-    signal = dataset_signal(lab, prog, ext, len(classes), config.scaling)
-    is_test = np.asarray(is_test, bool)
-    if (~is_test).sum() == 0:
-        raise AnimateMeError("test_subjects: expected at least one training animation, found none")
+    textures = np.empty((len(kept), int(config.frames), size, size, 3), np.uint8)
+    for a, (seq, apex, times) in enumerate(kept):
+        t = _sequence_textures(seq, root, texture_root, size, apex)
+        textures[a] = np.clip(np.rint(resample_at(t.astype(np.float32), times)), 0, 255).astype(np.uint8)
     layout = layout_for_mesh(np.asarray(raw.sequences[0].frames[0]), np.asarray(raw.faces))
-    stats = {"animations": len(names), "train": int((~is_test).sum()), "test": int(is_test.sum()),
-             "skipped": skipped, "test_subjects": sorted(test), "classes": classes, "frames": K,
-             "size": size, "uv_method": layout.method}
-    return TextureData(np.stack(tex_out), signal, onehot, prog, ext, is_test, names, classes, subjects,
-                       np.stack(neu), np.asarray(raw.faces, np.int64), layout, stats)
+    st = ds.stats
+    stats = {"animations": ds.num_animations, "train": int(ds.train_indices.size), "test": int(ds.test_indices.size),
+             "skipped": [d["sequence"] for d in st["skipped"]], "test_subjects": sorted(st["test_subjects"]),
+             "classes": ds.classes, "frames": int(config.frames), "size": size, "uv_method": layout.method}
+    return TextureData(ds, textures, layout, config.scaling, stats)
 
 
 LDM_STATE_FORMAT = "animateme.texture_ldm_state"
