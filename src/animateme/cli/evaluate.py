@@ -2,6 +2,7 @@
 the Python API (:mod:`animateme.evaluate`); no logic here."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -82,6 +83,10 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
         landmarks: Optional[str] = typer.Option(None, "--landmarks",
                                                 help="mo3dgan: landmark vertex indices: .npy, .txt, a JSON with 'landmarks' (the synthetic meta.json) or a comma list."),
+        checkpoint_every: int = typer.Option(0, "--checkpoint-every",
+                                             help="lstm / mo3dgan: save the training state (--out/baseline_state.pt) every N "
+                                                  "steps (0: only on Ctrl-C)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue an interrupted lstm / mo3dgan run in --out."),
     ) -> None:
         """Train a baseline on the prepared data's training split."""
         from rich.console import Console
@@ -105,9 +110,16 @@ def register(app: typer.Typer) -> None:
                 raise AnimateMeError(f"--landmarks: expected only with mo3dgan, found with {kind}")
             kwargs["landmarks"] = _landmarks_arg(landmarks)
         ds = load_eval_data(data)
-        with progress_reporter(quiet) as progress:
-            path = train_baseline(kind, ds, out, steps=steps, seed=seed, device=device,
-                                  progress=lambda st, i, t: progress(f"{kind}/{st}", i, t), **kwargs)
+        from ..training import TrainingInterrupted
+
+        try:
+            with progress_reporter(quiet) as progress:
+                path = train_baseline(kind, ds, out, steps=steps, seed=seed, device=device,
+                                      progress=lambda st, i, t: progress(f"{kind}/{st}", i, t),
+                                      checkpoint_every=checkpoint_every, resume=resume, **kwargs)
+        except TrainingInterrupted as stop:
+            print(f"interrupted at step {stop.step}; saved {stop.checkpoint} (continue with --resume)", file=sys.stderr)
+            raise typer.Exit(130)
         Console().print(f"wrote {path}")
 
     @app.command("evaluate")

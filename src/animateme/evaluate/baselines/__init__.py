@@ -22,6 +22,7 @@ from .mean import MeanBaseline, fit_mean
 from .mo3dgan import MO3DGANBaseline, MO3DGANConfig, train_mo3dgan
 
 KINDS = ("lstm", "mo3dgan", "mean")
+STATE_FILE = "baseline_state.pt"   # the resumable training state of an lstm / mo3dgan run
 
 __all__ = ["KINDS", "Baseline", "train_baseline", "load_baseline", "LSTMBaseline", "LSTMConfig", "train_lstm",
            "MO3DGANBaseline", "MO3DGANConfig", "train_mo3dgan", "MeanBaseline", "fit_mean", "make_config"]
@@ -49,23 +50,41 @@ def make_config(kind: str, steps: int | None = None, seed: int = 0, **overrides)
 
 
 def train_baseline(kind: str, data, out_dir, steps: int | None = None, seed: int = 0, device=None,
-                   progress=None, config=None, **kwargs) -> Path:
+                   progress=None, config=None, *, checkpoint_every: int = 0, resume: bool = False, **kwargs) -> Path:
     """Train baseline ``kind`` on ``data`` (a PreparedDataset or a path to one) and write
-    ``out_dir/baseline.pt`` + ``out_dir/baseline.json``. Returns the checkpoint path."""
+    ``out_dir/baseline.pt`` + ``out_dir/baseline.json``. Returns the checkpoint path.
+
+    The lstm and mo3dgan runs log to ``out_dir/metrics.csv`` (step, stage, loss, lr, time,
+    critic_loss) and keep a training state ``out_dir/baseline_state.pt`` every
+    ``checkpoint_every`` steps (0: only on Ctrl-C / SIGTERM, which save it and raise
+    ``training.TrainingInterrupted``); ``resume=True`` continues from it bit for bit (same config).
+    The state is removed once ``baseline.pt`` is written."""
     from ...data.prepare import as_dataset
+    from ...utils import check_number
 
     if kind not in KINDS:
         raise AnimateMeError(f"baseline: expected one of {', '.join(KINDS)}, found {kind!r}")
+    check_number(checkpoint_every, "checkpoint-every", 0, None, integer=True)
     data = as_dataset(data)
     cfg = config if config is not None else make_config(kind, steps, seed)
+    out_dir = Path(out_dir)
+    state = out_dir / STATE_FILE
+    if kind != "mean":
+        if resume and not state.is_file():
+            raise AnimateMeError(f"{state}: expected a {kind} training state to resume (from an interrupted "
+                                 "`baseline train`), found none")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        kwargs.update(state_path=state, metrics_path=out_dir / "metrics.csv", checkpoint_every=checkpoint_every,
+                      resume=resume)
     trainer = {"lstm": train_lstm, "mo3dgan": train_mo3dgan, "mean": fit_mean}[kind]
     model = trainer(data, cfg, device=device, progress=progress, **kwargs)
-    out_dir = Path(out_dir)
     path = model.save(out_dir / "baseline.pt")
     write_json_atomic(out_dir / "baseline.json", {
         "kind": kind, "config": (asdict(cfg) if cfg is not None else {}), "classes": data.classes,
         "frames": data.num_frames, "num_vertices": data.num_vertices,
         "train_animations": int(data.train_indices.size), "log": getattr(model, "log", {})})
+    if state.is_file():
+        state.unlink()
     return path
 
 

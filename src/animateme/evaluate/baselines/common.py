@@ -24,8 +24,11 @@ from ...utils import load_torch_safe, save_torch_atomic
 
 FORMAT = "animateme.baseline/1"
 
-__all__ = ["FORMAT", "Baseline", "save_blob", "load_blob", "SpiralEncoder", "SpiralDecoder",
-           "template_from_blob", "check_template"]
+__all__ = ["FORMAT", "STATE_FORMAT", "Baseline", "BaselineRun", "cosine_lr", "save_blob", "load_blob",
+           "SpiralEncoder", "SpiralDecoder", "template_from_blob", "check_template"]
+
+STATE_FORMAT = "animateme.baseline_state/1"
+METRICS_HEADER = ["step", "stage", "loss", "lr", "time", "critic_loss"]
 
 
 class Baseline:
@@ -96,6 +99,152 @@ def check_template(template, what: str):
     if template is None:
         raise AnimateMeError(f"data.template: expected a template hierarchy for the {what} baseline, found None")
     return template
+
+
+# ---------------------------------------------------------------------------- training runs
+def cosine_lr(lr: float, total: int, final_fraction: float = 0.05):
+    """The baselines' schedule, from the toolkit (``optim.warmup_lr``): cosine from ``lr`` to
+    ``final_fraction * lr`` over ``total`` steps, no warm-up (what torch's CosineAnnealingLR with
+    ``T_max=total, eta_min=final_fraction * lr`` gives). -> step -> LR."""
+    from ...optim import warmup_lr
+
+    total = max(int(total), 1)
+    return lambda step: warmup_lr(step, total, 0, lr, lr * final_fraction, "cosine")
+
+
+class BaselineRun:
+    """The baselines' training loops on the training toolkit (``animateme.training``): the stages
+    of one training run, with, when ``state_path`` is given, a resumable training state
+    (``utils.save_torch_atomic``: weights, the stage's optimizers, the run's generator and the
+    global RNGs via ``training.rng_state``, the log; ``weights_only``-loadable) written every
+    ``checkpoint_every`` steps and on Ctrl-C / SIGTERM (``training.InterruptGuard``: the step
+    finishes, the state is saved, ``training.TrainingInterrupted`` is raised), a CSV log
+    (``training.MetricsLog``: ``metrics_path``) and ``resume`` from that state, bit for bit.
+
+    ``modules``: name -> nn.Module (every trained module; their weights are in the state).
+    ``gen``: the run's torch.Generator. Use::
+
+        with run:
+            for step in run.stage("autoencoder", total, [opt], lr=cosine_lr(lr, total)):
+                ... one optimisation step ...
+                run.log(step, loss)          # every 50 steps and the last: log, CSV, progress
+    """
+
+    def __init__(self, kind: str, config: dict, modules: dict, gen: torch.Generator, log: dict, *,
+                 state_path=None, metrics_path=None, checkpoint_every: int = 0, resume: bool = False,
+                 progress=None, log_every: int = 50):
+        import time
+
+        from ...training import InterruptGuard, MetricsLog
+
+        self.kind, self.config, self.modules, self.gen, self.log_rows = kind, config, modules, gen, log
+        self.state_path = Path(state_path) if state_path is not None else None
+        self.every = int(checkpoint_every)
+        self.progress, self.log_every = progress, int(log_every)
+        self.metrics = MetricsLog(metrics_path, METRICS_HEADER, time_column=4) if metrics_path else None
+        self.guard = InterruptGuard(verbose=True, first_message="stopping after this step and saving the "
+                                    "baseline's training state (Ctrl-C again to stop at once without saving)")
+        self._offset = 0          # global step of the current stage's step 0
+        self._t0, self._elapsed0 = time.perf_counter(), 0.0
+        self._stage = self._total = None
+        self._lr = None
+        self._opts: list = []
+        self.saved = None
+        if resume:
+            self._load()
+        elif self.metrics is not None:
+            self.metrics.start()
+
+    def __enter__(self) -> "BaselineRun":
+        if self.state_path is not None:
+            self.guard.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.guard.__exit__(*exc)
+
+    # -- state
+    def _load(self) -> None:
+        from ...utils import load_torch_safe
+
+        if self.state_path is None or not self.state_path.is_file():
+            raise AnimateMeError(f"{self.state_path}: expected a {self.kind} training state to resume, found none")
+        st = load_torch_safe(self.state_path, "a baseline training state", (STATE_FORMAT,))
+        if st.get("kind") != self.kind or json.loads(st["config"]) != json.loads(json.dumps(self.config)):
+            raise AnimateMeError(f"{self.state_path}: expected the state of this {self.kind} run (same config), "
+                                 f"found a {st.get('kind')} state with config {st['config']}")
+        for name, mod in self.modules.items():
+            mod.load_state_dict({k[len(name) + 1:]: v for k, v in st["modules"].items()
+                                 if k.startswith(name + "/")})
+        self.log_rows.clear()
+        self.log_rows.update(json.loads(st["log"]))
+        self._elapsed0 = float(st.get("elapsed", 0.0))
+        self.saved = st
+
+    def save(self, step: int) -> Path:
+        import time
+
+        from ...training import rng_state
+        from ...utils import save_torch_atomic
+
+        mods = {f"{n}/{k}": v.detach().cpu().clone() for n, m in self.modules.items()
+                for k, v in m.state_dict().items()}
+        return save_torch_atomic(self.state_path, {
+            "format": STATE_FORMAT, "kind": self.kind, "config": json.dumps(self.config), "stage": self._stage,
+            "step": int(step), "modules": mods, "optimizers": [o.state_dict() for o in self._opts],
+            "rng": rng_state(self.gen), "log": json.dumps(self.log_rows),
+            "elapsed": self._elapsed0 + time.perf_counter() - self._t0})
+
+    # -- the loop
+    def stage(self, name: str, total: int, optimizers, lr=None):
+        """Yield the steps of stage ``name`` (``total`` of them; from the saved step on resume,
+        none when the saved run was past it); ``lr(step)`` sets the optimizers' LR before each."""
+        from ...training import TrainingInterrupted, set_rng_state
+
+        self._stage, self._total, self._opts, self._lr = name, int(total), list(optimizers), lr
+        start = 0
+        st = self.saved
+        if st is not None:
+            if st["stage"] == name:
+                for o, sd in zip(self._opts, st["optimizers"]):
+                    o.load_state_dict(sd)
+                set_rng_state(st["rng"], self.gen)
+                start = int(st["step"])
+                if self.metrics is not None:
+                    self.metrics.resume(self._offset + start)
+                self.saved = None
+            else:
+                start = self._total                       # a stage the saved run had finished
+        for step in range(start, self._total):
+            if lr is not None:
+                for o in self._opts:
+                    for g in o.param_groups:
+                        g["lr"] = lr(step)
+            yield step
+            if self.state_path is not None and (self.guard.stop or (self.every and (step + 1) % self.every == 0)):
+                self.save(step + 1)
+                if self.guard.stop:
+                    raise TrainingInterrupted(self.state_path, self._offset + step + 1)
+        self._offset += self._total
+
+    def log(self, step: int, loss: float, key: str, extra: dict | None = None) -> None:
+        """Every ``log_every`` steps and the last: ``log[key]`` (and ``log[k]`` for each ``extra``
+        k: value, logged first), a CSV row, ``progress(stage, step + 1, total)``."""
+        import time
+
+        if not (step % self.log_every == 0 or step == self._total - 1):
+            return
+        for k, v in (extra or {}).items():
+            self.log_rows.setdefault(k, []).append([step, float(v)])
+        self.log_rows.setdefault(key, []).append([step, float(loss)])
+        if self.metrics is not None:
+            lr = self._opts[0].param_groups[0]["lr"] if self._opts else float("nan")
+            critic = (extra or {}).get("critic_loss")
+            self.metrics.append([self._offset + step, self._stage, f"{float(loss):.6g}", f"{lr:.6g}",
+                                 f"{self._elapsed0 + time.perf_counter() - self._t0:.2f}",
+                                 "" if critic is None else f"{float(critic):.6g}"])
+        if self.progress:
+            self.progress(self._stage, step + 1, self._total)
 
 
 # ---------------------------------------------------------------------------- spiral networks

@@ -21,8 +21,8 @@ from ...errors import AnimateMeError
 from ...expression import class_signal
 from ...utils import from_known_fields, resolve_device
 from ...data.prepare import PreparedDataset, as_dataset
-from .common import (Baseline, SpiralDecoder, SpiralEncoder, blob_array, check_template, module_state,
-                     rng, save_blob, template_from_blob)
+from .common import (Baseline, BaselineRun, SpiralDecoder, SpiralEncoder, blob_array, check_template, cosine_lr,
+                     module_state, rng, save_blob, template_from_blob)
 
 __all__ = ["LSTMConfig", "LSTMBaseline", "train_lstm"]
 
@@ -112,8 +112,11 @@ class LSTMBaseline(Baseline):
         return m
 
 
-def train_lstm(data, config: LSTMConfig | None = None, device=None, progress=None) -> LSTMBaseline:
-    """Train the LSTM baseline on ``data.train_indices``. ``progress(stage, step, total)``."""
+def train_lstm(data, config: LSTMConfig | None = None, device=None, progress=None, *, state_path=None,
+               metrics_path=None, checkpoint_every: int = 0, resume: bool = False) -> LSTMBaseline:
+    """Train the LSTM baseline on ``data.train_indices``. ``progress(stage, step, total)``.
+    ``state_path`` / ``metrics_path`` / ``checkpoint_every`` / ``resume``: a resumable run
+    (:class:`~animateme.evaluate.baselines.common.BaselineRun`)."""
     data: PreparedDataset = as_dataset(data)
     config = config or LSTMConfig()
     template = check_template(data.template, "lstm")
@@ -131,48 +134,44 @@ def train_lstm(data, config: LSTMConfig | None = None, device=None, progress=Non
     frames = x.reshape(t_ * k, n, 3)
     g = rng(config.seed)
     log = {"ae_loss": [], "lstm_loss": []}
+    run = BaselineRun("lstm", asdict(config), {"encoder": model.encoder, "decoder": model.decoder, "seq": model.seq},
+                      g, log, state_path=state_path, metrics_path=metrics_path, checkpoint_every=checkpoint_every,
+                      resume=resume, progress=progress)
 
-    # stage 1: autoencoder on frames
-    params = list(model.encoder.parameters()) + list(model.decoder.parameters())
-    opt = torch.optim.Adam(params, lr=config.lr)
-    sch = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(config.ae_steps, 1), eta_min=config.lr * 0.05)
-    model.encoder.train(); model.decoder.train()
-    for step in range(config.ae_steps):
-        sel = torch.randint(0, frames.shape[0], (min(config.ae_batch, frames.shape[0]),), generator=g).to(dev)
-        xb = frames[sel]
-        loss = (model.decoder(model.encoder(xb)) - xb).abs().mean()
-        opt.zero_grad(set_to_none=True); loss.backward(); opt.step(); sch.step()
-        if step % 50 == 0 or step == config.ae_steps - 1:
-            log["ae_loss"].append([step, float(loss.detach())])
-            if progress:
-                progress("autoencoder", step + 1, config.ae_steps)
+    with run:
+        # stage 1: autoencoder on frames
+        params = list(model.encoder.parameters()) + list(model.decoder.parameters())
+        opt = torch.optim.Adam(params, lr=config.lr)
+        model.encoder.train(); model.decoder.train()
+        for step in run.stage("autoencoder", config.ae_steps, [opt], lr=cosine_lr(config.lr, config.ae_steps)):
+            sel = torch.randint(0, frames.shape[0], (min(config.ae_batch, frames.shape[0]),), generator=g).to(dev)
+            xb = frames[sel]
+            loss = (model.decoder(model.encoder(xb)) - xb).abs().mean()
+            opt.zero_grad(set_to_none=True); loss.backward(); opt.step()
+            run.log(step, float(loss.detach()), "ae_loss")
 
-    # stage 2: LSTM on whole animations through the frozen decoder
-    model.encoder.eval(); model.decoder.eval()
-    for p in params:
-        p.requires_grad_(False)
-    with torch.no_grad():
-        codes = torch.cat([model.encoder(frames[i:i + 256]) for i in range(0, frames.shape[0], 256)])
-        codes = codes.view(t_, k, -1)
-    sig = torch.from_numpy(data.expression_signal("global")[idx]).to(dev)
-    opt = torch.optim.Adam(model.seq.parameters(), lr=config.lr)
-    sch = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(config.lstm_steps, 1), eta_min=config.lr * 0.05)
-    model.seq.train()
-    for step in range(config.lstm_steps):
-        sel = torch.randint(0, t_, (min(config.lstm_batch, t_),), generator=g).to(dev)
-        z = model.seq(sig[sel])  # [B,K,latent]
-        sub = torch.arange(k)
-        if 0 < config.lstm_frames < k:
-            sub = torch.randperm(k, generator=g)[: config.lstm_frames]
-        sub = sub.to(dev)
-        zs = z[:, sub]
-        rec = model.decoder(zs.reshape(-1, zs.shape[-1])).view(-1, sub.numel(), n, 3)
-        loss = (rec - x[sel][:, sub]).abs().mean() + config.latent_weight * ((z - codes[sel]) ** 2).mean()
-        opt.zero_grad(set_to_none=True); loss.backward(); opt.step(); sch.step()
-        if step % 50 == 0 or step == config.lstm_steps - 1:
-            log["lstm_loss"].append([step, float(loss.detach())])
-            if progress:
-                progress("lstm", step + 1, config.lstm_steps)
+        # stage 2: LSTM on whole animations through the frozen decoder
+        model.encoder.eval(); model.decoder.eval()
+        for p in params:
+            p.requires_grad_(False)
+        with torch.no_grad():
+            codes = torch.cat([model.encoder(frames[i:i + 256]) for i in range(0, frames.shape[0], 256)])
+            codes = codes.view(t_, k, -1)
+        sig = torch.from_numpy(data.expression_signal("global")[idx]).to(dev)
+        opt = torch.optim.Adam(model.seq.parameters(), lr=config.lr)
+        model.seq.train()
+        for step in run.stage("lstm", config.lstm_steps, [opt], lr=cosine_lr(config.lr, config.lstm_steps)):
+            sel = torch.randint(0, t_, (min(config.lstm_batch, t_),), generator=g).to(dev)
+            z = model.seq(sig[sel])  # [B,K,latent]
+            sub = torch.arange(k)
+            if 0 < config.lstm_frames < k:
+                sub = torch.randperm(k, generator=g)[: config.lstm_frames]
+            sub = sub.to(dev)
+            zs = z[:, sub]
+            rec = model.decoder(zs.reshape(-1, zs.shape[-1])).view(-1, sub.numel(), n, 3)
+            loss = (rec - x[sel][:, sub]).abs().mean() + config.latent_weight * ((z - codes[sel]) ** 2).mean()
+            opt.zero_grad(set_to_none=True); loss.backward(); opt.step()
+            run.log(step, float(loss.detach()), "lstm_loss")
     for p in params:
         p.requires_grad_(True)
     model.seq.eval()

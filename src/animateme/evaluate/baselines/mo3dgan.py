@@ -24,8 +24,8 @@ from torch import nn
 from ...errors import AnimateMeError
 from ...utils import from_known_fields, resolve_device
 from ...data.prepare import PreparedDataset, as_dataset
-from .common import (Baseline, SpiralDecoder, blob_array, check_template, module_state, rng, save_blob,
-                     template_from_blob)
+from .common import (Baseline, BaselineRun, SpiralDecoder, blob_array, check_template, cosine_lr, module_state, rng,
+                     save_blob, template_from_blob)
 
 __all__ = ["MO3DGANConfig", "MO3DGANBaseline", "train_mo3dgan", "select_landmarks", "farthest_point_sampling"]
 
@@ -227,9 +227,12 @@ def _gradient_penalty(critic, real, fake, onehot, g):
 
 
 def train_mo3dgan(data, config: MO3DGANConfig | None = None, device=None, progress=None,
-                  landmarks=None) -> MO3DGANBaseline:
+                  landmarks=None, *, state_path=None, metrics_path=None, checkpoint_every: int = 0,
+                  resume: bool = False) -> MO3DGANBaseline:
     """Train the WGAN-GP and the sparse-to-dense decoder on ``data.train_indices``.
-    ``progress(stage, step, total)``; ``landmarks``: optional user vertex indices."""
+    ``progress(stage, step, total)``; ``landmarks``: optional user vertex indices.
+    ``state_path`` / ``metrics_path`` / ``checkpoint_every`` / ``resume``: a resumable run
+    (:class:`~animateme.evaluate.baselines.common.BaselineRun`)."""
     data: PreparedDataset = as_dataset(data)
     config = config or MO3DGANConfig()
     template = check_template(data.template, "mo3dgan")
@@ -252,48 +255,45 @@ def train_mo3dgan(data, config: MO3DGANConfig | None = None, device=None, progre
     real_all = torch.from_numpy((lm_seq / lm_scale).reshape(t_, k, -1)).to(dev)
     labels = torch.from_numpy(data.label[idx]).to(dev)
     log = {"critic_loss": [], "gen_loss": [], "s2d_loss": []}
+    run = BaselineRun("mo3dgan", asdict(config), {"gen": model.gen, "critic": model.critic, "s2d": model.s2d}, g, log,
+                      state_path=state_path, metrics_path=metrics_path, checkpoint_every=checkpoint_every,
+                      resume=resume, progress=progress)
 
-    # 1. WGAN-GP on landmark sequences
-    opt_g = torch.optim.Adam(model.gen.parameters(), lr=config.gan_lr, betas=(0.5, 0.9))
-    opt_c = torch.optim.Adam(model.critic.parameters(), lr=config.gan_lr, betas=(0.5, 0.9))
-    bs = min(config.gan_batch, t_)
-    model.gen.train(); model.critic.train()
-    for step in range(config.gan_steps):
-        for _ in range(config.critic_steps):
+    with run:
+        # 1. WGAN-GP on landmark sequences (constant LR, as WGAN-GP)
+        opt_g = torch.optim.Adam(model.gen.parameters(), lr=config.gan_lr, betas=(0.5, 0.9))
+        opt_c = torch.optim.Adam(model.critic.parameters(), lr=config.gan_lr, betas=(0.5, 0.9))
+        bs = min(config.gan_batch, t_)
+        model.gen.train(); model.critic.train()
+        for step in run.stage("wgan-gp", config.gan_steps, [opt_g, opt_c]):
+            for _ in range(config.critic_steps):
+                sel = torch.randint(0, t_, (bs,), generator=g).to(dev)
+                real, oh = real_all[sel], model._onehot(labels[sel])
+                z = torch.randn(bs, config.noise_dim, generator=g).to(dev)
+                with torch.no_grad():
+                    fake = model.gen(z, oh)
+                c_loss = (model.critic(fake, oh).mean() - model.critic(real, oh).mean()
+                          + config.gp_weight * _gradient_penalty(model.critic, real, fake, oh, g))
+                opt_c.zero_grad(set_to_none=True); c_loss.backward(); opt_c.step()
             sel = torch.randint(0, t_, (bs,), generator=g).to(dev)
-            real, oh = real_all[sel], model._onehot(labels[sel])
+            oh = model._onehot(labels[sel])
             z = torch.randn(bs, config.noise_dim, generator=g).to(dev)
-            with torch.no_grad():
-                fake = model.gen(z, oh)
-            c_loss = (model.critic(fake, oh).mean() - model.critic(real, oh).mean()
-                      + config.gp_weight * _gradient_penalty(model.critic, real, fake, oh, g))
-            opt_c.zero_grad(set_to_none=True); c_loss.backward(); opt_c.step()
-        sel = torch.randint(0, t_, (bs,), generator=g).to(dev)
-        oh = model._onehot(labels[sel])
-        z = torch.randn(bs, config.noise_dim, generator=g).to(dev)
-        g_loss = -model.critic(model.gen(z, oh), oh).mean()
-        opt_g.zero_grad(set_to_none=True); g_loss.backward(); opt_g.step()
-        if step % 50 == 0 or step == config.gan_steps - 1:
-            log["critic_loss"].append([step, float(c_loss.detach())]); log["gen_loss"].append([step, float(g_loss.detach())])
-            if progress:
-                progress("wgan-gp", step + 1, config.gan_steps)
+            g_loss = -model.critic(model.gen(z, oh), oh).mean()
+            opt_g.zero_grad(set_to_none=True); g_loss.backward(); opt_g.step()
+            run.log(step, float(g_loss.detach()), "gen_loss", extra={"critic_loss": float(c_loss.detach())})
 
-    # 2. sparse-to-dense decoder on ground-truth frames
-    frames = torch.from_numpy((d / scale).reshape(t_ * k, -1, 3)).to(dev)
-    lm_frames = real_all.reshape(t_ * k, -1)
-    neu = torch.from_numpy((neutral - neutral_mean) / neutral_scale).to(dev)
-    owner = torch.arange(t_, device=dev).repeat_interleave(k)
-    opt = torch.optim.Adam(model.s2d.parameters(), lr=config.s2d_lr)
-    sch = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(config.s2d_steps, 1), eta_min=config.s2d_lr * 0.05)
-    model.s2d.train()
-    for step in range(config.s2d_steps):
-        sel = torch.randint(0, frames.shape[0], (min(config.s2d_batch, frames.shape[0]),), generator=g).to(dev)
-        loss = (model.s2d(lm_frames[sel], neu[owner[sel]]) - frames[sel]).abs().mean()
-        opt.zero_grad(set_to_none=True); loss.backward(); opt.step(); sch.step()
-        if step % 50 == 0 or step == config.s2d_steps - 1:
-            log["s2d_loss"].append([step, float(loss.detach())])
-            if progress:
-                progress("sparse-to-dense", step + 1, config.s2d_steps)
+        # 2. sparse-to-dense decoder on ground-truth frames
+        frames = torch.from_numpy((d / scale).reshape(t_ * k, -1, 3)).to(dev)
+        lm_frames = real_all.reshape(t_ * k, -1)
+        neu = torch.from_numpy((neutral - neutral_mean) / neutral_scale).to(dev)
+        owner = torch.arange(t_, device=dev).repeat_interleave(k)
+        opt = torch.optim.Adam(model.s2d.parameters(), lr=config.s2d_lr)
+        model.s2d.train()
+        for step in run.stage("sparse-to-dense", config.s2d_steps, [opt], lr=cosine_lr(config.s2d_lr, config.s2d_steps)):
+            sel = torch.randint(0, frames.shape[0], (min(config.s2d_batch, frames.shape[0]),), generator=g).to(dev)
+            loss = (model.s2d(lm_frames[sel], neu[owner[sel]]) - frames[sel]).abs().mean()
+            opt.zero_grad(set_to_none=True); loss.backward(); opt.step()
+            run.log(step, float(loss.detach()), "s2d_loss")
     model.gen.eval(); model.critic.eval(); model.s2d.eval()
     model.log = log
     return model
