@@ -24,8 +24,8 @@ def data():
     return toy_eval_data(seed=1)
 
 
-def _lstm_cfg(steps):
-    return make_config("lstm", steps=steps, channels=[8, 16], latent=8, hidden=32, lr=3e-3)
+def _lstm_cfg(steps, lr=3e-3):
+    return make_config("lstm", steps=steps, channels=[8, 16], latent=8, hidden=32, lr=lr)
 
 
 def _gan_cfg(steps):
@@ -57,7 +57,7 @@ def test_mean_is_exact_with_one_training_animation_per_class(data):
 
 
 def test_lstm_trains_generates_and_round_trips(data, tmp_path):
-    model = train_lstm(data, _lstm_cfg(120))
+    model = train_lstm(data, _lstm_cfg(80, lr=5e-3))
     a = int(data.test_indices[0])
     g = model.generate(data.neutral[a], data.label[a], data.progression[a], data.extremeness[a], 3, 0)
     assert g.shape == (3, data.num_frames, data.num_vertices, 3) and g.dtype == np.float32

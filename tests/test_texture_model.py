@@ -36,7 +36,7 @@ def textures32(tpl, layout):
 def test_autoencoder_round_trip_after_brief_training(textures32):
     from animateme.texture.autoencoder import AEConfig, train_autoencoder
 
-    cfg = AEConfig(size=32, block_out_channels=(16, 32), norm_num_groups=8, steps=120, batch_size=4, lr=3e-3)
+    cfg = AEConfig(size=32, block_out_channels=(16, 16), norm_num_groups=8, steps=120, batch_size=4, lr=4e-3)
     ae, log = train_autoencoder(textures32, cfg, seed=0, log_every=50)
     assert log[-1]["l1"] < log[0]["l1"] * 0.6
     rec = ae.decode_latents(ae.encode_images(textures32))
