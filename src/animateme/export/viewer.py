@@ -194,7 +194,8 @@ def build_viewer(folder, out=None, *, autoplay: bool = True, height: int = 720) 
     js = ("window.animatemeViewer = K3DInstance; "
           + ("K3DInstance.startAutoPlay(); " if autoplay else "")
           + "window.animatemeViewerReady = true;")
-    page = plot.get_snapshot(compression_level=9, additional_js_code=js)
+    # zlib level 6, not 9: half the build time for a 0.5 % larger page (docs/NOTES.md, "Viewer page")
+    page = plot.get_snapshot(compression_level=6, additional_js_code=js)
     page = page.replace("<title>K3D snapshot viewer", f"<title>animateme viewer: {folder.name}", 1)
     path = Path(out) if out is not None else folder / VIEWER_NAME
     write_text_atomic(path, page)
