@@ -2,11 +2,11 @@
 latent diffusion model one frame at a time.
 
 Data: a CoMA-layout dataset whose frames have textures (``<expr>.<frame>.png`` beside each PLY,
-or a parallel texture root). Each sequence goes through the geometry preparation
-(:func:`animateme.data.prepare.prepare_sequence`: rigid alignment, neutral -> apex selection,
-resampling to K frames, progression) and its textures are resampled at the same times; the
-per-class extremeness and the subject-wise train/test split are the geometry pipeline's, so the
-condition of a texture frame is exactly the geometry model's expression signal
+or a parallel texture root). The sequences go through the geometry preparation itself
+(:func:`animateme.data.prepare.prepare_dataset`: rigid alignment, neutral -> apex selection,
+resampling to K frames, progression, the per-class extremeness over the training animations, the
+subject-wise split) and each animation's textures are sampled at the source times of its K
+frames, so the condition of a texture frame is exactly the geometry model's expression signal
 (one-hot x progression x extremeness) and the held-out subjects are the same.
 
 Outputs in ``out_dir``: ``autoencoder.pt`` (stage 1), ``texture.pt`` (the full model: the
