@@ -76,6 +76,11 @@ def test_evaluation_names_are_the_one_type(data, tmp_path):
     assert isinstance(load_eval_data(p), PreparedDataset) and isinstance(as_dataset(str(p)), PreparedDataset)
     with pytest.raises(AnimateMeError, match="expected a PreparedDataset, found int"):
         as_dataset(3)
+    with pytest.warns(DeprecationWarning):
+        assert data.to_prepared() is data
+    with pytest.warns(DeprecationWarning):
+        p = data.view(test_indices=data.test_indices[:2]).to_prepared()
+    assert p.index_sets is None and p.test_indices.tolist() == data.test_indices[:2].tolist()
 
 
 def test_fill_frame_gaps_fills_any_trailing_shape():

@@ -687,6 +687,22 @@ class PreparedDataset(AnimationArrays):
         test = self.test_indices if test_indices is None else test_indices
         return replace(self, index_sets=(train, test))
 
+    def to_prepared(self) -> "PreparedDataset":
+        """Deprecated (``EvalData.to_prepared``; the evaluation's data already is a PreparedDataset):
+        this dataset with a plain subject split (``is_test`` = the test set), checked to have a template."""
+        import warnings
+        from dataclasses import replace
+
+        warnings.warn("to_prepared() is deprecated: the evaluation's data is a PreparedDataset", DeprecationWarning,
+                      stacklevel=2)
+        if self.template is None:
+            raise AnimateMeError("template: expected a Template to build a PreparedDataset, found None")
+        if self.index_sets is None:
+            return self
+        is_test = np.zeros(self.num_animations, bool)
+        is_test[self.test_indices] = True
+        return replace(self, is_test=is_test, index_sets=None)
+
     # -- views (sizes, names, the signal: AnimationArrays)
     @property
     def train_indices(self) -> np.ndarray:
