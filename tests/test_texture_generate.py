@@ -194,47 +194,75 @@ def test_export_texture_half_precision(geo, tmp_path):
         load_texture_model(tmp_path / "nope.pt")
 
 
-def test_train_texture_config_checkpoints_and_resume(tmp_path):
+def test_train_texture_config_checkpoints_and_resume(tmp_path, capsys, monkeypatch):
+    """Both texture loops on the training toolkit: SIGTERM in the autoencoder, then in the LDM,
+    saves the stage's state (exit 130 naming it; the LDM's also texture.pt); `--resume` continues
+    each bit for bit (the same weights and metrics.csv rows as one uninterrupted run); rows of a
+    run killed after its last state are dropped; the states are removed at the end."""
+    import csv
+    import os
+    import signal
+
     from animateme.data.synthetic import synthesize_dataset
     from animateme.texture.ldm import load_texture_model
     from animateme.texture.synth import synthesize_texture_dataset
+    from animateme.training import MetricsLog
     import animateme.texture.train as T
 
     synthesize_dataset(tmp_path / "ds", subjects=2, vertices=300, expressions=["eyebrow", "mouth_open"],
                        frames=12, head_motion=False)
     synthesize_texture_dataset(tmp_path / "ds", size=16)
     toml = tmp_path / "t.toml"
-    toml.write_text("size = 16\nframes = 4\nae_steps = 2\nldm_steps = 6\nae_channels = [8, 16]\n"
+    toml.write_text("size = 16\nframes = 4\nae_steps = 3\nldm_steps = 6\nae_channels = [8, 16]\n"
                     "unet_channels = [16, 16]\nattention = [false, true]\nae_batch = 2\nldm_batch = 2\n"
                     "n_tokens = 2\ncross_attention_dim = 16\nlog_every = 1\ncheckpoint_every = 2\n")
-    _cli(["train-texture", "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "full"), "--config", str(toml),
-          "--threads", "1", "--quiet"])
+    base = ["train-texture", "--data", str(tmp_path / "ds"), "--config", str(toml), "--threads", "1", "--quiet"]
+    full, res = tmp_path / "full", tmp_path / "res"
+    _cli(base + ["--out", str(full)])
     cfg = T.TextureTrainConfig.from_toml(toml)
     assert cfg.unet_channels == (16, 16) and T.TextureTrainConfig.from_toml(toml, {"ldm_steps": 9}).ldm_steps == 9
-    # an interrupted run leaves a usable texture.pt and continues to the same weights
-    orig = T._save_ldm_state
+    assert sorted(p.name for p in full.iterdir()) == ["autoencoder.pt", "metrics.csv", "texture.pt", "train_log.json"]
+    append = MetricsLog.append
+    kill_at = {}
 
-    class Stop(Exception):
-        pass
+    def append_then_kill(self, row):
+        append(self, row)
+        if (row[1], row[0]) == kill_at.get("at"):
+            os.kill(os.getpid(), signal.SIGTERM)
 
-    def stop_at_4(path, step, *a):
-        orig(path, step, *a)
-        if step == 4:
-            raise Stop
+    monkeypatch.setattr(MetricsLog, "append", append_then_kill)
+    for stage, step, state, extra in (("ae", 2, "ae_state.pt", []), ("ldm", 3, "ldm_state.pt", ["--resume"])):
+        kill_at["at"] = (stage, step)
+        with pytest.raises(SystemExit) as e:
+            main(base + ["--out", str(res)] + extra)
+        err = capsys.readouterr().err
+        assert e.value.code == 130 and f"interrupted at step {step}; saved {res / state}" in err
+        assert torch.load(res / state, weights_only=True)["step"] == step
+    assert not (res / "ae_state.pt").exists()                          # removed with autoencoder.pt written
+    assert load_texture_model(res / "texture.pt").metadata["ldm_step"] == 3
+    with open(res / "metrics.csv", "a") as fh:                          # a row after the state: dropped
+        fh.write("4,ldm,9.9,0.001,1.0,\n")
+    kill_at.clear()
+    _cli(base + ["--out", str(res), "--resume"])
+    assert sorted(p.name for p in res.iterdir()) == sorted(p.name for p in full.iterdir())
+    a, b = (torch.load(p / "texture.pt", weights_only=True) for p in (full, res))
+    for part in ("ae", "ldm"):
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part]), part
+    ra, rb = ([(r["step"], r["stage"], r["loss"], r["lr"], r["kl"]) for r in csv.DictReader(open(p / "metrics.csv"))]
+              for p in (full, res))
+    assert rb == ra and [r[:2] for r in ra] == [(str(i), "ae") for i in (1, 2, 3)] + [(str(i), "ldm")
+                                                                                      for i in range(1, 7)]
+    log = json.loads((res / "train_log.json").read_text())["log"]
+    assert [(r["stage"], r["step"]) for r in log] == [("ae", 1), ("ae", 2), ("ae", 3)] + [("ldm", i) for i in range(1, 7)]
+    # a state of another autoencoder is refused
+    from animateme.texture.autoencoder import AEConfig, train_autoencoder
 
-    T._save_ldm_state = stop_at_4
-    try:
-        with pytest.raises(Stop):
-            T.train_texture(tmp_path / "ds", tmp_path / "res", cfg)
-    finally:
-        T._save_ldm_state = orig
-    assert load_texture_model(tmp_path / "res" / "texture.pt").metadata["ldm_step"] == 2
-    s = T.train_texture(tmp_path / "ds", tmp_path / "res", cfg, resume=True)
-    assert [r["step"] for r in s["log"] if r["stage"] == "ldm"] == [1, 2, 3, 4, 5, 6]
-    assert [r["stage"] for r in s["log"]].count("ae") == 2       # the autoencoder was not retrained
-    a = torch.load(tmp_path / "full" / "texture.pt", weights_only=True)["ldm"]
-    b = torch.load(tmp_path / "res" / "texture.pt", weights_only=True)["ldm"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    imgs = np.zeros((3, 16, 16, 3), np.uint8)
+    small = AEConfig(size=16, block_out_channels=(8, 8), norm_num_groups=8, steps=2, batch_size=1)
+    train_autoencoder(imgs, small, state_path=tmp_path / "s.pt", checkpoint_every=1)
+    with pytest.raises(AnimateMeError, match="s.pt: expected the training state of this autoencoder"):
+        train_autoencoder(imgs, AEConfig(size=16, block_out_channels=(8, 8), norm_num_groups=8, steps=2, lr=1e-2,
+                                         batch_size=1), state_path=tmp_path / "s.pt", resume=True)
     bad = tmp_path / "bad.toml"
     bad.write_text("size = 16\nunet_chanels = [8]\n")
     with pytest.raises(AnimateMeError, match="unet_chanels"):

@@ -226,3 +226,35 @@ def test_train_texture_cli_end_to_end(tmp_path):
     next((tmp_path / "ds").glob("*/mouth_open/*.000003.png")).unlink()
     with pytest.raises(AnimateMeError, match="000003.png"):
         train_texture(tmp_path / "ds", tmp_path / "run2", cfg)
+
+
+def test_ldm_resumes_mid_log_window_after_a_hard_kill(tmp_path):
+    """A run killed right after a periodic state (a step between two log rows) resumes to the
+    same EMA weights and log rows (the state holds the log's running window and both RNGs)."""
+    from animateme.diffusion.schedule import DiffusionSchedule
+    from animateme.texture.train import TextureTrainConfig, train_denoiser
+
+    cfg = TextureTrainConfig(size=16, frames=3, ldm_steps=6, ldm_batch=2, ldm_warmup=2, unet_channels=(16, 16),
+                             attention=(False, True), n_tokens=2, cross_attention_dim=16, log_every=2,
+                             checkpoint_every=3)
+    rng = np.random.default_rng(0)
+    lat = torch.from_numpy(rng.standard_normal((3, 3, 4, 4, 4)).astype(np.float32))
+    sig = np.abs(rng.standard_normal((3, 3, 2))).astype(np.float32)
+    args = (lat, sig, np.eye(2, dtype=np.float32)[[0, 1, 0]], np.array([0, 1]), cfg, 2)
+    kw = dict(schedule=DiffusionSchedule(num_steps=50), state_path=tmp_path / "s.pt")
+    ema_a, log_a = train_denoiser(*args, **kw)
+
+    class Killed(Exception):
+        pass
+
+    def kill(ema, step):
+        raise Killed
+
+    with pytest.raises(Killed):
+        train_denoiser(*args, on_checkpoint=kill, **kw)
+    assert torch.load(tmp_path / "s.pt", weights_only=True)["step"] == 3
+    ema_b, log_b = train_denoiser(*args, resume=True, **kw)
+    assert [(r["step"], r["loss"], r["lr"]) for r in log_b] == [(r["step"], r["loss"], r["lr"]) for r in log_a]
+    assert [r["step"] for r in log_a] == [2, 4, 6]
+    sa, sb = ema_a.state_dict(), ema_b.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)

@@ -48,9 +48,11 @@ def register(app: typer.Typer) -> None:
         residual: Optional[bool] = typer.Option(None, "--residual/--no-residual",
                                                 help="Diffuse latent residuals z_k - z_0 (default) or latents z_k."),
         checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every",
-                                                       help="LDM: save texture.pt + ldm_state.pt every N steps."),
-        resume: bool = typer.Option(False, "--resume", help="Reuse OUT/autoencoder.pt and continue the LDM "
-                                    "from OUT/ldm_state.pt (same settings)."),
+                                                       help="Save the training state every N steps (ae_state.pt; "
+                                                       "ldm_state.pt + texture.pt)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run: the autoencoder "
+                                    "from OUT/ae_state.pt, or reuse OUT/autoencoder.pt and continue the LDM from "
+                                    "OUT/ldm_state.pt (same settings)."),
         device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda when present)."),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
         seed: Optional[int] = typer.Option(None, "--seed"),
@@ -77,7 +79,13 @@ def register(app: typer.Typer) -> None:
                 loss = row.get("loss", row.get("l1"))
                 typer.echo(f"[{name}] {i}/{n} loss {loss:.4f} ({row['time_s']:.0f} s)")
 
-        s = train_texture(data, out, cfg, stage=stage, texture_root=textures, progress=progress, resume=resume)
+        from ..training import TrainingInterrupted
+
+        try:
+            s = train_texture(data, out, cfg, stage=stage, texture_root=textures, progress=progress, resume=resume)
+        except TrainingInterrupted as stop:
+            typer.echo(f"interrupted at step {stop.step}; saved {stop.checkpoint} (continue with --resume)", err=True)
+            raise typer.Exit(130)
         typer.echo(f"trained on {s['data']['train']} animations ({s['data']['test']} held out) in "
                    f"{s['total_s']:.0f} s -> {s.get('checkpoint') or s.get('autoencoder')}")
 

@@ -11,9 +11,11 @@ without it.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -156,13 +158,52 @@ class TextureAutoencoder(nn.Module):
         return np.concatenate(out, 0) if out else np.zeros((0, self.config.size, self.config.size, 3), np.uint8)
 
 
+AE_STATE_FORMAT = "animateme.texture_ae_state"
+#: ``metrics.csv`` of ``train-texture`` (both stages; each counts its own steps)
+METRICS_HEADER = ["step", "stage", "loss", "lr", "time", "kl"]
+
+
+def metrics_row(row: dict) -> list:
+    """A log row of the texture loops as a ``metrics.csv`` row (:data:`METRICS_HEADER`)."""
+    loss = row.get("loss", row.get("l1"))
+    return [int(row["step"]), row["stage"], f"{float(loss):.6g}", f"{float(row['lr']):.6g}",
+            f"{float(row['time_s']):.2f}", "" if row.get("kl") is None else f"{float(row['kl']):.6g}"]
+
+
+def interrupt_guard(state_path, saved: list):
+    """The texture loops' :class:`~animateme.training.InterruptGuard` (``saved[0]``: the step
+    the state holds, for the second Ctrl-C's message)."""
+    from ..training import InterruptGuard
+
+    def second():
+        return (f"second Ctrl-C: stopping at once without saving; {state_path} "
+                + (f"holds step {saved[0]}" if saved[0] is not None else "was not written by this run")
+                + " (continue with --resume)")
+
+    return InterruptGuard(verbose=True, second_message=second,
+                          first_message="stopping after this step and saving the training state (Ctrl-C again "
+                                        "to stop at once without saving)")
+
+
 def train_autoencoder(images: np.ndarray, config: AEConfig, *, device=None, seed: int = 0,
                       progress: Callable[[int, int, dict], None] | None = None,
-                      log_every: int = 50) -> tuple[TextureAutoencoder, list[dict]]:
+                      log_every: int = 50, state_path=None, resume: bool = False, checkpoint_every: int = 0,
+                      metrics=None) -> tuple[TextureAutoencoder, list[dict]]:
     """Train a :class:`TextureAutoencoder` from scratch on uint8 ``images`` [M,H,W,3]
     (H = W = config.size), L1 + ``l2_weight`` L2 + ``kl_weight`` KL, Adam with warm-up and a
     cosine decay. Sets ``latent_scale`` = 1 / std of the latents of (up to 512 of) the images.
-    Returns (model in eval mode, log rows)."""
+    Returns (model in eval mode, log rows).
+
+    On the training toolkit (:mod:`animateme.training`): with ``state_path`` the loop runs under
+    an ``InterruptGuard``; Ctrl-C / SIGTERM, and every ``checkpoint_every`` steps, save the
+    training state there atomically (weights, Adam, the RNG states, the log and its running
+    window); after Ctrl-C / SIGTERM :class:`~animateme.training.TrainingInterrupted` is raised.
+    ``resume`` continues from that state bit for bit (same images and config).
+    ``metrics``: a :class:`~animateme.training.MetricsLog` of :data:`METRICS_HEADER` (stage
+    column 1) the log rows are appended to (its "ae" rows after the resumed step dropped)."""
+    from ..training import TrainingInterrupted, rng_state, set_rng_state
+    from ..utils import dumps_json, load_torch_safe, save_torch_atomic
+
     imgs = np.asarray(images)
     s = int(config.size)
     if imgs.ndim != 4 or imgs.shape[1:] != (s, s, 3) or imgs.dtype != np.uint8:
@@ -175,36 +216,74 @@ def train_autoencoder(images: np.ndarray, config: AEConfig, *, device=None, seed
     model = TextureAutoencoder(config).to(device)
     opt = torch.optim.Adam(model.vae.parameters(), lr=config.lr)
     log: list[dict] = []
-    t0 = time.perf_counter()
-    model.train()
+    steps = int(config.steps)
     run = {"l1": 0.0, "kl": 0.0, "n": 0}
-    for step in range(int(config.steps)):
-        for g in opt.param_groups:
-            g["lr"] = warmup_lr(step, int(config.steps), int(config.warmup), float(config.lr), 0.1 * float(config.lr))
-        idx = rng.integers(0, len(imgs), int(config.batch_size))
-        batch = imgs[idx]
-        x = images_to_tensor(batch, device)
-        post = model.posterior(x)
-        z = post.sample()
-        y = model.vae.decode(z).sample
-        l1 = (y - x).abs().mean()
-        l2 = (y - x).pow(2).mean()
-        kl = post.kl().mean() / float(np.prod(config.latent_shape))
-        loss = l1 + config.l2_weight * l2 + config.kl_weight * kl * float(np.prod(config.latent_shape))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.vae.parameters(), 1.0)
-        opt.step()
-        run["l1"] += float(l1.detach())
-        run["kl"] += float(kl.detach())
-        run["n"] += 1
-        if (step + 1) % log_every == 0 or step + 1 == int(config.steps):
-            row = {"stage": "ae", "step": step + 1, "l1": run["l1"] / run["n"], "kl": run["kl"] / run["n"],
-                   "lr": opt.param_groups[0]["lr"], "time_s": round(time.perf_counter() - t0, 2)}
-            log.append(row)
-            run = {"l1": 0.0, "kl": 0.0, "n": 0}
-            if progress:
-                progress(step + 1, int(config.steps), row)
+    start, elapsed0 = 0, 0.0
+    if resume:
+        if state_path is None or not Path(state_path).is_file():
+            raise AnimateMeError(f"{state_path}: expected an autoencoder training state to resume, found none")
+        st = load_torch_safe(state_path, "a texture autoencoder training state", (AE_STATE_FORMAT,))
+        if (json.loads(st["ae_config"]) != json.loads(ae_config_json(config))
+                or json.loads(st["images"]) != list(imgs.shape)):
+            raise AnimateMeError(f"{state_path}: expected the training state of this autoencoder (same config and "
+                                 f"{len(imgs)} training textures), found another one (train into a fresh --out, "
+                                 "or drop --resume)")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        set_rng_state(st["rng"], rng)
+        log, run = json.loads(st["log"]), json.loads(st["window"])
+        start, elapsed0 = min(int(st["step"]), steps), float(st["elapsed"])
+    if metrics is not None:
+        metrics.resume(start, stage="ae")
+    every = int(checkpoint_every or 0)
+    saved = [start if resume else None]
+    t0 = time.perf_counter()
+
+    def save(step):
+        save_torch_atomic(state_path, {
+            "format": AE_STATE_FORMAT, "version": 1, "step": int(step), "ae_config": ae_config_json(config),
+            "images": json.dumps(list(imgs.shape)),
+            "model": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+            "optimizer": opt.state_dict(), "rng": rng_state(rng), "log": dumps_json(log),
+            "window": json.dumps(run), "elapsed": elapsed0 + time.perf_counter() - t0})
+        saved[0] = int(step)
+
+    guard = interrupt_guard(state_path, saved)
+    model.train()
+    with (guard if state_path is not None else contextlib.nullcontext()):
+        for step in range(start, steps):
+            for g in opt.param_groups:
+                g["lr"] = warmup_lr(step, steps, int(config.warmup), float(config.lr), 0.1 * float(config.lr))
+            idx = rng.integers(0, len(imgs), int(config.batch_size))
+            batch = imgs[idx]
+            x = images_to_tensor(batch, device)
+            post = model.posterior(x)
+            z = post.sample()
+            y = model.vae.decode(z).sample
+            l1 = (y - x).abs().mean()
+            l2 = (y - x).pow(2).mean()
+            kl = post.kl().mean() / float(np.prod(config.latent_shape))
+            loss = l1 + config.l2_weight * l2 + config.kl_weight * kl * float(np.prod(config.latent_shape))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.vae.parameters(), 1.0)
+            opt.step()
+            run["l1"] += float(l1.detach())
+            run["kl"] += float(kl.detach())
+            run["n"] += 1
+            if (step + 1) % log_every == 0 or step + 1 == steps:
+                row = {"stage": "ae", "step": step + 1, "l1": run["l1"] / run["n"], "kl": run["kl"] / run["n"],
+                       "lr": opt.param_groups[0]["lr"], "time_s": round(elapsed0 + time.perf_counter() - t0, 2)}
+                log.append(row)
+                run = {"l1": 0.0, "kl": 0.0, "n": 0}
+                if metrics is not None:
+                    metrics.append(metrics_row(row))
+                if progress:
+                    progress(step + 1, steps, row)
+            if state_path is not None and (guard.stop or (every > 0 and (step + 1) % every == 0 and step + 1 < steps)):
+                save(step + 1)
+                if guard.stop:
+                    raise TrainingInterrupted(Path(state_path), step + 1)
     model.eval()
     with torch.no_grad():
         sel = rng.choice(len(imgs), min(512, len(imgs)), replace=False)

@@ -11,13 +11,16 @@ frames, so the condition of a texture frame is exactly the geometry model's expr
 
 Outputs in ``out_dir``: ``autoencoder.pt`` (stage 1), ``texture.pt`` (the full model: the
 EMA denoiser + autoencoder + layout, no optimizer state), ``train_log.json`` (config, data summary,
-loss curves, timings). With ``checkpoint_every`` N > 0 the LDM stage also writes, every N steps,
-``texture.pt`` (the EMA so far) and ``ldm_state.pt`` (weights, EMA, optimizer and RNG states, log
-rows); ``train_texture(..., resume=True)`` continues from it (and skips an autoencoder already
-trained in ``out_dir``).
+loss curves, timings), ``metrics.csv`` (one row per log row of both stages). The loops run on the
+training toolkit (:mod:`animateme.training`): with ``checkpoint_every`` N > 0, and on Ctrl-C /
+SIGTERM (then ``TrainingInterrupted``), each stage writes its training state (``ae_state.pt``;
+``ldm_state.pt`` and ``texture.pt``, the EMA so far: weights, EMA, optimizer and RNG states, log
+rows); ``train_texture(..., resume=True)`` continues from it bit for bit (and skips an
+autoencoder already trained in ``out_dir``).
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import time
@@ -273,15 +276,16 @@ def load_texture_data(data_root, config: TextureTrainConfig | None = None, textu
 LDM_STATE_FORMAT = "animateme.texture_ldm_state"
 
 
-def _save_ldm_state(path, step, den, ema, opt, rng, log, cfg) -> None:
+def _save_ldm_state(path, step, den, ema, opt, rng, log, cfg, window=(0.0, 0), elapsed=0.0) -> None:
+    from ..training import rng_state
     from ..utils import save_torch_atomic
 
     save_torch_atomic(path, {
-        "format": LDM_STATE_FORMAT, "version": 1, "step": int(step), "ldm_config": json.dumps(cfg.to_dict()),
+        "format": LDM_STATE_FORMAT, "version": 2, "step": int(step), "ldm_config": json.dumps(cfg.to_dict()),
         "model": {k: v.detach().cpu().clone() for k, v in den.state_dict().items()},
         "ema": {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()},
-        "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
-        "numpy_rng": json.dumps(rng.bit_generator.state), "log": dumps_json(log)})
+        "optimizer": opt.state_dict(), "rng": rng_state(rng), "log": dumps_json(log),
+        "window": json.dumps([float(window[0]), int(window[1])]), "elapsed": float(elapsed)})
 
 
 def _load_ldm_state(path, cfg) -> dict:
@@ -300,14 +304,22 @@ def _load_ldm_state(path, cfg) -> dict:
 def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray, train_idx: np.ndarray,
                    config: TextureTrainConfig, num_classes: int, *, device=None, schedule=None,
                    progress: Callable[[int, int, dict], None] | None = None, state_path=None,
-                   resume: bool = False, on_checkpoint: Callable[[object, int], None] | None = None):
+                   resume: bool = False, on_checkpoint: Callable[[object, int], None] | None = None,
+                   metrics=None):
     """Train the texture denoiser on latents [A,K,C,h,w] (scaled; frame 0 the neutral) of the
     animations ``train_idx``, one frame at a time (epsilon-prediction, DDPM schedule).
 
-    With ``state_path`` and ``config.checkpoint_every`` N > 0 the training state is saved there
-    every N steps (and ``on_checkpoint(ema, step)`` called); ``resume`` continues from it when it
-    exists. Returns (EMA denoiser in eval mode, log rows)."""
+    On the training toolkit (:mod:`animateme.training`): with ``state_path`` the loop runs under
+    an ``InterruptGuard``; Ctrl-C / SIGTERM, and every ``config.checkpoint_every`` steps, save the
+    training state there atomically (weights, EMA, optimizer, the RNG states, the log and its
+    running window) and call ``on_checkpoint(ema, step)``; after Ctrl-C / SIGTERM
+    :class:`~animateme.training.TrainingInterrupted` is raised. ``resume`` continues from that
+    state, when it exists, bit for bit. ``metrics``: a :class:`~animateme.training.MetricsLog` of
+    ``autoencoder.METRICS_HEADER`` the log rows are appended to (its "ldm" rows after the resumed
+    step dropped). Returns (EMA denoiser in eval mode, log rows)."""
     from ..diffusion.schedule import DiffusionSchedule
+    from ..training import TrainingInterrupted, set_rng_state
+    from .autoencoder import interrupt_guard, metrics_row
     from .ldm import TextureDenoiser
 
     device = torch.device(device) if device is not None else torch.device("cpu")
@@ -332,54 +344,72 @@ def train_denoiser(latents: torch.Tensor, signal: np.ndarray, label: np.ndarray,
     opt = torch.optim.AdamW(den.parameters(), lr=float(config.ldm_lr), weight_decay=0.0)
     ab = sched.alpha_bar.to(device=device, dtype=torch.float32)
     T = sched.num_steps
-    log, run, t0 = [], [0.0, 0], time.perf_counter()
+    log, run = [], [0.0, 0]
     steps = int(config.ldm_steps)
     start, t_prev = 0, 0.0
-    if resume and state_path is not None and Path(state_path).is_file():
+    resumed = resume and state_path is not None and Path(state_path).is_file()
+    if resumed:
         st = _load_ldm_state(state_path, cfg)
         den.load_state_dict(st["model"])
         ema.load_state_dict(st["ema"])
         opt.load_state_dict(st["optimizer"])
-        torch.set_rng_state(st["torch_rng"])
-        rng.bit_generator.state = json.loads(st["numpy_rng"])
+        if "rng" in st:
+            set_rng_state(st["rng"], rng)
+        else:                                  # version 1 (before the toolkit): torch's and the numpy generator's
+            torch.set_rng_state(st["torch_rng"])
+            rng.bit_generator.state = json.loads(st["numpy_rng"])
         log = json.loads(st["log"])
+        run = json.loads(st["window"]) if "window" in st else [0.0, 0]
         start = min(int(st["step"]), steps)
-        t_prev = float(log[-1]["time_s"]) if log else 0.0
+        t_prev = float(st["elapsed"]) if "elapsed" in st else (float(log[-1]["time_s"]) if log else 0.0)
+    if metrics is not None:
+        metrics.resume(start, stage="ldm")
     every = int(getattr(config, "checkpoint_every", 0) or 0)
+    saved = [start if resumed else None]
+    guard = interrupt_guard(state_path, saved)
+    t0 = time.perf_counter()
     den.train()
-    for step in range(start, steps):
-        for g in opt.param_groups:
-            g["lr"] = warmup_lr(step, steps, int(config.ldm_warmup), float(config.ldm_lr), 0.1 * float(config.ldm_lr))
-        ai = torch.as_tensor(rng.choice(tr, int(config.ldm_batch)), device=device)
-        ki = torch.as_tensor(rng.integers(0, K, int(config.ldm_batch)), device=device)
-        y0 = den.to_target(z[ai, ki], z0[ai])
-        t = torch.randint(0, T, (len(ai),), device=device)
-        noise = torch.randn_like(y0)
-        a = ab[t].view(-1, 1, 1, 1)
-        xt = a.sqrt() * y0 + (1 - a).sqrt() * noise
-        eps = den.eps(xt, t, sig[ai, ki], lab[ai], z0[ai], schedule=sched)
-        loss = torch.nn.functional.mse_loss(eps, noise)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(den.parameters(), 1.0)
-        opt.step()
-        ema_update_(list(ema.parameters()), list(den.parameters()), ema_decay(step, config.ema))
-        with torch.no_grad():
-            for be, bm in zip(ema.buffers(), den.buffers()):
-                be.copy_(bm)
-        run[0] += float(loss.detach())
-        run[1] += 1
-        if (step + 1) % int(config.log_every) == 0 or step + 1 == steps:
-            row = {"stage": "ldm", "step": step + 1, "loss": run[0] / run[1], "lr": opt.param_groups[0]["lr"],
-                   "time_s": round(t_prev + time.perf_counter() - t0, 2)}
-            log.append(row)
-            run = [0.0, 0]
-            if progress:
-                progress(step + 1, steps, row)
-        if state_path is not None and every > 0 and (step + 1) % every == 0 and step + 1 < steps:
-            _save_ldm_state(state_path, step + 1, den, ema, opt, rng, log, cfg)
-            if on_checkpoint:
-                on_checkpoint(ema, step + 1)
+    with (guard if state_path is not None else contextlib.nullcontext()):
+        for step in range(start, steps):
+            for g in opt.param_groups:
+                g["lr"] = warmup_lr(step, steps, int(config.ldm_warmup), float(config.ldm_lr),
+                                    0.1 * float(config.ldm_lr))
+            ai = torch.as_tensor(rng.choice(tr, int(config.ldm_batch)), device=device)
+            ki = torch.as_tensor(rng.integers(0, K, int(config.ldm_batch)), device=device)
+            y0 = den.to_target(z[ai, ki], z0[ai])
+            t = torch.randint(0, T, (len(ai),), device=device)
+            noise = torch.randn_like(y0)
+            a = ab[t].view(-1, 1, 1, 1)
+            xt = a.sqrt() * y0 + (1 - a).sqrt() * noise
+            eps = den.eps(xt, t, sig[ai, ki], lab[ai], z0[ai], schedule=sched)
+            loss = torch.nn.functional.mse_loss(eps, noise)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(den.parameters(), 1.0)
+            opt.step()
+            ema_update_(list(ema.parameters()), list(den.parameters()), ema_decay(step, config.ema))
+            with torch.no_grad():
+                for be, bm in zip(ema.buffers(), den.buffers()):
+                    be.copy_(bm)
+            run[0] += float(loss.detach())
+            run[1] += 1
+            if (step + 1) % int(config.log_every) == 0 or step + 1 == steps:
+                row = {"stage": "ldm", "step": step + 1, "loss": run[0] / run[1], "lr": opt.param_groups[0]["lr"],
+                       "time_s": round(t_prev + time.perf_counter() - t0, 2)}
+                log.append(row)
+                run = [0.0, 0]
+                if metrics is not None:
+                    metrics.append(metrics_row(row))
+                if progress:
+                    progress(step + 1, steps, row)
+            if state_path is not None and (guard.stop or (every > 0 and (step + 1) % every == 0 and step + 1 < steps)):
+                _save_ldm_state(state_path, step + 1, den, ema, opt, rng, log, cfg, run,
+                                t_prev + time.perf_counter() - t0)
+                saved[0] = step + 1
+                if on_checkpoint:
+                    on_checkpoint(ema, step + 1)
+                if guard.stop:
+                    raise TrainingInterrupted(Path(state_path), step + 1)
     if steps == 0:
         ema.load_state_dict(den.state_dict())
     ema.eval()
@@ -395,10 +425,18 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     ``autoencoder.pt`` (-> ``texture.pt``); "all": both. ``resume``: reuse ``out_dir``'s
     ``autoencoder.pt`` (stage "all") and continue the LDM from ``ldm_state.pt`` (written every
     ``config.checkpoint_every`` steps). Returns the summary written to ``train_log.json``.
+
+    Both loops run on the training toolkit: Ctrl-C / SIGTERM saves the stage's training state
+    (``ae_state.pt`` or ``ldm_state.pt``, atomically; the LDM's also ``texture.pt``) and raises
+    :class:`~animateme.training.TrainingInterrupted` naming it; ``resume=True`` continues from
+    it bit for bit (an interrupted autoencoder first); each state is removed once its stage's
+    output is written. ``metrics.csv`` (``autoencoder.METRICS_HEADER``: step, stage, loss, lr,
+    time, kl; each stage counting its own steps) gets every log row.
     """
     from ..diffusion.schedule import DiffusionSchedule
+    from ..training import MetricsLog
     from ..utils import resolve_device, write_json_atomic
-    from .autoencoder import require_diffusers, train_autoencoder
+    from .autoencoder import METRICS_HEADER, require_diffusers, train_autoencoder
     from .ldm import load_autoencoder, save_autoencoder, save_texture_checkpoint
 
     require_diffusers()
@@ -440,12 +478,19 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
     def cb(name):
         return (lambda i, n, row: progress(name, i, n, row)) if progress else None
 
+    metrics = MetricsLog(out / "metrics.csv", METRICS_HEADER, time_column=4, stage_column=1)
+    ae_state = out / "ae_state.pt"
+    resume_ae = not reuse_ae and resume and ae_state.is_file()
+    if (not reuse_ae and not resume_ae) or not metrics.path.is_file():
+        metrics.start()
     if not reuse_ae:
         t1 = time.perf_counter()
         imgs = td.textures[tr].reshape(-1, config.size, config.size, 3)
         ae, log = train_autoencoder(imgs, config.ae_config(), device=device, seed=config.seed,
-                                    progress=cb("ae"), log_every=config.log_every)
+                                    progress=cb("ae"), log_every=config.log_every, state_path=ae_state,
+                                    resume=resume_ae, checkpoint_every=config.checkpoint_every, metrics=metrics)
         save_autoencoder(ae_path, ae, td.layout, {"train": td.stats})
+        ae_state.unlink(missing_ok=True)
         summary["log"] += log
         summary["ae_s"] = round(time.perf_counter() - t1, 2)
         summary["autoencoder"] = str(ae_path)
@@ -465,8 +510,9 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
 
         den, log = train_denoiser(lat, td.signal, td.label, tr, config, len(td.classes), device=device,
                                   schedule=sched, progress=cb("ldm"), state_path=out / "ldm_state.pt",
-                                  resume=resume, on_checkpoint=save)
+                                  resume=resume, on_checkpoint=save, metrics=metrics)
         ck = save(den, config.ldm_steps)
+        (out / "ldm_state.pt").unlink(missing_ok=True)
         summary["log"] += log
         summary["ldm_s"] = round(time.perf_counter() - t2, 2)
         summary["checkpoint"] = str(ck)

@@ -1,0 +1,59 @@
+"""The training toolkit (animateme.training): RNG states of either generator kind, the CSV
+metrics log's resume (whole-run and per-stage steps)."""
+from __future__ import annotations
+
+import csv
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from animateme.training import MetricsLog, rng_state, set_rng_state
+
+
+def _draws(gen):
+    """Draws from ``gen`` (when any) and from the global torch / numpy / python RNGs."""
+    if isinstance(gen, np.random.Generator):
+        own = gen.integers(0, 1 << 30, 4).tolist()
+    elif gen is not None:
+        own = torch.randint(0, 1 << 30, (4,), generator=gen).tolist()
+    else:
+        own = None
+    return own, torch.rand(3).tolist(), np.random.rand(2).tolist(), random.random()
+
+
+def _gen(kind, seed):
+    return {"torch": torch.Generator().manual_seed(seed), "numpy": np.random.default_rng(seed), "none": None}[kind]
+
+
+@pytest.mark.parametrize("kind", ["torch", "numpy", "none"])
+def test_rng_state_round_trips_through_a_weights_only_file(tmp_path, kind):
+    gen = _gen(kind, 3)
+    torch.manual_seed(1); np.random.seed(1); random.seed(1)
+    _draws(gen)
+    torch.save(rng_state(gen), tmp_path / "s.pt")
+    first = _draws(gen)
+    torch.manual_seed(9); np.random.seed(9); random.seed(9)
+    fresh = _gen(kind, 0)
+    set_rng_state(torch.load(tmp_path / "s.pt", weights_only=True), fresh)
+    assert _draws(fresh) == first
+
+
+def test_metrics_log_resume_drops_rows_after_the_step_of_one_stage(tmp_path):
+    header = ["step", "stage", "loss", "lr", "time"]
+    log = MetricsLog(tmp_path / "m.csv", header, time_column=4, stage_column=1)
+    log.start()
+    for row in ([1, "ae", 0.5, 1, 0.1], [2, "ae", 0.4, 1, 0.2], [3, "ae", 0.3, 1, 0.3],
+                [1, "ldm", 0.9, 1, 1.5], [2, "ldm", 0.8, 1, 2.5], [3, "ldm", 0.7, 1, 3.5]):
+        log.append(row)
+
+    def rows():
+        return [(r[0], r[1]) for r in list(csv.reader(open(tmp_path / "m.csv")))[1:]]
+
+    assert log.resume(2, stage="ldm") == 2.5            # the ae rows (steps 1-3) stay
+    assert rows() == [("1", "ae"), ("2", "ae"), ("3", "ae"), ("1", "ldm"), ("2", "ldm")]
+    assert log.resume(0, stage="ldm") == 0.0 and rows() == [("1", "ae"), ("2", "ae"), ("3", "ae")]
+    assert log.resume(1) == 0.1 and rows() == [("1", "ae")]          # no stage: every row's step
+    with pytest.raises(ValueError, match="stage column"):
+        MetricsLog(tmp_path / "m.csv", header).resume(1, stage="ae")
