@@ -52,6 +52,25 @@ def test_synthetic_read_prepare_load(synth, tmp_path):
     assert sig.shape == (9, 20, 3) and sig.max() == 1.0
 
 
+def test_prepare_folder_reads_prepares_and_saves(synth, tmp_path):
+    """The library call behind `data prepare`: the same dataset as read + prepare, saved, with
+    its progress stages and timings."""
+    root, _ = synth
+    cfg = PrepareConfig(frames=12, seed=0)
+    seen = []
+    from animateme.data.prepare import prepare_folder
+
+    res = prepare_folder(root, tmp_path / "f.npz", cfg, progress=lambda st, i, n: seen.append((st, i, n)))
+    ref = prepare_dataset(read_dataset(root), cfg)
+    assert res.path == tmp_path / "f.npz" and res.path.is_file()
+    back = PreparedDataset.load(res.path)
+    assert np.array_equal(back.deformations, ref.deformations) and np.array_equal(res.dataset.label, ref.label)
+    assert {st for st, _, _ in seen} <= {"reading sequences", "preparing sequences"}   # a cached read: none
+    assert ("preparing sequences", 9, 9) in seen
+    assert res.total_s == pytest.approx(res.read_s + res.prepare_s + res.save_s) and min(
+        res.read_s, res.prepare_s, res.save_s) >= 0
+
+
 def test_cli_prepare(synth, tmp_path):
     root, meta = synth
     names = [s["name"] for s in meta["subjects"]]

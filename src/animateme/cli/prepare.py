@@ -1,8 +1,7 @@
-"""CLI command `animateme data prepare` (registered onto the `data` sub-app by cli/data.py)."""
+"""CLI command `animateme data prepare` (registered onto the `data` sub-app by cli/data.py): parses the
+flags, calls :func:`animateme.data.prepare.prepare_folder` and prints its summary."""
 from __future__ import annotations
 
-import time
-import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -54,8 +53,7 @@ def register_data(data_app: typer.Typer) -> None:
         from rich.console import Console
         from rich.table import Table
 
-        from ..data.coma import read_dataset
-        from ..data.prepare import PrepareConfig, prepare_dataset
+        from ..data.prepare import PrepareConfig
 
         if test_subjects is not None and test_fraction is not None:
             raise AnimateMeError("--test-subjects/--test-fraction: expected one of them, found both")
@@ -82,19 +80,13 @@ def register_data(data_app: typer.Typer) -> None:
         check_number(smoothing_sigma, "--smoothing-sigma", 0.0, 1000.0)
         if test_fraction is not None:
             check_number(test_fraction, "--test-fraction", 0.0, 1.0)
+        from ..data.prepare import prepare_folder
         from .progress import progress_reporter
 
         console = Console()
-        t0 = time.perf_counter()
         with progress_reporter(quiet) as report:
-            raw = read_dataset(data_root, units=units, progress=lambda i, n, name: report("reading sequences", i, n))
-            t_read = time.perf_counter() - t0
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # skipped sequences are listed below
-                ds = prepare_dataset(raw, config, progress=lambda i, n, name: report("preparing sequences", i, n))
-        t_prep = time.perf_counter() - t0 - t_read
-        ds.save(out)
-        total = time.perf_counter() - t0
+            res = prepare_folder(data_root, out, config, progress=report, warn=False)  # skipped ones listed below
+        ds = res.dataset
         st = ds.stats
         rig = st["rigid"]
         table = Table(title=f"prepared {out}", show_header=False, box=None)
@@ -118,8 +110,8 @@ def register_data(data_app: typer.Typer) -> None:
                                     f"{st['apex_frame']['max']} (source length mean "
                                     f"{st['source_frames']['mean']:.1f})")
         table.add_row("template levels", " -> ".join(str(n) for n in st["template"]["levels"]))
-        table.add_row("time", f"{total:.2f} s (read {t_read:.2f} s, prepare {t_prep:.2f} s, "
-                              f"save {total - t_read - t_prep:.2f} s)")
+        table.add_row("time", f"{res.total_s:.2f} s (read {res.read_s:.2f} s, prepare {res.prepare_s:.2f} s, "
+                              f"save {res.save_s:.2f} s)")
         console.print(table)
         for s in st["skipped"]:
             console.print(f"[yellow]warning:[/yellow] skipped {s['reason']}", highlight=False)

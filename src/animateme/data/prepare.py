@@ -1117,13 +1117,49 @@ def prepare_dataset(raw: Any, config: PrepareConfig | None = None,
     )
 
 
-def prepare_path(data_root: str | os.PathLike, out: str | os.PathLike,
-                 config: PrepareConfig | None = None, cache: bool = True) -> PreparedDataset:
-    """Read a CoMA-layout directory (``animateme.data.coma.read_dataset``), prepare and save it."""
+@dataclass
+class PrepareResult:
+    """What :func:`prepare_folder` made: the dataset, the file it was saved to and the seconds
+    spent reading, preparing, saving and in all."""
+
+    dataset: PreparedDataset
+    path: Path
+    read_s: float
+    prepare_s: float
+    save_s: float
+    total_s: float
+
+
+def prepare_folder(data_root: str | os.PathLike, out: str | os.PathLike, config: PrepareConfig | None = None, *,
+                   progress: Callable[[str, int, int], None] | None = None, cache: bool = True,
+                   warn: bool = True) -> PrepareResult:
+    """Read a CoMA-layout directory (``animateme.data.coma.read_dataset``, in ``config.units``),
+    prepare it (:func:`prepare_dataset`) and save it to ``out`` (``.npz`` + ``.json``): what
+    ``animateme data prepare`` runs. ``progress(stage, done, total)`` with stage "reading
+    sequences" / "preparing sequences"; ``warn=False`` silences the warnings of skipped
+    sequences (they are in ``dataset.stats["skipped"]``)."""
+    from ..utils import check_output_location
     from .coma import read_dataset
 
     config = config or PrepareConfig()
-    raw = read_dataset(data_root, units=config.units, cache=cache)
-    ds = prepare_dataset(raw, config)
-    ds.save(out)
-    return ds
+    check_output_location(out, "out", folder=False)
+    t0 = time.perf_counter()
+    raw = read_dataset(data_root, units=config.units, cache=cache,
+                       progress=None if progress is None else lambda i, n, name: progress("reading sequences", i, n))
+    t_read = time.perf_counter() - t0
+    with warnings.catch_warnings():
+        if not warn:
+            warnings.simplefilter("ignore", UserWarning)
+        ds = prepare_dataset(raw, config,
+                             progress=None if progress is None else lambda i, n, name: progress("preparing sequences",
+                                                                                               i, n))
+    t_prep = time.perf_counter() - t0 - t_read
+    path = ds.save(out)
+    total = time.perf_counter() - t0
+    return PrepareResult(ds, path, t_read, t_prep, total - t_read - t_prep, total)
+
+
+def prepare_path(data_root: str | os.PathLike, out: str | os.PathLike,
+                 config: PrepareConfig | None = None, cache: bool = True) -> PreparedDataset:
+    """Read a CoMA-layout directory, prepare and save it (:func:`prepare_folder`); the dataset."""
+    return prepare_folder(data_root, out, config, cache=cache).dataset
