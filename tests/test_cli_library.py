@@ -1,5 +1,6 @@
 """What the CLI used to do itself now lives in the library (issue #14, "the CLI only parses"):
-reading landmarks and animation.npz files, a training run's config, the sampling preset."""
+reading landmarks and animation.npz files, a training run's config, the sampling preset, the
+dataset preparation (test_prepare_e2e.py), the texture animation of `generate-texture`."""
 from __future__ import annotations
 
 import json
@@ -80,3 +81,28 @@ def test_the_paper_sampling_preset():
         sampling_preset("paper", steps=10)
     with pytest.raises(AnimateMeError, match="--preset: expected paper"):
         sampling_preset("fast")
+
+
+def test_texture_animation_of_an_animation_file(tmp_path, tpl, layout):
+    """`generate-texture`'s composition (read or generate the geometry, then texture it) as one
+    library call: the textures of an animation.npz, as generate_textured gives them; --out and
+    the device are checked before the file is read."""
+    from _texture_fixtures import open_mouth, save_tiny_texture_model, tiny_texture_model
+
+    from animateme.generation import read_animation, texture_animation
+    from animateme.texture.generate import generate_textured
+
+    anim = np.stack([tpl.vertices, open_mouth(tpl, 0.006), open_mouth(tpl, 0.012)])[None].astype(np.float32)
+    sig = np.linspace(0, 1, 3)[:, None] * np.array([[0.0, 1.0]], np.float32)
+    np.savez(tmp_path / "animation.npz", animations=anim, faces=tpl.faces, signal=sig,
+             metadata=np.array(json.dumps({"classes": ["eyebrow", "mouth_open"]})))
+    tex = save_tiny_texture_model(tmp_path / "texture.pt", tiny_texture_model(layout, size=16))
+    kw = dict(neutral_texture=1, checkpoint=tex, sampler="ddim", steps=2, seed=3)
+    res = texture_animation(tmp_path / "animation.npz", out=tmp_path / "o", formats=("png",), **kw)
+    ref = generate_textured(read_animation(tmp_path / "animation.npz"), **kw)
+    assert res.textures.shape == (1, 3, 16, 16, 3) and np.array_equal(res.textures, ref.textures)
+    assert len(list((tmp_path / "o").rglob("*.png"))) == 3
+    with pytest.raises(AnimateMeError, match="--device"):
+        texture_animation(tmp_path / "missing.npz", device="nope", **kw)
+    with pytest.raises(AnimateMeError, match="not empty|non-empty|--overwrite"):
+        texture_animation(tmp_path / "missing.npz", out=tmp_path / "o", **kw)

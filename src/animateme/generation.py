@@ -587,6 +587,45 @@ def read_animation(path: str | os.PathLike) -> GenerationResult:
     return GenerationResult(anims, d, neu, faces, sig, meta)
 
 
+def texture_animation(animation=None, *, neutral_texture=0, checkpoint=None, geometry_checkpoint=None,
+                      expression: str = "high_smile", intensity: float = 1.0, frames: int = 40,
+                      geometry_branch_step: int | None = None, sampler: str = "consistent", steps: int | None = None,
+                      branch_step: int | None = None, seed: int = 0, device: str | None = None,
+                      out: str | os.PathLike | None = None, formats: Sequence[str] = ("obj", "glb", "png", "mp4"),
+                      render_size: int = 256, overwrite: bool = False, progress=None):
+    """``animateme generate-texture``: the textures of a geometry animation, and textured outputs.
+
+    ``animation``: an ``animation.npz`` of :func:`generate` (read with :func:`read_animation`), a
+    :class:`GenerationResult`, or None: one generated first, from a built-in subject with the
+    geometry model ``geometry_checkpoint`` (None = shipped), ``expression`` / ``intensity`` /
+    ``frames``, the same ``sampler`` / ``steps`` / ``seed`` and ``geometry_branch_step`` (None:
+    the geometry's default, T). Then :func:`animateme.texture.generate.generate_textured` with
+    ``neutral_texture`` (an image path or a skin seed), the texture model ``checkpoint`` (None =
+    shipped), ``branch_step`` (None = 0.8 T), ``out`` / ``formats`` / ``render_size`` /
+    ``overwrite``. ``device`` and ``out`` are checked before any work; ``progress(stage, done,
+    total)``. Returns the :class:`~animateme.texture.generate.TexturedResult`."""
+    from .texture.generate import generate_textured
+    from .utils import check_output_dir, resolve_device
+
+    resolve_device(device)
+    if out is not None:
+        check_output_dir(out, overwrite=overwrite)
+    if animation is None:
+        kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
+        geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
+                       checkpoint=None if geometry_checkpoint is None else str(geometry_checkpoint), device=device,
+                       progress=progress, **kw)
+    elif isinstance(animation, (str, os.PathLike)):
+        geo = read_animation(animation)
+    else:
+        geo = animation
+    return generate_textured(geo, neutral_texture=neutral_texture,
+                             checkpoint=None if checkpoint is None else str(checkpoint), sampler=sampler,
+                             steps=steps, branch_step=branch_step, seed=seed, device=device, out=out,
+                             formats=formats, render_size=render_size, overwrite=overwrite,
+                             progress=None if progress is None else lambda d, t: progress("texture sampling", d, t))
+
+
 def _strip_title(meta: dict) -> str:
     if meta.get("timeline"):
         keys = ", ".join(f"{k}:" + ("+".join(f"{c}={w:g}" for c, w in e.items()) or "neutral")

@@ -477,7 +477,8 @@ def denoising_loss(model, schedule, norm, deformations, signal, neutral_n, anim,
 # Training: setup / step / log / save (GeometryTrainer); train() runs it
 # --------------------------------------------------------------------------------------------
 def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, resume: bool = False,
-          callback: Callable[[dict], None] | None = None, progress: bool = True) -> Path:
+          callback: Callable[[dict], None] | None = None, progress: bool = True,
+          export: str | os.PathLike | None = None) -> Path:
     """Train the denoiser on a PreparedDataset (or the path of one); returns the final checkpoint path.
 
     Writes into ``out_dir``: ``checkpoint.pt`` (every ``checkpoint_every`` steps, on Ctrl-C/SIGTERM
@@ -487,16 +488,26 @@ def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, r
     :class:`TrainingInterrupted` (a KeyboardInterrupt) is raised. ``resume=True`` continues from ``out_dir/checkpoint.pt`` on the same trajectory as an
     uninterrupted run (model, EMA, optimiser, sampler and global RNG states restored; the LR is a
     function of the step). ``callback(info)`` runs on every rank after every step with
-    info = {step, loss, rank, model, ema, optimizer} (tests, notebooks).
+    info = {step, loss, rank, model, ema, optimizer} (tests, notebooks). ``export``: also write a
+    shipped model there at the end (``checkpoint.export_model``, by rank 0; its location is
+    checked before training).
     """
     cfg = config or TrainConfig()
     cfg.validate()
     out = Path(out_dir)
+    if export is not None:  # before training, not after it
+        from .utils import check_output_location
+
+        check_output_location(export, "export", folder=False)
     dist_info = _init_distributed(cfg.device)
     import torch.distributed as dist
 
     try:
         path = GeometryTrainer(data, out, cfg, resume=resume, progress=progress, dist_info=dist_info).run(callback)
+        if export is not None and dist_info.main:
+            from .checkpoint import export_model
+
+            export_model(path, export)
         if dist_info.initialised_here and dist.is_initialized():
             dist.barrier()  # no rank tears the group down while another is still in a collective
         return path

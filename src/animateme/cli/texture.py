@@ -131,34 +131,17 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
-        from ..texture.generate import generate_textured
+        from ..generation import texture_animation
         from ..threads import set_threads
 
         set_threads(threads)
-
         formats = ["obj", "glb", "png"] + ([] if no_video else ["mp4"])
-        from ..utils import check_output_dir, resolve_device
-
-        resolve_device(device)
-        check_output_dir(out, overwrite=overwrite)
-        if animation is not None:
-            from ..generation import read_animation
-
-            geo = read_animation(animation)
-        else:
-            from ..generation import generate
-
-            kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
-            with progress_reporter(quiet) as report:
-                geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
-                               checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device,
-                               progress=report, **kw)
-        nt = str(neutral_texture) if neutral_texture else skin
         with progress_reporter(quiet) as report:
-            res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
-                                    steps=steps, branch_step=branch_step, seed=seed, device=device, out=out,
-                                    formats=formats, render_size=size, overwrite=overwrite,
-                                    progress=lambda d, t: report("texture sampling", d, t))
+            res = texture_animation(animation, neutral_texture=str(neutral_texture) if neutral_texture else skin,
+                                    checkpoint=ckpt, geometry_checkpoint=geometry_ckpt, expression=expression,
+                                    intensity=intensity, frames=frames, geometry_branch_step=geometry_branch_step,
+                                    sampler=sampler, steps=steps, branch_step=branch_step, seed=seed, device=device,
+                                    out=out, formats=formats, render_size=size, overwrite=overwrite, progress=report)
         m = res.metadata
         typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
                    f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")

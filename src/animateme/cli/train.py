@@ -74,18 +74,15 @@ def register(app: typer.Typer) -> None:
         from ..train import TrainingInterrupted
         from ..utils import check_output_location
 
-        if export is not None:  # before training, not after it
+        if export is not None:  # before training (the flag's name in the message)
             check_output_location(export, "--export", folder=False)
         try:
-            ckpt = train(data, out, cfg, resume=resume, progress=not quiet)
+            ckpt = train(data, out, cfg, resume=resume, progress=not quiet, export=export)
         except TrainingInterrupted:
             raise typer.Exit(130)
         if int(os.environ.get("RANK", "0")) != 0:
             return
         if export is not None:
-            from ..checkpoint import export_model
-
-            export_model(ckpt, export)
             typer.echo(f"exported {export}")
         typer.echo(str(ckpt))
 
