@@ -497,6 +497,7 @@ def train_texture(data, out_dir, config: TextureTrainConfig | None = None, *, st
         write_json_atomic(logp, summary)          # the autoencoder's log survives an interrupted LDM
     else:
         ae = pre_ae
+        ae_state.unlink(missing_ok=True)          # a state left behind after autoencoder.pt was written
     if stage in ("all", "ldm"):
         t2 = time.perf_counter()
         A, K = td.textures.shape[:2]
