@@ -48,9 +48,11 @@ def register(app: typer.Typer) -> None:
         residual: Optional[bool] = typer.Option(None, "--residual/--no-residual",
                                                 help="Diffuse latent residuals z_k - z_0 (default) or latents z_k."),
         checkpoint_every: Optional[int] = typer.Option(None, "--checkpoint-every",
-                                                       help="LDM: save texture.pt + ldm_state.pt every N steps."),
-        resume: bool = typer.Option(False, "--resume", help="Reuse OUT/autoencoder.pt and continue the LDM "
-                                    "from OUT/ldm_state.pt (same settings)."),
+                                                       help="Save the training state every N steps (ae_state.pt; "
+                                                       "ldm_state.pt + texture.pt)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run: the autoencoder "
+                                    "from OUT/ae_state.pt, or reuse OUT/autoencoder.pt and continue the LDM from "
+                                    "OUT/ldm_state.pt (same settings)."),
         device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda when present)."),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
         seed: Optional[int] = typer.Option(None, "--seed"),
@@ -77,7 +79,13 @@ def register(app: typer.Typer) -> None:
                 loss = row.get("loss", row.get("l1"))
                 typer.echo(f"[{name}] {i}/{n} loss {loss:.4f} ({row['time_s']:.0f} s)")
 
-        s = train_texture(data, out, cfg, stage=stage, texture_root=textures, progress=progress, resume=resume)
+        from ..training import TrainingInterrupted
+
+        try:
+            s = train_texture(data, out, cfg, stage=stage, texture_root=textures, progress=progress, resume=resume)
+        except TrainingInterrupted as stop:
+            typer.echo(f"interrupted at step {stop.step}; saved {stop.checkpoint} (continue with --resume)", err=True)
+            raise typer.Exit(130)
         typer.echo(f"trained on {s['data']['train']} animations ({s['data']['test']} held out) in "
                    f"{s['total_s']:.0f} s -> {s.get('checkpoint') or s.get('autoencoder')}")
 
@@ -123,34 +131,17 @@ def register(app: typer.Typer) -> None:
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),
     ) -> None:
         """Textures for a geometry animation: textured OBJ+MTL+PNG per frame, GLB, MP4."""
-        from ..texture.generate import generate_textured
+        from ..generation import texture_animation
         from ..threads import set_threads
 
         set_threads(threads)
-
         formats = ["obj", "glb", "png"] + ([] if no_video else ["mp4"])
-        from ..utils import check_output_dir, resolve_device
-
-        resolve_device(device)
-        check_output_dir(out, overwrite=overwrite)
-        if animation is not None:
-            from ..generation import read_animation
-
-            geo = read_animation(animation)
-        else:
-            from ..generation import generate
-
-            kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
-            with progress_reporter(quiet) as report:
-                geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
-                               checkpoint=str(geometry_ckpt) if geometry_ckpt else None, device=device,
-                               progress=report, **kw)
-        nt = str(neutral_texture) if neutral_texture else skin
         with progress_reporter(quiet) as report:
-            res = generate_textured(geo, neutral_texture=nt, checkpoint=str(ckpt) if ckpt else None, sampler=sampler,
-                                    steps=steps, branch_step=branch_step, seed=seed, device=device, out=out,
-                                    formats=formats, render_size=size, overwrite=overwrite,
-                                    progress=lambda d, t: report("texture sampling", d, t))
+            res = texture_animation(animation, neutral_texture=str(neutral_texture) if neutral_texture else skin,
+                                    checkpoint=ckpt, geometry_checkpoint=geometry_ckpt, expression=expression,
+                                    intensity=intensity, frames=frames, geometry_branch_step=geometry_branch_step,
+                                    sampler=sampler, steps=steps, branch_step=branch_step, seed=seed, device=device,
+                                    out=out, formats=formats, render_size=size, overwrite=overwrite, progress=report)
         m = res.metadata
         typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
                    f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
