@@ -99,33 +99,58 @@ def test_the_texture_denoiser_is_built_without_a_schedule(layout):
             torch.testing.assert_close(den.eps(x, t, sig, lab, z0, schedule=sched), want, rtol=0, atol=0)
 
 
-# eps of the shipped models at fixed inputs, recorded with the code before the schedule moved
-# out of the model configs (sum, sum of |.|, two entries)
-SHIPPED_GEOMETRY_EPS = [-4166.529416311649, 64655.49117142218, -2.7834525108337402, 0.6488780975341797]
+# eps of the shipped models at fixed inputs (sum, sum of |.|, two entries); the geometry values
+# re-recorded when the shipped model was retrained (session 6), the texture ones with the code
+# before the schedule moved out of the model configs
+SHIPPED_GEOMETRY_EPS = [-519.1710355152609, 52751.62064665975, -2.541861057281494, 0.6380427479743958]
 SHIPPED_TEXTURE_EPS = [-43.10687682265416, 1886.4518802608363, 0.9585223197937012, -1.2883765697479248]
 
 
-def test_the_shipped_models_old_configs_load_into_the_schedule_config_with_the_same_outputs():
-    """The shipped files carry T and the betas in their model configs (diffusion_steps, the
-    texture's num_train_steps): they are read into the schedule, the model config keeps none, and
-    the networks predict the same noise as before."""
-    from animateme.checkpoint import checkpoint_schedule_config, read_checkpoint
-    from animateme.generation import load_checkpoint, shipped_checkpoint
-    from animateme.texture.ldm import load_texture_model, shipped_texture_checkpoint
-
-    d = read_checkpoint(shipped_checkpoint())
-    assert "schedule_config" not in d and "diffusion_steps" in json.loads(d["model_config"])
-    assert checkpoint_schedule_config(d) == ScheduleConfig(num_steps=1000, beta_start=1e-4, beta_end=0.02)
-    lm = load_checkpoint(None)
-    assert not SCHEDULE_KEYS & set(lm.config.to_dict()) and lm.schedule.num_steps == 1000
+def _geometry_eps(lm):
     n = lm.num_vertices
     g = torch.Generator().manual_seed(0)
     x, nu = torch.randn(3, n, 3, generator=g), torch.randn(n, 3, generator=g) * 0.01
     t, s = torch.tensor([0, 400, 999]), torch.rand(3, 12, generator=g)
-    e = lm.eps_fn(x, t, s, lm.normalise_neutral(nu))
+    return lm.eps_fn(x, t, s, lm.normalise_neutral(nu))
+
+
+def test_a_geometry_checkpoint_with_the_schedule_in_its_model_config_loads_the_same(tmp_path):
+    """Files written before the schedule had its own config carry T and the betas in their model
+    config (``diffusion_steps``, ``beta_*``) and no ``schedule_config``: the shipped model rewritten
+    that way loads into the same schedule, a model config with none of them, and the same eps."""
+    from animateme.checkpoint import checkpoint_schedule_config, read_checkpoint, save_checkpoint
+    from animateme.generation import load_checkpoint, shipped_checkpoint
+
+    d = read_checkpoint(shipped_checkpoint())
+    sc = checkpoint_schedule_config(d)
+    assert sc == ScheduleConfig(num_steps=1000, beta_start=1e-4, beta_end=0.02)
+    old = {k: v for k, v in d.items() if k not in ("schedule_config", "digest")}
+    mc = json.loads(d["model_config"])
+    mc.update(diffusion_steps=sc.num_steps, beta_start=sc.beta_start, beta_end=sc.beta_end)
+    old["model_config"] = json.dumps(mc)
+    p = save_checkpoint(tmp_path / "old_layout.pt", old)
+    assert "schedule_config" not in read_checkpoint(p)
+    lm_old, lm_new = load_checkpoint(p), load_checkpoint(None)
+    for lm in (lm_old, lm_new):
+        assert not SCHEDULE_KEYS & set(lm.config.to_dict()) and lm.schedule.num_steps == 1000
+    torch.testing.assert_close(_geometry_eps(lm_old), _geometry_eps(lm_new), rtol=0, atol=0)
+
+
+def test_the_shipped_models_give_the_recorded_noise_predictions():
+    """The shipped geometry and texture models predict the recorded eps at fixed inputs (the
+    texture file still has its schedule in its old ``ldm_config`` keys)."""
+    from animateme.generation import load_checkpoint
+    from animateme.texture.ldm import load_texture_model, shipped_texture_checkpoint
+
+    lm = load_checkpoint(None)
+    e = _geometry_eps(lm)
     got = [float(e.double().sum()), float(e.double().abs().sum()), float(e[0, 0, 0]), float(e[2, -1, 2])]
     np.testing.assert_allclose(got, SHIPPED_GEOMETRY_EPS, rtol=1e-5)
 
+    # the texture inputs continue the geometry's draws (as when they were recorded)
+    n = lm.num_vertices
+    g = torch.Generator().manual_seed(0)
+    torch.randn(3, n, 3, generator=g), torch.randn(n, 3, generator=g), torch.rand(3, 12, generator=g)
     td = torch.load(shipped_texture_checkpoint(), weights_only=True)
     assert "num_train_steps" in json.loads(td["ldm_config"])
     m = load_texture_model(None)
