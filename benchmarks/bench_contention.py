@@ -11,7 +11,9 @@ at most 2x), and which setting is fastest loaded.
 Settings: ``N`` = N torch threads with OpenMP's default wait policy (libgomp spins a while on
 every barrier before sleeping), ``N:passive`` = N threads with OMP_WAIT_POLICY=PASSIVE (waiting
 threads sleep at once), ``cli`` = what the `animateme` CLI does by default
-(:func:`animateme.threads.early_configure` with no ``--threads``).
+(:func:`animateme.threads.early_configure` with no ``--threads``, which chooses from the load it
+sees at start): timed idle, then with the busy process arriving mid-run, then in a second worker
+started beside the busy process (the issue's case: a command run on a loaded machine).
 
     python benchmarks/bench_contention.py [--settings 1,2,2:passive,cli] [--sampler dpm++2m]
         [--steps 10] [--frames 40] [--repeats 3] [--json out.json]
@@ -30,6 +32,10 @@ import time
 
 
 def worker(args) -> dict:
+    busy = None
+    if args.start_loaded:  # the busy process runs before the command starts (it sees the load)
+        busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.5)
     if args.setting == "cli":
         from animateme.threads import early_configure
 
@@ -66,6 +72,16 @@ def worker(args) -> dict:
         return time.perf_counter() - t0
 
     run()  # warm-up
+    info = {"setting": args.setting, "threads": torch.get_num_threads(),
+            "wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
+            "spincount": os.environ.get("GOMP_SPINCOUNT", "default")}
+    if busy is not None:
+        try:
+            loaded = sorted(run() for _ in range(args.repeats))[args.repeats // 2]
+        finally:
+            busy.kill()
+            busy.wait()
+        return {**info, "loaded_s": loaded}
     idle = sorted(run() for _ in range(args.repeats))[args.repeats // 2]
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
@@ -74,9 +90,7 @@ def worker(args) -> dict:
     finally:
         busy.kill()
         busy.wait()
-    return {"setting": args.setting, "threads": torch.get_num_threads(),
-            "wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"), "idle_s": idle, "loaded_s": loaded,
-            "ratio": loaded / idle}
+    return {**info, "idle_s": idle, "loaded_s": loaded, "ratio": loaded / idle}
 
 
 def main(argv=None) -> int:
@@ -88,6 +102,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", default=None)
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--start-loaded", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         args.setting = args.worker
@@ -104,7 +119,16 @@ def main(argv=None) -> int:
         r = json.loads(out)
         rows.append(r)
         print(f"{s:<12} threads {r['threads']}  wait {r['wait_policy']:<8}  idle {r['idle_s']:6.2f} s  "
-              f"loaded {r['loaded_s']:6.2f} s  loaded/idle {r['ratio']:5.2f}x (target <= 2x)", flush=True)
+              f"loaded {r['loaded_s']:6.2f} s  loaded/idle {r['ratio']:5.2f}x (target <= 2x)"
+              + ("  (load arriving mid-run)" if s == "cli" else ""), flush=True)
+        if s == "cli":  # the CLI chooses at start: the command started beside the busy process
+            out = subprocess.run(cmd + ["--start-loaded"], env=env, capture_output=True, text=True,
+                                 check=True).stdout.strip().splitlines()[-1]
+            r2 = json.loads(out)
+            r["started_loaded"] = r2
+            print(f"{'cli':<12} threads {r2['threads']}  wait {r2['wait_policy']:<8}  started beside the busy "
+                  f"process: {r2['loaded_s']:6.2f} s  / idle {r2['loaded_s'] / r['idle_s']:5.2f}x (target <= 2x)",
+                  flush=True)
     best = min(rows, key=lambda r: r["loaded_s"])
     best_idle = min(rows, key=lambda r: r["idle_s"])
     print(f"fastest loaded: {best['setting']} ({best['loaded_s']:.2f} s); fastest idle: {best_idle['setting']} "

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from animateme.errors import AnimateMeError
-from animateme.threads import _threads_from_argv, check_threads, default_threads, openmp_env, set_threads
+from animateme.threads import (IDLE_SPINCOUNT, _threads_from_argv, check_threads, default_threads, openmp_env,
+                               other_load, set_threads)
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
@@ -46,14 +47,43 @@ def test_set_threads_applies_and_respects_the_environment(monkeypatch):
         torch.set_num_threads(n0)
 
 
-def test_openmp_env_from_the_command_line_and_the_environment():
+def test_openmp_env_from_the_command_line_the_environment_and_the_load():
     d = str(default_threads())
+    # unknown load: the passive policy, all cores (the safe choice)
     assert openmp_env(["generate", "--threads", "1"], {"OMP_NUM_THREADS": "2"}) == \
         {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     assert openmp_env(["generate"], {"OMP_NUM_THREADS": "1"}) == {"OMP_WAIT_POLICY": "PASSIVE"}  # the user's
     assert openmp_env(["generate"], {}) == {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": d, "MKL_NUM_THREADS": d}
     assert openmp_env(["train", "--threads", "2"], {"OMP_WAIT_POLICY": "ACTIVE"}) == \
         {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
+    # idle: libgomp's own spin-then-sleep with a short spin, all cores
+    assert openmp_env(["generate"], {}, load=0.1) == \
+        {"GOMP_SPINCOUNT": IDLE_SPINCOUNT, "OMP_NUM_THREADS": d, "MKL_NUM_THREADS": d}
+    assert openmp_env(["generate"], {"GOMP_SPINCOUNT": "5"}, load=0.0) == {"OMP_NUM_THREADS": d, "MKL_NUM_THREADS": d}
+    # busy: passive, and only the cores left free unless --threads says otherwise
+    free = str(max(1, min(int(d), round((os.cpu_count() or 1) - 1.0))))
+    assert openmp_env(["generate"], {}, load=1.0) == \
+        {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": free, "MKL_NUM_THREADS": free}
+    assert openmp_env(["generate"], {}, load=64.0)["OMP_NUM_THREADS"] == "1"
+    assert openmp_env(["generate", "--threads", "2"], {}, load=1.0) == \
+        {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
+
+
+def test_other_load_sees_a_busy_process():
+    if not os.path.exists("/proc/stat"):
+        pytest.skip("no /proc/stat on this system")
+    before = other_load(0.2)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        import time
+
+        time.sleep(0.3)
+        during = other_load(0.3)
+    finally:
+        busy.kill()
+        busy.wait()
+    assert before is not None and 0.0 <= before <= (os.cpu_count() or 1) + 0.01
+    assert during is not None and during >= 0.7, during  # one core's worth (at least)
 
 
 CODE = ("import sys; from animateme.threads import early_configure; early_configure(sys.argv[1:]); import os, torch; "
@@ -62,7 +92,8 @@ CODE = ("import sys; from animateme.threads import early_configure; early_config
 
 def test_early_configure_sets_openmp_before_torch():
     """In a fresh process torch's intra-op pool takes the count (capped at the cores)."""
-    out = subprocess.run([sys.executable, "-c", CODE, "generate", "--threads", "2"], env=_env(OMP_NUM_THREADS="1"),
+    out = subprocess.run([sys.executable, "-c", CODE, "generate", "--threads", "2"],
+                         env=_env(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE"),
                          capture_output=True, text=True, check=True).stdout.split()
     assert out == [str(min(2, os.cpu_count())), "2", "PASSIVE"]
 

@@ -1,13 +1,23 @@
 """Torch CPU threads for the commands that compute (``--threads N``).
 
-OpenMP (libgomp in the torch CPU wheels) reads ``OMP_NUM_THREADS`` and ``OMP_WAIT_POLICY`` once,
-when torch is first imported, so :func:`early_configure` runs at CLI start, before anything imports
-torch: it takes ``--threads N`` from the command line (or :func:`default_threads`) into
-``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` and sets ``OMP_WAIT_POLICY=PASSIVE`` unless the user's
-environment says otherwise. With the default (active) policy every idle OpenMP thread spins
-on each barrier before it sleeps; with another CPU-bound process on the machine those spinning
-threads steal the cores the working ones need (benchmarks/bench_contention.py measures it).
-``KMP_BLOCKTIME`` only applies to Intel's OpenMP runtime, which torch's wheels do not use.
+OpenMP (libgomp in the torch CPU wheels) reads ``OMP_NUM_THREADS``, ``OMP_WAIT_POLICY`` and
+``GOMP_SPINCOUNT`` once, when torch is first imported, so :func:`early_configure` runs at CLI
+start, before anything imports torch, and chooses them from what the machine is doing then
+(:func:`other_load`, the cores' worth of CPU time other processes used over 0.1 s):
+
+- **idle** (other processes use less than half a core): all cores (``default_threads``) with
+  libgomp's spin-then-sleep wait and a short spin (``GOMP_SPINCOUNT``), the fastest on an idle
+  machine (a 40-frame pass of the default model 85-91 ms with 2 threads against 148 ms with the
+  passive policy, which is no faster than 1 thread; a training step 155 against 72 frames/s);
+- **busy**: as many threads as the cores left free (1 on a 2-core machine) with
+  ``OMP_WAIT_POLICY=PASSIVE``: spinning OpenMP threads would steal the cores the working ones need
+  (beside one busy process 2 spinning threads were 2.5x slower than 1 thread; the passive policy
+  is no faster than 1 thread either). ``benchmarks/bench_contention.py`` measures both;
+- unknown (no ``/proc/stat``): the passive policy with all cores, the safe choice.
+
+``--threads N`` fixes the count (the wait policy still follows the load); the user's own
+``OMP_NUM_THREADS`` / ``OMP_WAIT_POLICY`` / ``GOMP_SPINCOUNT`` are kept. ``KMP_BLOCKTIME`` only
+applies to Intel's OpenMP runtime, which torch's wheels do not use.
 
 Each command then calls :func:`set_threads` with its validated ``--threads`` value.
 """
@@ -19,8 +29,7 @@ from typing import Sequence
 
 from .errors import AnimateMeError
 
-# all cores with the passive wait policy: the fastest both idle and beside another busy process
-# (benchmarks/bench_contention.py; docs/NOTES.md "Measurements moved from code comments")
+# the default model's batches gain little beyond 8 threads
 MAX_DEFAULT_THREADS = 8
 _ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 THREADS_HELP = "torch CPU threads, >= 1 (default: the cores, at most 8; OMP_NUM_THREADS if set)."
@@ -65,17 +74,55 @@ def _threads_from_argv(argv: Sequence[str]) -> int | None:
     return None
 
 
-def openmp_env(argv: Sequence[str], environ) -> dict:
+IDLE_BELOW = 0.5  # other processes' load (cores) under which the machine counts as idle
+IDLE_SPINCOUNT = "10000"  # libgomp's spin before sleeping when idle (its default: 300,000)
+
+
+def other_load(interval: float = 0.1) -> float | None:
+    """The cores' worth of CPU time the machine's processes used over ``interval`` seconds, read
+    from ``/proc/stat`` (this process sleeps meanwhile); None where it cannot be read."""
+    import time
+
+    def snap():
+        with open("/proc/stat", encoding="ascii") as fh:
+            vals = [int(v) for v in fh.readline().split()[1:]]
+        idle = vals[3] + (vals[4] if len(vals) > 4 else 0)  # idle + iowait
+        return sum(vals[:8]), idle
+
+    try:
+        t0, i0 = snap()
+        time.sleep(interval)
+        t1, i1 = snap()
+    except (OSError, ValueError, IndexError):
+        return None
+    total = t1 - t0
+    if total <= 0:
+        return None
+    return (1.0 - (i1 - i0) / total) * (os.cpu_count() or 1)
+
+
+def openmp_env(argv: Sequence[str], environ, load: float | None = None) -> dict:
     """The OpenMP variables :func:`early_configure` sets for ``argv`` given the environment
-    ``environ``: OMP_WAIT_POLICY=PASSIVE unless set; ``--threads N`` -> OMP_NUM_THREADS =
-    MKL_NUM_THREADS = N, else the user's OMP_NUM_THREADS is kept, else :func:`default_threads`."""
+    ``environ`` and the other processes' ``load`` (cores, :func:`other_load`; None = unknown):
+    idle (``load < IDLE_BELOW``): no wait policy (libgomp's spin-then-sleep) with
+    ``GOMP_SPINCOUNT = IDLE_SPINCOUNT``, all cores; busy: ``OMP_WAIT_POLICY=PASSIVE`` and the cores
+    left free (at least 1); unknown: PASSIVE, all cores. ``--threads N`` -> OMP_NUM_THREADS =
+    MKL_NUM_THREADS = N; the user's own variables are kept."""
     out = {}
+    idle = load is not None and load < IDLE_BELOW
     if not environ.get("OMP_WAIT_POLICY"):
-        out["OMP_WAIT_POLICY"] = "PASSIVE"
+        if idle:
+            if not environ.get("GOMP_SPINCOUNT"):
+                out["GOMP_SPINCOUNT"] = IDLE_SPINCOUNT
+        else:
+            out["OMP_WAIT_POLICY"] = "PASSIVE"
     n = _threads_from_argv(argv)
     if n is None and environ.get("OMP_NUM_THREADS"):
         return out
-    n = n or default_threads()
+    if n is None:
+        n = default_threads()
+        if load is not None and not idle:
+            n = max(1, min(n, int(round((os.cpu_count() or 1) - load))))
     out.update({k: str(n) for k in _ENV})
     return out
 
@@ -86,7 +133,7 @@ def early_configure(argv: Sequence[str] | None = None) -> None:
     if "torch" in sys.modules:
         return
     argv = sys.argv[1:] if argv is None else argv
-    os.environ.update(openmp_env(argv, os.environ))
+    os.environ.update(openmp_env(argv, os.environ, other_load()))
 
 
 def _env_threads() -> int | None:
