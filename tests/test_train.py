@@ -400,9 +400,12 @@ def test_compile_is_wanted_only_when_asked_or_worth_it(monkeypatch):
     assert compile_wanted("on", 1, cpu) and not compile_wanted("off", 10 ** 6, cpu)
     assert not compile_wanted("auto", COMPILE_MIN_STEPS - 1, cpu)
     monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/" + name)
-    assert compile_wanted("auto", COMPILE_MIN_STEPS, cpu)
+    assert compile_wanted("auto", COMPILE_MIN_STEPS, cpu, threads=1)
+    # measured slower with 2 threads on the idle 2-core CPU; a tuned count (0) stays eager too
+    assert not compile_wanted("auto", 10 ** 6, cpu, threads=2) and not compile_wanted("auto", 10 ** 6, cpu, threads=0)
+    assert not compile_wanted("auto", 10 ** 6, torch.device("cuda"), threads=1)  # not measured
     monkeypatch.setattr(shutil, "which", lambda name: None)  # no C++ compiler: eager
-    assert not compile_wanted("auto", 10 ** 6, cpu)
+    assert not compile_wanted("auto", 10 ** 6, cpu, threads=1)
     with pytest.raises(AnimateMeError, match="compile"):
         TrainConfig(compile="yes").validate()
 

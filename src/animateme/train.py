@@ -63,12 +63,14 @@ class TrainConfig:
     TOML table); schedule: the noise schedule (:class:`ScheduleConfig`, a ``[schedule]`` table;
     ``diffusion_steps`` / ``beta_start`` / ``beta_end`` in a ``[model]`` table, as configs written
     before it had its own, are read into it). compile: "auto" | "on" | "off": train through
-    ``torch.compile`` (TorchInductor's fused kernels; 1.2-1.5x the eager step's speed on the 2-core
-    CPU, docs/NOTES.md) after a one-off compilation of ~1-3 minutes. "auto" compiles when at least
-    ``COMPILE_MIN_STEPS`` steps remain and a C++ compiler (CPU) or CUDA is there; a compiled step
-    that fails falls back to eager with one warning line. The compiled model computes the same
-    function (float rounding aside) and the checkpoint is the same; with ``threads = 0`` the
-    thread count is measured once, before compiling, since compiled kernels keep theirs.
+    ``torch.compile`` (TorchInductor's fused kernels) after a one-off compilation of ~1-3 minutes
+    (seconds once cached). "auto" compiles a CPU run fixed to one thread (``threads = 1``, e.g. a
+    background training) of at least ``COMPILE_MIN_STEPS`` steps when a C++ compiler is there:
+    1.21x the eager step's speed idle, 1.22-1.47x beside other jobs; with two threads on the idle
+    2-core CPU it measured 0.95x, so a tuned or multi-threaded run stays eager (docs/NOTES.md).
+    A compiled step that fails falls back to eager with one warning line. The compiled model
+    computes the same function (the same losses to the digit) and the checkpoint is the same; with
+    ``threads = 0`` and "on" the thread count is measured once, before compiling, since compiled kernels keep theirs.
     """
 
     steps: int = 20000
@@ -542,19 +544,22 @@ def optimisation_step(net: torch.nn.Module, model: torch.nn.Module, opt: torch.o
 COMPILE_MIN_STEPS = 3000  # "auto" compiles only when the saved time can repay the compilation
 
 
-def compile_wanted(mode: str, remaining_steps: int, device: torch.device) -> bool:
-    """Whether a run with ``remaining_steps`` to go on ``device`` trains through torch.compile."""
+def compile_wanted(mode: str, remaining_steps: int, device: torch.device, threads: int = 1) -> bool:
+    """Whether a run with ``remaining_steps`` to go on ``device`` with a fixed ``threads`` count
+    (0 = tuned) trains through torch.compile. "auto" compiles where it measured faster: a CPU run
+    fixed to one thread (1.21x idle, 1.22-1.47x beside other jobs); with two threads on the idle
+    2-core CPU the compiled step was 0.95x the eager one, and CUDA was not measured."""
     if mode == "off":
         return False
     if mode == "on":
         return True
     if remaining_steps < COMPILE_MIN_STEPS or not hasattr(torch, "compile"):
         return False
-    if device.type == "cuda":
-        return True
+    if device.type != "cpu" or threads != 1:
+        return False
     import shutil
 
-    return device.type == "cpu" and any(shutil.which(c) for c in ("g++", "c++", "clang++"))
+    return any(shutil.which(c) for c in ("g++", "c++", "clang++"))
 
 
 class GeometryTrainer:
@@ -640,7 +645,8 @@ class GeometryTrainer:
             print(f"resume: no {ckpt_path}, starting from scratch")
         self.net = self._wrap_ddp(model)
         self.compiled = None  # torch.compile(self.net) once compiling starts (see run)
-        self._compile_pending = compile_wanted(cfg.compile, cfg.steps - self.step_count, device)
+        self._compile_pending = compile_wanted(cfg.compile, cfg.steps - self.step_count, device,
+                                               cfg.threads if cfg.threads else (1 if self.threads == 1 else 0))
 
         static = template_payload(data.template)
         static.update(norm.to_tensors())
