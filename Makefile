@@ -21,8 +21,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/animateme demo --out demo_out --overwrite
 
+# one single-threaded pytest worker per core (pytest-xdist): 45 s instead of 64-70 s on the 2-core
+# machine, whose torch ops gain little from a second thread at the suite's tiny sizes
 test: $(STAMP)
-	$(BIN)/python -m pytest tests
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest tests -n auto
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done

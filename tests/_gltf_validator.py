@@ -54,8 +54,16 @@ def khronos_validator():
                 _cache["v"] = (None, "npm is not installed, so the glTF validator cannot be installed")
                 return _cache["v"]
             PREFIX.mkdir(parents=True, exist_ok=True)
-            r = subprocess.run([npm, "install", "--prefix", str(PREFIX), "--no-audit", "--no-fund",
-                                f"gltf-validator@{VERSION}"], capture_output=True, text=True, timeout=300)
+            import fcntl
+
+            # one install at a time: the suite runs in parallel workers (pytest-xdist)
+            with open(PREFIX / ".install.lock", "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                if _resolves(node, env):  # another worker installed it meanwhile
+                    r = subprocess.CompletedProcess([], 0, "", "")
+                else:
+                    r = subprocess.run([npm, "install", "--prefix", str(PREFIX), "--no-audit", "--no-fund",
+                                        f"gltf-validator@{VERSION}"], capture_output=True, text=True, timeout=300)
             if r.returncode != 0 or not _resolves(node, env):
                 # npm is there but the install failed: that is a failure of the set-up, not a skip
                 raise RuntimeError(f"npm install gltf-validator@{VERSION} failed: {r.stderr[-2000:]}")
