@@ -141,3 +141,18 @@ def test_generate_runs_with_the_requested_threads(monkeypatch, tmp_path):
             assert seen["threads"] == n
     finally:
         torch.set_num_threads(n0)
+
+
+def test_early_configure_skips_the_load_probe_when_nothing_depends_on_it(monkeypatch):
+    import animateme.threads as th
+
+    calls = []
+    monkeypatch.setattr(th, "other_load", lambda *a: calls.append(1) or 0.0)
+    monkeypatch.setattr(th.sys, "modules", {k: v for k, v in sys.modules.items() if k != "torch"})
+    env = {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}
+    monkeypatch.setattr(th.os, "environ", env)   # (nothing leaks into this process's environment)
+    th.early_configure(["generate"])
+    assert calls == [] and env == {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"}  # no probe
+    del env["OMP_WAIT_POLICY"]
+    th.early_configure(["generate"])
+    assert calls == [1] and env.get("GOMP_SPINCOUNT") == th.IDLE_SPINCOUNT   # the policy follows the load

@@ -133,7 +133,10 @@ def early_configure(argv: Sequence[str] | None = None) -> None:
     if "torch" in sys.modules:
         return
     argv = sys.argv[1:] if argv is None else argv
-    os.environ.update(openmp_env(argv, os.environ, other_load()))
+    fixed = bool(os.environ.get("OMP_WAIT_POLICY")) and (
+        _threads_from_argv(argv) is not None or bool(os.environ.get("OMP_NUM_THREADS")))
+    # the 0.1 s load probe only where its answer is used (policy and count both given: it is not)
+    os.environ.update(openmp_env(argv, os.environ, None if fixed else other_load()))
 
 
 def _env_threads() -> int | None:
