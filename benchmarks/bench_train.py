@@ -1,6 +1,6 @@
 """Training throughput of the default denoiser on a ~5,000-vertex face template.
 
-    python benchmarks/bench_train.py [--steps 10] [--batch 32] [--profile] [--compile] [--vertices 5000]
+    python benchmarks/bench_train.py [--steps 10] [--batch 32] [--profile] [--compile] [--backward-ab] [--vertices 5000]
                                      [--config '{"channels": [8,16,32,64,128]}'] [--device cpu]
 
 Prints frames/s (fwd + bwd + Adam + EMA, the real training step) vs the 150 frames/s target,
@@ -42,6 +42,10 @@ def main(argv=None) -> int:
     ap.add_argument("--compile", action="store_true",
                     help="also time the step through torch.compile (train --compile), interleaved with the "
                          "eager one in this run, from the same initial weights, and compare their losses")
+    ap.add_argument("--backward-ab", action="store_true",
+                    help="also time the step with autograd's own backward of the spiral convs (the code before "
+                         "session 7), interleaved with the default hand-written one in this run, from the same "
+                         "initial weights, and compare their losses")
     ap.add_argument("--ablation", type=str, default=None,
                     help="prepared dataset: train short runs of the variants and compare held-out metrics")
     ap.add_argument("--ablation-steps", type=int, default=600)
@@ -90,7 +94,7 @@ def main(argv=None) -> int:
         if dev.type == "cuda":
             torch.cuda.synchronize()
 
-    if args.compile:
+    if args.compile or args.backward_ab:
         return compare_compiled(args, model, opt, ema, step, sync, B, (x, t, noise, s, nu, alpha_bar), tpl, schedule)
     for i in range(args.warmup):
         step(i)
@@ -138,11 +142,15 @@ def main(argv=None) -> int:
 
 
 def compare_compiled(args, model, opt, ema, step, sync, B, batch, tpl, schedule) -> int:
-    """Eager vs torch.compile'd training step (animateme.train.optimisation_step through the
-    compiled model, as ``train --compile`` runs it), same initial weights and batch, timed
-    interleaved; prints both throughputs, their ratio, the one-off compilation time and both
-    loss trajectories (the same function: they agree to float rounding)."""
+    """The default training step vs another way to run it, same initial weights and batch, timed
+    interleaved: ``--compile``: through torch.compile (as ``train --compile on`` runs it);
+    ``--backward-ab``: with autograd's own backward of the spiral convs in place of theirs. Prints
+    both throughputs, their ratio, a compilation's one-off time and both loss trajectories (the
+    same function: they agree to float rounding)."""
+    import contextlib
+
     from animateme.nn import build_denoiser
+    from animateme.nn.spiral import autograd_backward
     from animateme.optim import EMA
     from animateme.train import optimisation_step
 
@@ -152,30 +160,39 @@ def compare_compiled(args, model, opt, ema, step, sync, B, batch, tpl, schedule)
     opt2 = torch.optim.Adam(model2.parameters(), lr=1e-3)
     opt2.load_state_dict(opt.state_dict())
     ema2 = EMA(model2, 0.999)
-    net2 = torch.compile(model2)
+    other = "compiled" if args.compile else "autograd-backward"
+    net2 = torch.compile(model2) if args.compile else model2
+    ctx = contextlib.nullcontext if args.compile else autograd_backward
 
     def cstep(i):
-        return optimisation_step(net2, model2, opt2, ema2, i, x, t, noise, s, nu, alpha_bar, grad_clip=1.0,
-                                 schedule=schedule)
+        with ctx():
+            return optimisation_step(net2, model2, opt2, ema2, i, x, t, noise, s, nu, alpha_bar, grad_clip=1.0,
+                                     schedule=schedule)
 
     t0 = time.perf_counter()
-    losses = {"eager": [float(step(0))], "compiled": [float(cstep(0))]}
+    losses = {"default": [float(step(0))], other: [float(cstep(0))]}
     sync()
-    print(f"compilation (first compiled step): {time.perf_counter() - t0:.1f} s")
-    times = {"eager": [], "compiled": []}
-    for i in range(1, args.steps + 1):
-        for name, f in (("eager", step), ("compiled", cstep)):
+    if args.compile:
+        print(f"compilation (first compiled step): {time.perf_counter() - t0:.1f} s")
+    else:
+        for i in range(1, args.warmup):
+            losses["default"].append(float(step(i)))
+            losses[other].append(float(cstep(i)))
+    times = {"default": [], other: []}
+    first = len(losses["default"])
+    for i in range(first, first + args.steps):
+        for name, f in (("default", step), (other, cstep)):
             t1 = time.perf_counter()
             losses[name].append(float(f(i)))
             sync()
             times[name].append(time.perf_counter() - t1)
     med = {k: sorted(v)[len(v) // 2] for k, v in times.items()}
-    for k in ("eager", "compiled"):
-        print(f"{k:9s} step {med[k] * 1e3:7.1f} ms (median of {args.steps})  ->  {B / med[k]:6.1f} frames/s")
-    print(f"compiled / eager throughput: {med['eager'] / med['compiled']:.2f}x  (target {TARGET_FPS:.0f} frames/s; "
+    for k in ("default", other):
+        print(f"{k:17s} step {med[k] * 1e3:7.1f} ms (median of {args.steps})  ->  {B / med[k]:6.1f} frames/s")
+    print(f"{other} / default throughput: {med['default'] / med[other]:.2f}x  (target {TARGET_FPS:.0f} frames/s; "
           f"load average {os.getloadavg()[0]:.2f})")
-    le, lc = losses["eager"], losses["compiled"]
-    print("loss per step, eager vs compiled: " + ", ".join(f"{a:.5f}/{b:.5f}" for a, b in zip(le, lc)))
+    le, lc = losses["default"], losses[other]
+    print(f"loss per step, default vs {other}: " + ", ".join(f"{a:.5f}/{b:.5f}" for a, b in zip(le, lc)))
     print(f"largest relative loss difference: {max(abs(a - b) / max(abs(a), 1e-12) for a, b in zip(le, lc)):.2e}")
     return 0
 

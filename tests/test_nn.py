@@ -27,11 +27,18 @@ def _naive_spiral(x_bm, idx, weight, bias):
     return g @ weight + bias
 
 
-@pytest.mark.parametrize("cin,cout", [(3, 7), (8, 4), (5, 5)])
+@pytest.mark.parametrize("cin,cout", [(3, 7), (8, 4), (5, 5), (24, 3), (4, 16)])
 @pytest.mark.parametrize("mode", ["gather", "transform"])
-def test_spiral_conv_matches_reference_and_grads(template, cin, cout, mode):
+@pytest.mark.parametrize("own_first", [True, False])
+def test_spiral_conv_matches_reference_and_grads(template, cin, cout, mode, own_first):
+    """Both evaluation orders and every hand-written backward (channel-major for <= 4 narrow-side
+    channels, per slot otherwise; slot 0 skipped when it is the vertex itself) against autograd
+    through the naive batch-major conv."""
     idx = torch.as_tensor(template.spirals[0])
+    if not own_first:
+        idx = idx.flip(1)  # slot 0 is now a neighbour: every slot gathers
     conv = SpiralConv(cin, cout, idx, mode=mode).double()
+    assert conv.identity0 == own_first
     x = torch.randn(4, idx.shape[0], cin, dtype=torch.float64, requires_grad=True)
     y = conv(x.transpose(0, 1)).transpose(0, 1)
     assert y.shape == (4, idx.shape[0], cout)
@@ -234,6 +241,27 @@ def test_prepared_neutral_pass_equals_the_plain_pass(template, cfg):
         torch.testing.assert_close(m(x, t, s, prepared=none), m(x, t, s, None), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("cin,cout", [(6, 3), (6, 16)])
+def test_spiral_conv_weight_grad_through_a_channel_slice_without_input_grad(template, cin, cout):
+    """The input conv's case: the noisy input needs no gradient and the weight is a channel slice
+    (forward_channels); dW must still be the naive conv's, and zero outside the slice."""
+    torch.manual_seed(3)
+    idx = torch.as_tensor(template.spirals[0])
+    conv = SpiralConv(cin, cout, idx).double()
+    n = idx.shape[0]
+    x = torch.randn(n, 5, 2, dtype=torch.float64)
+    y = conv.forward_channels(x, 2)
+    gy = torch.randn_like(y)
+    (gw,) = torch.autograd.grad(y, (conv.weight,), gy)
+    full = torch.zeros(n, 5, cin, dtype=torch.float64)
+    full[:, :, 2:4] = x
+    ref = _naive_spiral(full.transpose(0, 1), idx, conv.weight, conv.bias).transpose(0, 1)
+    (rgw,) = torch.autograd.grad(ref, (conv.weight,), gy)
+    torch.testing.assert_close(gw, rgw)
+    w3 = gw.view(idx.shape[1], cin, cout)
+    assert w3[:, 2:4].abs().max() > 1e-3 and w3[:, :2].abs().max() == 0 and w3[:, 4:].abs().max() == 0
+
+
 @pytest.mark.parametrize("cin,cout", [(6, 8), (24, 3)])
 def test_spiral_conv_of_channel_parts_sums_to_the_conv(template, cin, cout):
     torch.manual_seed(2)
@@ -308,3 +336,46 @@ def test_cat_channels_equals_torch_cat_on_vertex_major_features():
     out = _cat_channels(a, b)
     assert out.shape == (50, 4, 24)
     assert torch.equal(out, torch.cat([a, b], dim=2))
+
+
+@pytest.mark.parametrize("arch", ["unet", "scn"])
+def test_denoiser_gradients_equal_autograds_own_backward(template, arch):
+    """The whole network: every parameter's gradient through the spiral convs' hand-written
+    backward equals autograd's backward of the same forward (and the default really takes it)."""
+    from animateme.diffusion.schedule import DiffusionSchedule
+    from animateme.nn import build_denoiser
+    from animateme.nn.spiral import autograd_backward
+
+    torch.manual_seed(4)
+    cfg = DenoiserConfig(architecture=arch, channels=(8, 16, 16), scn_channels=(8, 16), scn_lengths=(9, 12),
+                         signal_dim=4)
+    m = build_denoiser(template, cfg, DiffusionSchedule()).double()
+    with torch.no_grad():
+        m.output_conv.weight.normal_()
+    n = template.vertices.shape[0]
+    x, s, nu = torch.randn(3, n, 3).double(), torch.rand(3, 4).double(), torch.randn(3, n, 3).double()
+    t = torch.tensor([5, 500, 900])
+    params = [p for p in m.parameters() if p.requires_grad]
+
+    def grads():
+        y = m(x, t, s, nu)
+        return y, torch.autograd.grad((y * torch.linspace(-1, 1, y.numel()).view_as(y).double()).sum(), params)
+
+    y_own, g_own = grads()
+    with autograd_backward():
+        y_ref, g_ref = grads()
+    names = []
+    node = y_own.grad_fn
+    seen = [node]
+    while seen:
+        node = seen.pop()
+        if node is not None:
+            names.append(type(node).__name__)
+            seen.extend(f for f, _ in node.next_functions)
+    assert any("SpiralConvFn" in k for k in names)
+    torch.testing.assert_close(y_own, y_ref)
+    nonzero = 0
+    for a, b in zip(g_own, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+        nonzero += int(b.abs().max() > 0)
+    assert nonzero > len(params) // 2

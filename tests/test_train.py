@@ -391,21 +391,18 @@ def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_sampl
     assert bad.value.code == 2 and "--preset" in capsys.readouterr().err
 
 
-def test_compile_is_wanted_only_when_asked_or_worth_it(monkeypatch):
+def test_compile_is_wanted_only_when_asked(monkeypatch):
     import shutil
 
-    from animateme.train import COMPILE_MIN_STEPS, compile_wanted
+    from animateme.train import compile_wanted
 
     cpu = torch.device("cpu")
     assert compile_wanted("on", 1, cpu) and not compile_wanted("off", 10 ** 6, cpu)
-    assert not compile_wanted("auto", COMPILE_MIN_STEPS - 1, cpu)
     monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/" + name)
-    assert compile_wanted("auto", COMPILE_MIN_STEPS, cpu, threads=1)
-    # measured slower with 2 threads on the idle 2-core CPU; a tuned count (0) stays eager too
-    assert not compile_wanted("auto", 10 ** 6, cpu, threads=2) and not compile_wanted("auto", 10 ** 6, cpu, threads=0)
+    # the eager step (the spiral convs' own backward) measured faster than the compiled one
+    for threads in (0, 1, 2):
+        assert not compile_wanted("auto", 10 ** 6, cpu, threads=threads)
     assert not compile_wanted("auto", 10 ** 6, torch.device("cuda"), threads=1)  # not measured
-    monkeypatch.setattr(shutil, "which", lambda name: None)  # no C++ compiler: eager
-    assert not compile_wanted("auto", 10 ** 6, cpu, threads=1)
     with pytest.raises(AnimateMeError, match="compile"):
         TrainConfig(compile="yes").validate()
 

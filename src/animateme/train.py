@@ -64,11 +64,10 @@ class TrainConfig:
     ``diffusion_steps`` / ``beta_start`` / ``beta_end`` in a ``[model]`` table, as configs written
     before it had its own, are read into it). compile: "auto" | "on" | "off": train through
     ``torch.compile`` (TorchInductor's fused kernels) after a one-off compilation of ~1-3 minutes
-    (seconds once cached). "auto" compiles a CPU run fixed to one thread (``threads = 1``, e.g. a
-    background training) of at least ``COMPILE_MIN_STEPS`` steps when a C++ compiler is there:
-    1.21x the eager step's speed idle, 1.22-1.47x beside other jobs; with two threads on the idle
-    2-core CPU it measured 0.95x, so a tuned or multi-threaded run stays eager (docs/NOTES.md).
-    A compiled step that fails falls back to eager with one warning line. The compiled model
+    (seconds once cached). "auto" (the default) trains eagerly: since the spiral convs have their
+    own backward (session 7) the eager step is faster than the compiled one (1 thread: 0.59x
+    compiled / eager; before it, compiling gained 1.21x on one thread and lost on two;
+    docs/NOTES.md). A compiled step that fails falls back to eager with one warning line. The compiled model
     computes the same function (the same losses to the digit) and the checkpoint is the same; with
     ``threads = 0`` and "on" the thread count is measured once, before compiling, since compiled kernels keep theirs.
     """
@@ -541,25 +540,12 @@ def optimisation_step(net: torch.nn.Module, model: torch.nn.Module, opt: torch.o
     return loss
 
 
-COMPILE_MIN_STEPS = 3000  # "auto" compiles only when the saved time can repay the compilation
-
-
 def compile_wanted(mode: str, remaining_steps: int, device: torch.device, threads: int = 1) -> bool:
     """Whether a run with ``remaining_steps`` to go on ``device`` with a fixed ``threads`` count
-    (0 = tuned) trains through torch.compile. "auto" compiles where it measured faster: a CPU run
-    fixed to one thread (1.21x idle, 1.22-1.47x beside other jobs); with two threads on the idle
-    2-core CPU the compiled step was 0.95x the eager one, and CUDA was not measured."""
-    if mode == "off":
-        return False
-    if mode == "on":
-        return True
-    if remaining_steps < COMPILE_MIN_STEPS or not hasattr(torch, "compile"):
-        return False
-    if device.type != "cpu" or threads != 1:
-        return False
-    import shutil
-
-    return any(shutil.which(c) for c in ("g++", "c++", "clang++"))
+    (0 = tuned) trains through torch.compile: only when asked ("on"). "auto" stays eager
+    everywhere: with the spiral convs' own backward the compiled step measured 0.59x the eager one
+    on one CPU thread (it had been 1.21x before; two threads: 0.95x), and CUDA was not measured."""
+    return mode == "on"
 
 
 class GeometryTrainer:

@@ -46,8 +46,7 @@ def register(app: typer.Typer) -> None:
                                           "training subject's neutral (decouples identity and motion)."),
         weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Adam weight decay."),
         compile_: Optional[str] = typer.Option(
-            None, "--compile", help="auto (the default: a CPU run with --threads 1 of >= 3,000 steps, when a "
-                                    "C++ compiler is there; measured 1.2-1.5x faster) | on | off: train "
+            None, "--compile", help="auto (the default: eager, measured faster) | on | off: train "
                                     "through torch.compile after a one-off compilation."),
         export: Optional[Path] = typer.Option(None, "--export", help="Also write a shipped model here at the end."),
         quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),

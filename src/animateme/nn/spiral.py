@@ -7,6 +7,7 @@ channels). Spiral gathers then copy whole ``B*C`` rows and pooling is a single s
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -56,6 +57,170 @@ def sparse_pool(a: torch.Tensor, at: torch.Tensor, x: torch.Tensor) -> torch.Ten
     return y.view(a.shape[0], b, c)
 
 
+def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: str,
+                    identity0: bool = False) -> torch.Tensor:
+    """The spiral conv without bias: x [N, B, C], w [L, C, O], cols [L, N] -> [N, B, O].
+    ``identity0``: slot 0 is the vertex itself (cols[0] = 0..N-1), so its gather is skipped.
+
+    A loop over the L spiral slots (not over samples): per slot one row gather of whole [B*C] rows
+    and one matmul, accumulated in place -- faster on CPU than materialising the [N, B, L*C] gather
+    and permuting it (docs/NOTES.md). ``gather``: gather, then project; ``transform``: project,
+    then gather.
+    """
+    n, b, c = x.shape
+    L, o = w.shape[0], w.shape[2]
+    out = None
+    if mode == "gather":
+        x2 = x.reshape(n, b * c)
+        for l in range(L):
+            g = (x2 if l == 0 and identity0 else x2.index_select(0, cols[l])).view(n * b, c)
+            out = g @ w[l] if out is None else out.addmm_(g, w[l])
+    else:
+        x2 = x.reshape(n * b, c)
+        for l in range(L):
+            y = (x2 @ w[l]).view(n, b * o)
+            if not (l == 0 and identity0):
+                y = y.index_select(0, cols[l])
+            out = y if out is None else out.add_(y)
+    return out.view(n, b, o)
+
+
+#: False: training takes autograd's backward of :func:`_spiral_forward` (the reference the
+#: hand-written one is benchmarked and tested against; :func:`autograd_backward`)
+OWN_BACKWARD = True
+
+
+@contextlib.contextmanager
+def autograd_backward():
+    """Within this block spiral convs train through autograd's own backward (the reference path)."""
+    global OWN_BACKWARD
+    old, OWN_BACKWARD = OWN_BACKWARD, False
+    try:
+        yield
+    finally:
+        OWN_BACKWARD = old
+
+
+#: convs whose narrow side (outputs in transform mode, inputs in gather mode) has at most this
+#: many channels train channel-major -- the 3-channel input and output convs at full resolution;
+#: the others per slot (docs/NOTES.md, session 7)
+CHANNEL_MAJOR_MAX = 4
+
+
+class _SpiralConvFn(torch.autograd.Function):
+    """The spiral conv for training, with a hand-written backward (forward as
+    :func:`_spiral_forward`; the same numbers as autograd's backward up to summation order).
+
+    Autograd's backward of the slot loop allocates a zero [N, B*O] tensor and a matmul result per
+    slot and, at the 3-channel output conv, runs 2 L matmuls with an inner or outer size of 3 (a
+    few GFLOP/s on CPU). Here:
+
+    - ``transform`` (y = sum_l S_l x W_l, S_l the slot's row gather), at most
+      ``CHANNEL_MAJOR_MAX`` outputs: the output gradient, channel-major [O, N, B], is scattered
+      (S_l^T) once per slot and channel into G [L*O, N*B]; then dx = G^T W^T and dW = G x are one
+      matmul each, with inner size L*O. Wider outputs: per slot one scatter into a reused buffer,
+      dx accumulated in place.
+    - ``gather`` (y = sum_l (S_l x) W_l): all slots gathered with one index_select in the forward
+      and kept for dW (as autograd keeps them); dx scattered back per slot.
+    """
+
+    @staticmethod
+    def forward(ctx, x, w, cols, mode, identity0):  # noqa: D401
+        n, b, c = x.shape
+        L, o = w.shape[0], w.shape[2]
+        ctx.mode, ctx.identity0 = mode, identity0
+        ctx.channel_major = (o if mode == "transform" else c) <= CHANNEL_MAJOR_MAX
+        if mode == "gather" and ctx.channel_major:
+            # G [L*C, N*B], row l*C + k = channel k of slot l's gather; y^T = W^T G, one matmul
+            xt = x.permute(2, 0, 1).contiguous()  # [C, N, B]
+            g = x.new_empty(L, c, n, b)
+            for l in range(L):
+                torch.index_select(xt, 1, cols[l], out=g[l])
+            g = g.view(L * c, n * b)
+            ctx.save_for_backward(x, w, cols, g)
+            return (w.reshape(L * c, o).t() @ g).t().reshape(n, b, o)
+        if mode == "gather":
+            gin = x.reshape(n, b * c).index_select(0, cols.reshape(-1)).view(L, n * b, c)
+            out = gin[0] @ w[0]
+            for l in range(1, L):
+                out.addmm_(gin[l], w[l])
+            ctx.save_for_backward(x, w, cols, gin)
+            return out.view(n, b, o)
+        ctx.save_for_backward(x, w, cols)
+        if ctx.channel_major:
+            # y^T [L*O, N*B] = W^T x^T, one matmul; then per slot a row gather of [O, N, B]
+            yt = (w.permute(0, 2, 1).reshape(L * o, c) @ x.reshape(n * b, c).t()).view(L, o, n, b)
+            out = yt[0] if identity0 else yt[0].index_select(1, cols[0])
+            for l in range(1, L):
+                out.add_(yt[l].index_select(1, cols[l]))
+            return out.permute(1, 2, 0).contiguous()
+        return _spiral_forward(x, w, cols, mode, identity0)
+
+    @staticmethod
+    def backward(ctx, gy):
+        x, w, cols = ctx.saved_tensors[:3]
+        n, b, c = x.shape
+        L, o = w.shape[0], w.shape[2]
+        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        gy = gy.contiguous()
+        gx = gw = None
+        if ctx.mode == "transform" and ctx.channel_major:
+            gyt = gy.permute(2, 0, 1).contiguous()  # [O, N, B]
+            g = gy.new_zeros(L, o, n, b)
+            for l in range(L):
+                for j in range(o):
+                    g[l, j].index_add_(0, cols[l], gyt[j])
+            gm = g.view(L * o, n * b)  # row l*O + j
+            if need_x:
+                wt = w.permute(1, 0, 2).reshape(c, L * o)  # [C, L*O], column l*O + j
+                gx = (gm.t() @ wt.t()).view(n, b, c)
+            if need_w:
+                gw = (gm @ x.reshape(n * b, c)).view(L, o, c).transpose(1, 2)
+        elif ctx.mode == "transform":
+            gy2 = gy.view(n, b * o)
+            x2 = x.reshape(n * b, c)
+            gx2 = x.new_zeros(n * b, c) if need_x else None
+            gws = []
+            gl = gy.new_empty(n, b * o)
+            for l in range(L):
+                if l == 0 and ctx.identity0:
+                    gm = gy2.view(n * b, o)
+                else:
+                    gm = gl.zero_().index_add_(0, cols[l], gy2).view(n * b, o)
+                if need_x:
+                    gx2.addmm_(gm, w[l].t())
+                if need_w:
+                    gws.append(x2.t() @ gm)
+            gx = gx2.view(n, b, c) if need_x else None
+            gw = torch.stack(gws) if need_w else None
+        elif ctx.channel_major:  # gather, channel-major G [L*C, N*B] kept from the forward
+            g = ctx.saved_tensors[3]
+            go = gy.view(n * b, o)
+            wg = w.reshape(L * c, o)
+            if need_w:
+                gw = (g @ go).view(L, c, o)
+            if need_x:
+                dg = (wg @ go.t()).view(L, c, n, b)
+                gxt = gy.new_zeros(c, n, b)
+                for l in range(L):
+                    gxt.index_add_(1, cols[l], dg[l])
+                gx = gxt.permute(1, 2, 0).contiguous()
+        else:
+            go = gy.view(n * b, o)
+            if need_x:
+                gx = gy.new_zeros(n, b * c)
+                for l in range(L):
+                    if l == 0 and ctx.identity0:
+                        gx.view(n * b, c).addmm_(go, w[0].t())
+                    else:
+                        gx.index_add_(0, cols[l], (go @ w[l].t()).view(n, b * c))
+                gx = gx.view(n, b, c)
+            if need_w:
+                gin = ctx.saved_tensors[3]
+                gw = torch.stack([gin[l].t() @ go for l in range(L)])
+        return gx, gw, None, None, None
+
+
 class SpiralConv(nn.Module):
     """Spiral convolution (SpiralNet++): ``y[v] = W · concat(x[s_v,0], ..., x[s_v,L-1]) + b``.
 
@@ -77,6 +242,8 @@ class SpiralConv(nn.Module):
         self.num_vertices, self.length = int(idx.shape[0]), int(idx.shape[1])
         # one contiguous index column per spiral slot: [L, N]
         self.register_buffer("indices", idx.t().contiguous(), persistent=False)
+        # slot 0 is the vertex itself in every spiral this project builds: its gather is a copy
+        self.identity0 = bool(torch.equal(idx[:, 0], torch.arange(idx.shape[0])))
         self.weight = nn.Parameter(torch.empty(self.length * self.in_ch, self.out_ch))
         self.bias = nn.Parameter(torch.zeros(self.out_ch)) if bias else None
         if mode == "auto":
@@ -94,9 +261,8 @@ class SpiralConv(nn.Module):
             nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [N, B, in_ch] -> [N, B, out_ch]. A loop over the L spiral slots (not over samples):
-        per slot one row gather of whole [B*C] rows and one matmul, accumulated in place — faster
-        on CPU than materialising the [N, B, L*C] gather and permuting it (docs/NOTES.md)."""
+        """x [N, B, in_ch] -> [N, B, out_ch] (:func:`_spiral_forward`; training backward
+        :class:`_SpiralConvFn`)."""
         return self._conv(x, self.weight.view(self.length, self.in_ch, self.out_ch), self.bias, self.mode)
 
     def forward_channels(self, x: torch.Tensor, start: int, bias: bool = True) -> torch.Tensor:
@@ -110,21 +276,11 @@ class SpiralConv(nn.Module):
         return self._conv(x, w, self.bias if bias else None, mode)
 
     def _conv(self, x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None, mode: str) -> torch.Tensor:
-        n, b, c = x.shape
-        L, o = self.length, self.out_ch
-        cols = self.indices
-        out = None
-        if mode == "gather":
-            x2 = x.reshape(n, b * c)
-            for l in range(L):
-                g = x2.index_select(0, cols[l]).view(n * b, c)
-                out = g @ w[l] if out is None else torch.addmm(out, g, w[l])
+        n, b, _ = x.shape
+        if OWN_BACKWARD and torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):
+            y = _SpiralConvFn.apply(x, w, self.indices, mode, self.identity0)
         else:
-            x2 = x.reshape(n * b, c)
-            for l in range(L):
-                y = (x2 @ w[l]).view(n, b * o).index_select(0, cols[l])
-                out = y if out is None else out + y
-        y = out.view(n, b, o)
+            y = _spiral_forward(x, w, self.indices, mode, self.identity0)
         if bias is not None:
             y = y + bias
         return y
