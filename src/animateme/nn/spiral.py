@@ -57,21 +57,54 @@ def sparse_pool(a: torch.Tensor, at: torch.Tensor, x: torch.Tensor) -> torch.Ten
     return y.view(a.shape[0], b, c)
 
 
-def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: str,
-                    identity0: bool = False) -> torch.Tensor:
-    """The spiral conv without bias: x [N, B, C], w [L, C, O], cols [L, N] -> [N, B, O].
-    ``identity0``: slot 0 is the vertex itself (cols[0] = 0..N-1), so its gather is skipped.
+def _channel_major(mode: str, c: int, o: int) -> bool:
+    """Whether a conv with ``c`` inputs and ``o`` outputs runs channel-major (its narrow side --
+    outputs in transform order, inputs in gather order -- has at most ``CHANNEL_MAJOR_MAX``)."""
+    return (o if mode == "transform" else c) <= CHANNEL_MAJOR_MAX
 
-    A loop over the L spiral slots (not over samples): per slot one row gather of whole [B*C] rows
-    and one matmul, accumulated in place -- faster on CPU than materialising the [N, B, L*C] gather
-    and permuting it (docs/NOTES.md). ``gather``: gather, then project; ``transform``: project,
-    then gather.
+
+def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: str,
+                    identity0: bool = False, keep: list | None = None) -> torch.Tensor:
+    """The spiral conv without bias: x [N, B, C], w [L, C, O], cols [L, N] -> [N, B, O].
+
+    ``gather``: gather, then project; ``transform``: project, then gather. ``identity0``: slot 0
+    is the vertex itself (cols[0] = 0..N-1), so its gather is skipped. ``keep`` (gather order): a
+    list that receives the gathered input, for the backward.
+
+    Row-major (most convs): a loop over the L spiral slots (not over samples), per slot one row
+    gather of whole [B*C] rows and one matmul, accumulated in place -- faster on CPU than
+    materialising the [N, B, L*C] gather and permuting it (docs/NOTES.md). Channel-major (a side
+    of <= ``CHANNEL_MAJOR_MAX`` channels: the 3-channel input and output convs): the narrow side
+    laid out [C, N, B] so that the L slots are one matmul of inner size L*C (or L*O) instead of L
+    matmuls of inner size 3, which run at a few GFLOP/s (2x faster for those convs,
+    docs/NOTES.md, session 7).
     """
     n, b, c = x.shape
     L, o = w.shape[0], w.shape[2]
+    if _channel_major(mode, c, o):
+        if mode == "gather":
+            # G [C*L, N*B], row k*L + l = channel k of slot l's gather (one index_select);
+            # y^T = W^T G, one matmul
+            g = x.permute(2, 0, 1).contiguous().index_select(1, cols.reshape(-1)).view(c * L, n * b)
+            if keep is not None:
+                keep.append(g)
+            return (w.permute(1, 0, 2).reshape(c * L, o).t() @ g).t().reshape(n, b, o)
+        # y^T [L*O, N*B] = W^T x^T, one matmul; then per slot a row gather of [O, N, B]
+        yt = (w.permute(0, 2, 1).reshape(L * o, c) @ x.reshape(n * b, c).t()).view(L, o, n, b)
+        out = yt[0] if identity0 else yt[0].index_select(1, cols[0])
+        for l in range(1, L):
+            out.add_(yt[l].index_select(1, cols[l]))
+        return out.permute(1, 2, 0).contiguous()
     out = None
     if mode == "gather":
         x2 = x.reshape(n, b * c)
+        if keep is not None:  # all slots in one index_select, kept for dW (as autograd keeps them)
+            gin = x2.index_select(0, cols.reshape(-1)).view(L, n * b, c)
+            keep.append(gin)
+            out = gin[0] @ w[0]
+            for l in range(1, L):
+                out.addmm_(gin[l], w[l])
+            return out.view(n, b, o)
         for l in range(L):
             g = (x2 if l == 0 and identity0 else x2.index_select(0, cols[l])).view(n * b, c)
             out = g @ w[l] if out is None else out.addmm_(g, w[l])
@@ -126,35 +159,12 @@ class _SpiralConvFn(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, w, cols, mode, identity0):  # noqa: D401
-        n, b, c = x.shape
-        L, o = w.shape[0], w.shape[2]
         ctx.mode, ctx.identity0 = mode, identity0
-        ctx.channel_major = (o if mode == "transform" else c) <= CHANNEL_MAJOR_MAX
-        if mode == "gather" and ctx.channel_major:
-            # G [L*C, N*B], row l*C + k = channel k of slot l's gather; y^T = W^T G, one matmul
-            xt = x.permute(2, 0, 1).contiguous()  # [C, N, B]
-            g = x.new_empty(L, c, n, b)
-            for l in range(L):
-                torch.index_select(xt, 1, cols[l], out=g[l])
-            g = g.view(L * c, n * b)
-            ctx.save_for_backward(x, w, cols, g)
-            return (w.reshape(L * c, o).t() @ g).t().reshape(n, b, o)
-        if mode == "gather":
-            gin = x.reshape(n, b * c).index_select(0, cols.reshape(-1)).view(L, n * b, c)
-            out = gin[0] @ w[0]
-            for l in range(1, L):
-                out.addmm_(gin[l], w[l])
-            ctx.save_for_backward(x, w, cols, gin)
-            return out.view(n, b, o)
-        ctx.save_for_backward(x, w, cols)
-        if ctx.channel_major:
-            # y^T [L*O, N*B] = W^T x^T, one matmul; then per slot a row gather of [O, N, B]
-            yt = (w.permute(0, 2, 1).reshape(L * o, c) @ x.reshape(n * b, c).t()).view(L, o, n, b)
-            out = yt[0] if identity0 else yt[0].index_select(1, cols[0])
-            for l in range(1, L):
-                out.add_(yt[l].index_select(1, cols[l]))
-            return out.permute(1, 2, 0).contiguous()
-        return _spiral_forward(x, w, cols, mode, identity0)
+        ctx.channel_major = _channel_major(mode, x.shape[2], w.shape[2])
+        keep = [] if mode == "gather" else None
+        out = _spiral_forward(x, w, cols, mode, identity0, keep)
+        ctx.save_for_backward(x, w, cols, *(keep or ()))
+        return out
 
     @staticmethod
     def backward(ctx, gy):
@@ -193,17 +203,17 @@ class _SpiralConvFn(torch.autograd.Function):
                     gws.append(x2.t() @ gm)
             gx = gx2.view(n, b, c) if need_x else None
             gw = torch.stack(gws) if need_w else None
-        elif ctx.channel_major:  # gather, channel-major G [L*C, N*B] kept from the forward
+        elif ctx.channel_major:  # gather, channel-major G [C*L, N*B] kept from the forward
             g = ctx.saved_tensors[3]
             go = gy.view(n * b, o)
-            wg = w.reshape(L * c, o)
             if need_w:
-                gw = (g @ go).view(L, c, o)
+                gw = (g @ go).view(c, L, o).transpose(0, 1)
             if need_x:
-                dg = (wg @ go.t()).view(L, c, n, b)
+                dg = (w.permute(1, 0, 2).reshape(c * L, o) @ go.t()).view(c, L, n, b)
                 gxt = gy.new_zeros(c, n, b)
-                for l in range(L):
-                    gxt.index_add_(1, cols[l], dg[l])
+                for k in range(c):
+                    for l in range(L):
+                        gxt[k].index_add_(0, cols[l], dg[k, l])
                 gx = gxt.permute(1, 2, 0).contiguous()
         else:
             go = gy.view(n * b, o)
