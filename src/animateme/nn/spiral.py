@@ -154,7 +154,11 @@ class _SpiralConvFn(torch.autograd.Function):
       matmul each, with inner size L*O. Wider outputs: per slot one scatter into a reused buffer,
       dx accumulated in place.
     - ``gather`` (y = sum_l (S_l x) W_l): all slots gathered with one index_select in the forward
-      and kept for dW (as autograd keeps them); dx scattered back per slot.
+      and kept for dW (as autograd keeps them) -- channel-major [C*L, N*B] for at most
+      ``CHANNEL_MAJOR_MAX`` inputs, so that dW is one matmul; dx scattered back per slot.
+
+    Slot 0, the vertex itself in every spiral the project builds (``identity0``), skips its
+    scatter. Memory: what autograd would keep (the input, and the gathered input in gather order).
     """
 
     @staticmethod
