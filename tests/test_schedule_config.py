@@ -102,7 +102,7 @@ def test_the_texture_denoiser_is_built_without_a_schedule(layout):
 # eps of the shipped models at fixed inputs (sum, sum of |.|, two entries); the geometry values
 # re-recorded when the shipped model was retrained (session 6), the texture ones with the code
 # before the schedule moved out of the model configs
-SHIPPED_GEOMETRY_EPS = [-519.1710355152609, 52751.62064665975, -2.541861057281494, 0.6380427479743958]
+SHIPPED_GEOMETRY_EPS = [-788.943376535608, 51338.98276571062, -2.4515445232391357, 0.6329618692398071]
 SHIPPED_TEXTURE_EPS = [-43.10687682265416, 1886.4518802608363, 0.9585223197937012, -1.2883765697479248]
 
 
