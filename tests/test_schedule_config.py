@@ -103,7 +103,7 @@ def test_the_texture_denoiser_is_built_without_a_schedule(layout):
 # re-recorded when the shipped model was retrained (session 6), the texture ones with the code
 # before the schedule moved out of the model configs
 SHIPPED_GEOMETRY_EPS = [-788.943376535608, 51338.98276571062, -2.4515445232391357, 0.6329618692398071]
-SHIPPED_TEXTURE_EPS = [-43.10687682265416, 1886.4518802608363, 0.9585223197937012, -1.2883765697479248]
+SHIPPED_TEXTURE_EPS = [-4.900988307083026, 1867.068324453896, 1.0062851905822754, -1.2673991918563843]
 
 
 def _geometry_eps(lm):
@@ -136,11 +136,14 @@ def test_a_geometry_checkpoint_with_the_schedule_in_its_model_config_loads_the_s
     torch.testing.assert_close(_geometry_eps(lm_old), _geometry_eps(lm_new), rtol=0, atol=0)
 
 
-def test_the_shipped_models_give_the_recorded_noise_predictions():
-    """The shipped geometry and texture models predict the recorded eps at fixed inputs (the
-    texture file still has its schedule in its old ``ldm_config`` keys)."""
+def test_the_shipped_models_give_the_recorded_noise_predictions(tmp_path):
+    """The shipped geometry and texture models predict the recorded eps at fixed inputs, and the
+    texture file rewritten the way files were written before the schedule had its own config (its
+    T and betas inside ``ldm_config``, as the session-2 shipped model had them) loads into the
+    same model, the same eps bit for bit."""
     from animateme.generation import load_checkpoint
     from animateme.texture.ldm import load_texture_model, shipped_texture_checkpoint
+    from animateme.utils import save_torch_atomic
 
     lm = load_checkpoint(None)
     e = _geometry_eps(lm)
@@ -152,14 +155,20 @@ def test_the_shipped_models_give_the_recorded_noise_predictions():
     g = torch.Generator().manual_seed(0)
     torch.randn(3, n, 3, generator=g), torch.randn(n, 3, generator=g), torch.rand(3, 12, generator=g)
     td = torch.load(shipped_texture_checkpoint(), weights_only=True)
-    assert "num_train_steps" in json.loads(td["ldm_config"])
+    sched = json.loads(td["schedule"])
+    old_cfg = dict(json.loads(td["ldm_config"]), num_train_steps=sched["num_steps"],
+                   beta_start=sched["beta_start"], beta_end=sched["beta_end"])
+    save_torch_atomic(tmp_path / "old.pt", dict(td, ldm_config=json.dumps(old_cfg)))
     m = load_texture_model(None)
-    assert not SCHEDULE_KEYS & set(m.ldm_config.to_dict()) and m.schedule.num_steps == 1000
+    m_old = load_texture_model(str(tmp_path / "old.pt"))
+    for mm in (m, m_old):
+        assert not SCHEDULE_KEYS & set(mm.ldm_config.to_dict()) and mm.schedule.num_steps == 1000
     c, h = m.ldm_config.latent_channels, m.ldm_config.latent_size
     x, z0 = torch.randn(2, c, h, h, generator=g), torch.randn(2, c, h, h, generator=g)
     t, sig, lab = torch.tensor([10, 990]), torch.rand(2, 12, generator=g), torch.eye(12)[[3, 5]]
     with torch.no_grad():
         e = m.denoiser.eps(x, t, sig, lab, z0, schedule=m.schedule)
+        assert torch.equal(e, m_old.denoiser.eps(x, t, sig, lab, z0, schedule=m_old.schedule))
     got = [float(e.double().sum()), float(e.double().abs().sum()), float(e[0, 0, 0, 0]), float(e[1, -1, -1, -1])]
     np.testing.assert_allclose(got, SHIPPED_TEXTURE_EPS, rtol=1e-5)
 
