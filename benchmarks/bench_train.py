@@ -95,7 +95,7 @@ def main(argv=None) -> int:
             torch.cuda.synchronize()
 
     if args.compile or args.backward_ab:
-        return compare_compiled(args, model, opt, ema, step, sync, B, (x, t, noise, s, nu, alpha_bar), tpl, schedule)
+        return compare_steps(args, model, opt, ema, step, sync, B, (x, t, noise, s, nu, alpha_bar), tpl, schedule)
     for i in range(args.warmup):
         step(i)
     sync()
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def compare_compiled(args, model, opt, ema, step, sync, B, batch, tpl, schedule) -> int:
+def compare_steps(args, model, opt, ema, step, sync, B, batch, tpl, schedule) -> int:
     """The default training step vs another way to run it, same initial weights and batch, timed
     interleaved: ``--compile``: through torch.compile (as ``train --compile on`` runs it);
     ``--backward-ab``: with autograd's own backward of the spiral convs in place of theirs. Prints

@@ -391,18 +391,11 @@ def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_sampl
     assert bad.value.code == 2 and "--preset" in capsys.readouterr().err
 
 
-def test_compile_is_wanted_only_when_asked(monkeypatch):
-    import shutil
-
+def test_compile_is_wanted_only_when_asked():
     from animateme.train import compile_wanted
 
-    cpu = torch.device("cpu")
-    assert compile_wanted("on", 1, cpu) and not compile_wanted("off", 10 ** 6, cpu)
-    monkeypatch.setattr(shutil, "which", lambda name: "/usr/bin/" + name)
     # the eager step (the spiral convs' own backward) measured faster than the compiled one
-    for threads in (0, 1, 2):
-        assert not compile_wanted("auto", 10 ** 6, cpu, threads=threads)
-    assert not compile_wanted("auto", 10 ** 6, torch.device("cuda"), threads=1)  # not measured
+    assert compile_wanted("on") and not compile_wanted("off") and not compile_wanted("auto")
     with pytest.raises(AnimateMeError, match="compile"):
         TrainConfig(compile="yes").validate()
 

@@ -540,9 +540,8 @@ def optimisation_step(net: torch.nn.Module, model: torch.nn.Module, opt: torch.o
     return loss
 
 
-def compile_wanted(mode: str, remaining_steps: int, device: torch.device, threads: int = 1) -> bool:
-    """Whether a run with ``remaining_steps`` to go on ``device`` with a fixed ``threads`` count
-    (0 = tuned) trains through torch.compile: only when asked ("on"). "auto" stays eager
+def compile_wanted(mode: str) -> bool:
+    """Whether a run trains through torch.compile: only when asked ("on"). "auto" stays eager
     everywhere: with the spiral convs' own backward the compiled step measured 0.59x the eager one
     on one CPU thread (it had been 1.21x before; two threads: 0.95x), and CUDA was not measured."""
     return mode == "on"
@@ -631,8 +630,7 @@ class GeometryTrainer:
             print(f"resume: no {ckpt_path}, starting from scratch")
         self.net = self._wrap_ddp(model)
         self.compiled = None  # torch.compile(self.net) once compiling starts (see run)
-        self._compile_pending = compile_wanted(cfg.compile, cfg.steps - self.step_count, device,
-                                               cfg.threads if cfg.threads else (1 if self.threads == 1 else 0))
+        self._compile_pending = compile_wanted(cfg.compile)
 
         static = template_payload(data.template)
         static.update(norm.to_tensors())

@@ -98,15 +98,15 @@ def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: 
     out = None
     if mode == "gather":
         x2 = x.reshape(n, b * c)
+        gin = None
         if keep is not None:  # all slots in one index_select, kept for dW (as autograd keeps them)
             gin = x2.index_select(0, cols.reshape(-1)).view(L, n * b, c)
             keep.append(gin)
-            out = gin[0] @ w[0]
-            for l in range(1, L):
-                out.addmm_(gin[l], w[l])
-            return out.view(n, b, o)
         for l in range(L):
-            g = (x2 if l == 0 and identity0 else x2.index_select(0, cols[l])).view(n * b, c)
+            if gin is not None:
+                g = gin[l]
+            else:
+                g = (x2 if l == 0 and identity0 else x2.index_select(0, cols[l])).view(n * b, c)
             out = g @ w[l] if out is None else out.addmm_(g, w[l])
     else:
         x2 = x.reshape(n * b, c)
@@ -290,7 +290,6 @@ class SpiralConv(nn.Module):
         return self._conv(x, w, self.bias if bias else None, mode)
 
     def _conv(self, x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None, mode: str) -> torch.Tensor:
-        n, b, _ = x.shape
         if OWN_BACKWARD and torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):
             y = _SpiralConvFn.apply(x, w, self.indices, mode, self.identity0)
         else:
