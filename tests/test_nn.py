@@ -45,10 +45,26 @@ def test_spiral_conv_matches_reference_and_grads(template, cin, cout, mode, own_
     ref = _naive_spiral(x, idx, conv.weight, conv.bias)
     torch.testing.assert_close(y, ref)
     gy = torch.randn_like(y)
-    gx, gw = torch.autograd.grad(y, (x, conv.weight), gy)
-    rgx, rgw = torch.autograd.grad(ref, (x, conv.weight), gy)
+    gx, gw, gb = torch.autograd.grad(y, (x, conv.weight, conv.bias), gy)
+    rgx, rgw, rgb = torch.autograd.grad(ref, (x, conv.weight, conv.bias), gy)
     torch.testing.assert_close(gx, rgx)
     torch.testing.assert_close(gw, rgw)
+    torch.testing.assert_close(gb, rgb)
+
+
+@pytest.mark.parametrize("k", [4096, 4100, 100])
+def test_weight_gradient_products_in_chunks_equal_the_plain_ones(k):
+    """_tn / _nn (the weight gradients' long-K products as one chunked bmm) against the plain
+    products, including a K the chunks do not divide and one too short to split."""
+    from animateme.nn.spiral import _nn, _tn
+
+    g = torch.Generator().manual_seed(k)
+    a = torch.randn(k, 12, generator=g, dtype=torch.float64)
+    b = torch.randn(k, 5, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(_tn(a, b), a.t() @ b, rtol=1e-12, atol=1e-10)
+    at = a.t().contiguous()
+    torch.testing.assert_close(_nn(at, b), at @ b, rtol=1e-12, atol=1e-10)
+    assert _tn(a, b).shape == (12, 5) and _nn(at, b).shape == (12, 5)
 
 
 def test_sparse_pool_is_one_matmul_with_correct_grad(template):
@@ -106,6 +122,7 @@ def test_time_embeddings(kind, dim):
     DenoiserConfig(architecture="scn", scn_channels=(8, 16, 16), scn_lengths=(9, 12, 16), identity_encoder=False,
                    neutral_input=False, time_embedding="learned", time_dim=32),
     DenoiserConfig(architecture="scn", scn_channels=(8, 8), identity_encoder=True),
+    DenoiserConfig(channels=(4, 8, 16), decoder_width="next", decoder_convs=(0, 2, 1)),
 ])
 def test_denoiser_shapes_and_conditioning(template, cfg):
     torch.manual_seed(0)
@@ -338,7 +355,7 @@ def test_cat_channels_equals_torch_cat_on_vertex_major_features():
     assert torch.equal(out, torch.cat([a, b], dim=2))
 
 
-@pytest.mark.parametrize("arch", ["unet", "scn"])
+@pytest.mark.parametrize("arch", ["unet", "scn", "unet-next"])
 def test_denoiser_gradients_equal_autograds_own_backward(template, arch):
     """The whole network: every parameter's gradient through the spiral convs' hand-written
     backward equals autograd's backward of the same forward (and the default really takes it)."""
@@ -347,8 +364,8 @@ def test_denoiser_gradients_equal_autograds_own_backward(template, arch):
     from animateme.nn.spiral import autograd_backward
 
     torch.manual_seed(4)
-    cfg = DenoiserConfig(architecture=arch, channels=(8, 16, 16), scn_channels=(8, 16), scn_lengths=(9, 12),
-                         signal_dim=4)
+    cfg = DenoiserConfig(architecture=arch.split("-")[0], channels=(8, 16, 16), scn_channels=(8, 16),
+                         scn_lengths=(9, 12), signal_dim=4, decoder_width="next" if "next" in arch else "same")
     m = build_denoiser(template, cfg, DiffusionSchedule()).double()
     with torch.no_grad():
         m.output_conv.weight.normal_()
@@ -362,6 +379,8 @@ def test_denoiser_gradients_equal_autograds_own_backward(template, arch):
         return y, torch.autograd.grad((y * torch.linspace(-1, 1, y.numel()).view_as(y).double()).sum(), params)
 
     y_own, g_own = grads()
+    _, g_again = grads()  # the backward's reused workspaces carry nothing from one pass to the next
+    assert all(torch.equal(a, b) for a, b in zip(g_own, g_again))
     with autograd_backward():
         y_ref, g_ref = grads()
     names = []
@@ -379,3 +398,32 @@ def test_denoiser_gradients_equal_autograds_own_backward(template, arch):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
         nonzero += int(b.abs().max() > 0)
     assert nonzero > len(params) // 2
+
+
+def test_decoder_width_next_narrows_before_upsampling_and_old_configs_stay_same(template):
+    """decoder_width="next": the bottleneck's and every decoder level's last block output the next
+    finer level's width, so each decoder level reads 2x (not 3x) its width; a saved config without
+    the field is the old "same" layout (the shipped checkpoints load unchanged)."""
+    from animateme.diffusion.schedule import DiffusionSchedule
+    from animateme.nn import build_denoiser
+
+    ch = (4, 8, 16)
+    same = build_denoiser(template, DenoiserConfig(channels=ch, signal_dim=4, decoder_width="same"),
+                          DiffusionSchedule())
+    nxt = build_denoiser(template, DenoiserConfig(channels=ch, signal_dim=4, decoder_width="next"),
+                         DiffusionSchedule())
+    assert [b.conv.out_ch for b in nxt.mid] == [8] and [b.conv.out_ch for b in same.mid] == [16]
+    assert [[(b.conv.in_ch, b.conv.out_ch) for b in blocks] for blocks in nxt.dec] == [[], [(16, 4)]]
+    assert [[(b.conv.in_ch, b.conv.out_ch) for b in blocks] for blocks in same.dec] == [[], [(24, 8)]]
+    assert (nxt.output_conv.in_ch, same.output_conv.in_ch) == (8, 12)
+    from animateme.nn.denoiser import count_parameters
+    assert count_parameters(nxt) < count_parameters(same)
+    assert DenoiserConfig.from_dict({}, saved=True).decoder_width == "same"
+    assert DenoiserConfig.from_dict({"decoder_width": "next"}, saved=True).decoder_width == "next"
+    with pytest.raises(ValueError, match="decoder_width"):
+        build_denoiser(template, DenoiserConfig(channels=ch, decoder_width="wide"), DiffusionSchedule())
+    # without a bottleneck block the coarsest level has nothing to narrow: that boundary stays 3x
+    nob = build_denoiser(template, DenoiserConfig(channels=ch, signal_dim=4, bottleneck_convs=0),
+                         DiffusionSchedule())
+    assert [[(b.conv.in_ch, b.conv.out_ch) for b in blocks] for blocks in nob.dec] == [[], [(24, 4)]]
+    assert DenoiserConfig().decoder_width == "next"

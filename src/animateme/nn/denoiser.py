@@ -108,6 +108,14 @@ class DenoiserConfig:
         decoder_convs[0] = 0 lets the output spiral conv read [upsampled ; skip] at level 0
         directly — the full-resolution level is the expensive one on CPU).
     bottleneck_convs: extra conditioned blocks at the coarsest level.
+    decoder_width: "next" (the default since session 8) -- the last block of each decoder level
+        (and of the bottleneck) narrows to the next finer level's width before up-sampling, so
+        every decoder level reads [upsampled ; skip] = 2x its width; "same" -- every decoder block
+        keeps its level's width, so a level's first block reads 3x its width (the coarser level's
+        features arrive at twice it). With the default channels (wider at the two coarsest, cheap
+        levels than the 8/16/32/64/128 that went with "same") it trains 1.18-1.3x faster at the
+        same held-out loss within the seed-to-seed spread (docs/NOTES.md, session 8). Configs saved
+        without it are "same" (the shipped model's).
     time_embedding: "luo" ([beta_t, sin beta_t, cos beta_t], Luo & Hu 2021), "sinusoidal"
         (transformer sinusoid of t + 2-layer MLP, width time_dim) or "learned" (nn.Embedding(T, time_dim)).
     signal_dim: M, the expression-signal size (12 CoMA classes).
@@ -141,10 +149,11 @@ class DenoiserConfig:
     ``from_dict(saved=True)`` drops (``ScheduleConfig.split_model_config`` reads them).
     """
 
-    channels: tuple = (8, 16, 32, 64, 128)
+    channels: tuple = (8, 16, 32, 96, 192)
     encoder_convs: tuple = (1, 1, 1, 1, 1)
     decoder_convs: tuple = (0, 1, 1, 1, 1)
     bottleneck_convs: int = 1
+    decoder_width: str = "next"
     time_embedding: str = "sinusoidal"
     time_dim: int = 64
     signal_dim: int = 12
@@ -185,6 +194,7 @@ class DenoiserConfig:
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         if saved:
             kw.setdefault("prior_skip", False)
+            kw.setdefault("decoder_width", "same")
         return cls(**kw)
 
 
@@ -387,20 +397,30 @@ class Denoiser(nn.Module):
             if l > 0 and enc_n[l] == 0:
                 raise ValueError("encoder_convs: expected >= 1 per level above 0")
             self.enc.append(blocks)
+        if cfg.decoder_width not in ("same", "next"):
+            raise ValueError(f"decoder_width: expected same|next, found {cfg.decoder_width!r}")
+        narrow = cfg.decoder_width == "next" and nl > 1 and not self.scn
+        nb = cfg.bottleneck_convs
+        # without a bottleneck block the coarsest level has no block of its own to narrow
+
+        def up_width(l):  # channels a decoder level l < nl - 1 receives from the level below it
+            return ch[l] if narrow and (l + 1 < nl - 1 or nb > 0) else ch[l + 1]
+
         if not self.scn:
-            self.mid.extend([ConditionedSpiralBlock(ch[-1], ch[-1], sp[-1], cond, act)
-                             for _ in range(cfg.bottleneck_convs)])
+            self.mid.extend([ConditionedSpiralBlock(ch[-1], ch[-2] if narrow and i == nb - 1 else ch[-1],
+                                                    sp[-1], cond, act) for i in range(nb)])
         for l in range(nl - 1 if not self.scn else 0):
             blocks = nn.ModuleList()
-            cin = ch[l + 1] + ch[l]
+            cin = up_width(l) + ch[l]
             # decoder_convs[0] = 0: the output conv reads [upsampled ; skip] at level 0 directly
             n_blocks = dec_n[l] if l == 0 else max(1, dec_n[l])
-            for _ in range(n_blocks):
-                blocks.append(ConditionedSpiralBlock(cin, ch[l], sp[l], cond, act))
-                cin = ch[l]
+            for i in range(n_blocks):
+                cout = ch[l - 1] if narrow and l > 0 and i == n_blocks - 1 else ch[l]
+                blocks.append(ConditionedSpiralBlock(cin, cout, sp[l], cond, act))
+                cin = cout
             self.dec.append(blocks)
         if not self.scn:
-            out_in = ch[0] if (nl == 1 or dec_n[0] > 0) else ch[1] + ch[0]
+            out_in = ch[0] if (nl == 1 or dec_n[0] > 0) else up_width(0) + ch[0]
             self.output_conv = SpiralConv(out_in, 3, sp[0])
         with torch.no_grad():
             self.output_conv.weight.mul_(0.1)

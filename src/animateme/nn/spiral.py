@@ -57,19 +57,52 @@ def sparse_pool(a: torch.Tensor, at: torch.Tensor, x: torch.Tensor) -> torch.Ten
     return y.view(a.shape[0], b, c)
 
 
+#: the weight gradients' products contract over all N*B rows with small outer sizes; split into
+#: this many chunks (one bmm, then a sum) they run 1.3-1.8x faster on CPU (docs/NOTES.md, session 8)
+WGRAD_CHUNKS = 8
+
+
+def _tn(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a.t() @ b`` for a [K, M], b [K, P] (contiguous) with K large and M, P small: the K rows in
+    ``WGRAD_CHUNKS`` chunks, one batched matmul, summed (the same sums in another order)."""
+    k = a.shape[0]
+    ch = WGRAD_CHUNKS
+    if k < 64 * ch or k % ch:
+        return a.t() @ b
+    return torch.bmm(a.view(ch, k // ch, -1).transpose(1, 2), b.view(ch, k // ch, -1)).sum(0)
+
+
+def _nn(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for a [M, K], b [K, P] (contiguous) with K large and M, P small (as :func:`_tn`)."""
+    m, k = a.shape
+    ch = WGRAD_CHUNKS
+    if k < 64 * ch or k % ch:
+        return a @ b
+    return torch.bmm(a.view(m, ch, k // ch).transpose(0, 1), b.view(ch, k // ch, -1)).sum(0)
+
+
 def _channel_major(mode: str, c: int, o: int) -> bool:
     """Whether a conv with ``c`` inputs and ``o`` outputs runs channel-major (its narrow side --
     outputs in transform order, inputs in gather order -- has at most ``CHANNEL_MAJOR_MAX``)."""
     return (o if mode == "transform" else c) <= CHANNEL_MAJOR_MAX
 
 
+def _channel_gather_index(cols: torch.Tensor, c: int) -> torch.Tensor:
+    """The channel-major gather as one row gather of the [C*N, B] layout: entry (k*L + l)*N + v is
+    k*N + cols[l, v] (a 2-D row gather runs 2.5x faster than the 3-D one along dim 1, session 8)."""
+    L, n = cols.shape
+    return (torch.arange(c, device=cols.device).view(c, 1, 1) * n + cols.unsqueeze(0)).reshape(-1)
+
+
 def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: str,
-                    identity0: bool = False, keep: list | None = None) -> torch.Tensor:
+                    identity0: bool = False, keep: list | None = None,
+                    gather_index: torch.Tensor | None = None) -> torch.Tensor:
     """The spiral conv without bias: x [N, B, C], w [L, C, O], cols [L, N] -> [N, B, O].
 
     ``gather``: gather, then project; ``transform``: project, then gather. ``identity0``: slot 0
     is the vertex itself (cols[0] = 0..N-1), so its gather is skipped. ``keep`` (gather order): a
-    list that receives the gathered input, for the backward.
+    list that receives the gathered input, for the backward. ``gather_index``: the channel-major
+    gather's :func:`_channel_gather_index` for these C channels, if the caller keeps one.
 
     Row-major (most convs): a loop over the L spiral slots (not over samples), per slot one row
     gather of whole [B*C] rows and one matmul, accumulated in place -- faster on CPU than
@@ -85,7 +118,9 @@ def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: 
         if mode == "gather":
             # G [C*L, N*B], row k*L + l = channel k of slot l's gather (one index_select);
             # y^T = W^T G, one matmul
-            g = x.permute(2, 0, 1).contiguous().index_select(1, cols.reshape(-1)).view(c * L, n * b)
+            if gather_index is None:
+                gather_index = _channel_gather_index(cols, c)
+            g = x.permute(2, 0, 1).contiguous().view(c * n, b).index_select(0, gather_index).view(c * L, n * b)
             if keep is not None:
                 keep.append(g)
             return (w.permute(1, 0, 2).reshape(c * L, o).t() @ g).t().reshape(n, b, o)
@@ -116,6 +151,23 @@ def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: 
                 y = y.index_select(0, cols[l])
             out = y if out is None else out.add_(y)
     return out.view(n, b, o)
+
+
+_WORKSPACES: dict = {}
+
+
+def _workspace(kind: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
+    """A scratch tensor (uninitialised) for one backward's temporaries, kept across training steps:
+    a fresh multi-MB allocation per step is first touched page by page (a new [9, 3, 5000, 32]
+    zero buffer: 1.3 ms, 0.4 ms reused; session 8). Only for tensors that never leave the backward
+    (nothing returned may be a view of one); one per (kind, shape, dtype, device)."""
+    key = (kind, tuple(shape), like.dtype, like.device)
+    buf = _WORKSPACES.get(key)
+    if buf is None:
+        if len(_WORKSPACES) > 64:  # many shapes (tests, several models): keep memory bounded
+            _WORKSPACES.clear()
+        buf = _WORKSPACES[key] = like.new_empty(shape)
+    return buf
 
 
 #: False: training takes autograd's backward of :func:`_spiral_forward` (the reference the
@@ -162,11 +214,13 @@ class _SpiralConvFn(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, w, cols, mode, identity0):  # noqa: D401
+    def forward(ctx, x, w, bias, cols, mode, identity0, gather_index=None):  # noqa: D401
         ctx.mode, ctx.identity0 = mode, identity0
         ctx.channel_major = _channel_major(mode, x.shape[2], w.shape[2])
         keep = [] if mode == "gather" else None
-        out = _spiral_forward(x, w, cols, mode, identity0, keep)
+        out = _spiral_forward(x, w, cols, mode, identity0, keep, gather_index)
+        if bias is not None:  # in place: one [N, B, O] allocation less than autograd's `y + bias`
+            out.add_(bias)
         ctx.save_for_backward(x, w, cols, *(keep or ()))
         return out
 
@@ -175,13 +229,18 @@ class _SpiralConvFn(torch.autograd.Function):
         x, w, cols = ctx.saved_tensors[:3]
         n, b, c = x.shape
         L, o = w.shape[0], w.shape[2]
-        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        need_x, need_w, need_b = ctx.needs_input_grad[:3]
         gy = gy.contiguous()
         gx = gw = None
+        gb = gy.view(-1, o).sum(0) if need_b else None
         if ctx.mode == "transform" and ctx.channel_major:
             gyt = gy.permute(2, 0, 1).contiguous()  # [O, N, B]
-            g = gy.new_zeros(L, o, n, b)
+            g = _workspace("transform-cm", (L, o, n, b), gy)
             for l in range(L):
+                if l == 0 and ctx.identity0:
+                    g[0].copy_(gyt)
+                    continue
+                g[l].zero_()
                 for j in range(o):
                     g[l, j].index_add_(0, cols[l], gyt[j])
             gm = g.view(L * o, n * b)  # row l*O + j
@@ -189,29 +248,29 @@ class _SpiralConvFn(torch.autograd.Function):
                 wt = w.permute(1, 0, 2).reshape(c, L * o)  # [C, L*O], column l*O + j
                 gx = (gm.t() @ wt.t()).view(n, b, c)
             if need_w:
-                gw = (gm @ x.reshape(n * b, c)).view(L, o, c).transpose(1, 2)
+                gw = _nn(gm, x.reshape(n * b, c)).view(L, o, c).transpose(1, 2)
         elif ctx.mode == "transform":
             gy2 = gy.view(n, b * o)
             x2 = x.reshape(n * b, c)
-            gx2 = x.new_zeros(n * b, c) if need_x else None
+            gx2 = None  # the first slot's product starts it (no zero fill)
             gws = []
-            gl = gy.new_empty(n, b * o)
+            gl = _workspace("transform-slot", (n, b * o), gy)
             for l in range(L):
                 if l == 0 and ctx.identity0:
                     gm = gy2.view(n * b, o)
                 else:
                     gm = gl.zero_().index_add_(0, cols[l], gy2).view(n * b, o)
                 if need_x:
-                    gx2.addmm_(gm, w[l].t())
+                    gx2 = gm @ w[l].t() if gx2 is None else gx2.addmm_(gm, w[l].t())
                 if need_w:
-                    gws.append(x2.t() @ gm)
+                    gws.append(_tn(x2, gm))
             gx = gx2.view(n, b, c) if need_x else None
             gw = torch.stack(gws) if need_w else None
         elif ctx.channel_major:  # gather, channel-major G [C*L, N*B] kept from the forward
             g = ctx.saved_tensors[3]
             go = gy.view(n * b, o)
             if need_w:
-                gw = (g @ go).view(c, L, o).transpose(0, 1)
+                gw = _nn(g, go).view(c, L, o).transpose(0, 1)
             if need_x:
                 dg = (w.permute(1, 0, 2).reshape(c * L, o) @ go.t()).view(c, L, n, b)
                 gxt = gy.new_zeros(c, n, b)
@@ -222,17 +281,15 @@ class _SpiralConvFn(torch.autograd.Function):
         else:
             go = gy.view(n * b, o)
             if need_x:
-                gx = gy.new_zeros(n, b * c)
-                for l in range(L):
-                    if l == 0 and ctx.identity0:
-                        gx.view(n * b, c).addmm_(go, w[0].t())
-                    else:
-                        gx.index_add_(0, cols[l], (go @ w[l].t()).view(n, b * c))
+                # slot 0, the vertex itself, starts the sum (no zero fill)
+                gx = (go @ w[0].t()).view(n, b * c) if ctx.identity0 else gy.new_zeros(n, b * c)
+                for l in range(1 if ctx.identity0 else 0, L):
+                    gx.index_add_(0, cols[l], (go @ w[l].t()).view(n, b * c))
                 gx = gx.view(n, b, c)
             if need_w:
                 gin = ctx.saved_tensors[3]
-                gw = torch.stack([gin[l].t() @ go for l in range(L)])
-        return gx, gw, None, None, None
+                gw = torch.stack([_tn(gin[l], go) for l in range(L)])
+        return gx, gw, gb, None, None, None, None
 
 
 class SpiralConv(nn.Module):
@@ -258,6 +315,7 @@ class SpiralConv(nn.Module):
         self.register_buffer("indices", idx.t().contiguous(), persistent=False)
         # slot 0 is the vertex itself in every spiral this project builds: its gather is a copy
         self.identity0 = bool(torch.equal(idx[:, 0], torch.arange(idx.shape[0])))
+        self._gather_index = {}  # (channels, device) -> _channel_gather_index, built on first use
         self.weight = nn.Parameter(torch.empty(self.length * self.in_ch, self.out_ch))
         self.bias = nn.Parameter(torch.zeros(self.out_ch)) if bias else None
         if mode == "auto":
@@ -290,13 +348,17 @@ class SpiralConv(nn.Module):
         return self._conv(x, w, self.bias if bias else None, mode)
 
     def _conv(self, x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None, mode: str) -> torch.Tensor:
-        if OWN_BACKWARD and torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):
-            y = _SpiralConvFn.apply(x, w, self.indices, mode, self.identity0)
-        else:
-            y = _spiral_forward(x, w, self.indices, mode, self.identity0)
-        if bias is not None:
-            y = y + bias
-        return y
+        gidx = None
+        if mode == "gather" and _channel_major(mode, x.shape[2], w.shape[2]):
+            key = (x.shape[2], self.indices.device)
+            gidx = self._gather_index.get(key)
+            if gidx is None:
+                gidx = self._gather_index[key] = _channel_gather_index(self.indices, x.shape[2])
+        if OWN_BACKWARD and torch.is_grad_enabled() and (x.requires_grad or w.requires_grad
+                                                          or (bias is not None and bias.requires_grad)):
+            return _SpiralConvFn.apply(x, w, bias, self.indices, mode, self.identity0, gidx)
+        y = _spiral_forward(x, w, self.indices, mode, self.identity0, gather_index=gidx)
+        return y if bias is None else y.add_(bias)  # (a fresh tensor: in place saves an allocation)
 
     def extra_repr(self) -> str:
         return f"{self.in_ch}, {self.out_ch}, vertices={self.num_vertices}, length={self.length}, mode={self.mode}"
