@@ -5,8 +5,8 @@
 
 Prints frames/s (fwd + bwd + Adam + EMA, the real training step) vs issue #15's 300 frames/s
 target, peak memory, and with --profile the top ops of one step (torch.profiler). ``--config
-'{"decoder_width": "same", "channels": [8, 16, 32, 64, 128]}'`` times the default before session 8;
-``--ablation`` compares variants' held-out losses at equal steps (``--variants base,old_default``).
+'{"decoder_width": "next", "channels": [8, 16, 32, 96, 192]}'`` times ``train --preset fast``;
+``--ablation`` compares variants' held-out losses at equal steps (``--variants base,dec_next_wide``).
 """
 from __future__ import annotations
 
@@ -209,10 +209,9 @@ VARIANTS = {
     "no_index_emb": ({"index_embedding_dim": 0}, {}),
     "uniform_frames": ({}, {"frame_sampling": "uniform"}),
     "dec_level0": ({"decoder_convs": [1, 1, 1, 1, 1]}, {}),
-    # the decoder layouts of session 8 (docs/NOTES.md): the default before it, plain "next" on its
-    # channels, and the default now
-    "old_default": ({"decoder_width": "same", "channels": [8, 16, 32, 64, 128]}, {}),
-    "dec_next": ({"decoder_width": "next", "channels": [8, 16, 32, 64, 128]}, {}),
+    # the decoder layouts of session 8 (docs/NOTES.md): plain "next" on the default channels, and
+    # `train --preset fast`
+    "dec_next": ({"decoder_width": "next"}, {}),
     "dec_next_wide": ({"decoder_width": "next", "channels": [8, 16, 32, 96, 192]}, {}),
 }
 

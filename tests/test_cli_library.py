@@ -55,6 +55,9 @@ def test_train_config_for_a_run(tmp_path):
     over = {"steps": 7, "seed": None, "model": {"time_dim": 16}}
     c = TrainConfig.for_run(tmp_path, preset="paper", overrides=over)
     assert c.steps == 7 and c.seed == 0 and c.model.architecture == "scn" and c.model.time_dim == 16
+    c = TrainConfig.for_run(tmp_path, preset="fast", overrides=over)
+    assert (c.model.decoder_width, tuple(c.model.channels), c.model.architecture, c.model.time_dim) == (
+        "next", (8, 16, 32, 96, 192), "unet", 16)
     (tmp_path / "c.toml").write_text("batch_size = 4\n[schedule]\nnum_steps = 60\n")
     c = TrainConfig.for_run(tmp_path, config=tmp_path / "c.toml", overrides=over)
     assert (c.batch_size, c.steps, c.schedule.num_steps, c.model.time_dim) == (4, 7, 60, 16)

@@ -423,7 +423,7 @@ def test_decoder_width_next_narrows_before_upsampling_and_old_configs_stay_same(
     with pytest.raises(ValueError, match="decoder_width"):
         build_denoiser(template, DenoiserConfig(channels=ch, decoder_width="wide"), DiffusionSchedule())
     # without a bottleneck block the coarsest level has nothing to narrow: that boundary stays 3x
-    nob = build_denoiser(template, DenoiserConfig(channels=ch, signal_dim=4, bottleneck_convs=0),
-                         DiffusionSchedule())
+    nob = build_denoiser(template, DenoiserConfig(channels=ch, signal_dim=4, bottleneck_convs=0,
+                                                  decoder_width="next"), DiffusionSchedule())
     assert [[(b.conv.in_ch, b.conv.out_ch) for b in blocks] for blocks in nob.dec] == [[], [(24, 4)]]
-    assert DenoiserConfig().decoder_width == "next"
+    assert DenoiserConfig().decoder_width == "same"

@@ -387,8 +387,9 @@ def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_sampl
               "--out", str(tmp_path / "g2")])
     assert bad.value.code == 2 and "--preset" in capsys.readouterr().err
     with pytest.raises(SystemExit) as bad:
-        main(["train", "--data", str(dataset_path), "--out", str(tmp_path / "r2"), "--preset", "fast"])
-    assert bad.value.code == 2 and "--preset" in capsys.readouterr().err
+        main(["train", "--data", str(dataset_path), "--out", str(tmp_path / "r2"), "--preset", "quick"])
+    err = capsys.readouterr().err
+    assert bad.value.code == 2 and "--preset" in err and "fast" in err and "paper" in err
 
 
 def test_compile_is_wanted_only_when_asked():

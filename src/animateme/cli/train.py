@@ -28,8 +28,10 @@ def register(app: typer.Typer) -> None:
                                           "the default) | per_vertex | face (the face's size, the paper's)."),
         preset: Optional[str] = typer.Option(
             None, "--preset", help="paper: the paper's network (--architecture scn, no identity inputs, a learned "
-                                   "128-d timestep embedding) and face-scale deformations; --config and flags "
-                                   "override it. Sample with `generate --preset paper`."),
+                                   "128-d timestep embedding) and face-scale deformations; sample it with "
+                                   "`generate --preset paper`. fast: a narrower decoder (1.26x the training "
+                                   "throughput, ~2% higher held-out loss at equal steps). --config and flags "
+                                   "override either."),
         architecture: Optional[str] = typer.Option(
             None, "--architecture", help="unet (multi-resolution spiral U-Net, the default) | scn (the paper's "
                                          "full-resolution network)."),

@@ -108,14 +108,14 @@ class DenoiserConfig:
         decoder_convs[0] = 0 lets the output spiral conv read [upsampled ; skip] at level 0
         directly — the full-resolution level is the expensive one on CPU).
     bottleneck_convs: extra conditioned blocks at the coarsest level.
-    decoder_width: "next" (the default since session 8) -- the last block of each decoder level
-        (and of the bottleneck) narrows to the next finer level's width before up-sampling, so
-        every decoder level reads [upsampled ; skip] = 2x its width; "same" -- every decoder block
-        keeps its level's width, so a level's first block reads 3x its width (the coarser level's
-        features arrive at twice it). With the default channels (wider at the two coarsest, cheap
-        levels than the 8/16/32/64/128 that went with "same") it trains 1.18-1.3x faster at the
-        same held-out loss within the seed-to-seed spread (docs/NOTES.md, session 8). Configs saved
-        without it are "same" (the shipped model's).
+    decoder_width: "same" (the default) -- every decoder block keeps its level's width, so a
+        level's first block reads [upsampled ; skip] = 3x its width (the coarser level's features
+        arrive at twice it); "next" -- the last block of each decoder level (and of the
+        bottleneck) narrows to the next finer level's width before up-sampling, so every decoder
+        level reads 2x its width. ``train --preset fast`` is "next" with channels 8/16/32/96/192
+        (wider at the two coarsest, cheap levels): 1.26x the training throughput, held-out eps-MSE
+        +2.3% [-0.8, +5.4] at 2,000 steps over six seeds (docs/NOTES.md, session 8). Configs
+        saved without the field are "same".
     time_embedding: "luo" ([beta_t, sin beta_t, cos beta_t], Luo & Hu 2021), "sinusoidal"
         (transformer sinusoid of t + 2-layer MLP, width time_dim) or "learned" (nn.Embedding(T, time_dim)).
     signal_dim: M, the expression-signal size (12 CoMA classes).
@@ -149,11 +149,11 @@ class DenoiserConfig:
     ``from_dict(saved=True)`` drops (``ScheduleConfig.split_model_config`` reads them).
     """
 
-    channels: tuple = (8, 16, 32, 96, 192)
+    channels: tuple = (8, 16, 32, 64, 128)
     encoder_convs: tuple = (1, 1, 1, 1, 1)
     decoder_convs: tuple = (0, 1, 1, 1, 1)
     bottleneck_convs: int = 1
-    decoder_width: str = "next"
+    decoder_width: str = "same"
     time_embedding: str = "sinusoidal"
     time_dim: int = 64
     signal_dim: int = 12
