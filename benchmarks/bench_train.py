@@ -6,7 +6,8 @@
 Prints frames/s (fwd + bwd + Adam + EMA, the real training step) vs issue #15's 300 frames/s
 target, peak memory, and with --profile the top ops of one step (torch.profiler). ``--config
 '{"decoder_width": "next", "channels": [8, 16, 32, 96, 192]}'`` times ``train --preset fast``;
-``--ablation`` compares variants' held-out losses at equal steps (``--variants base,dec_next_wide``).
+``--ablation`` compares variants' held-out losses at equal steps (``--variants base,preset:fast``; a
+``preset:NAME`` variant is ``train --preset NAME``).
 """
 from __future__ import annotations
 
@@ -209,10 +210,9 @@ VARIANTS = {
     "no_index_emb": ({"index_embedding_dim": 0}, {}),
     "uniform_frames": ({}, {"frame_sampling": "uniform"}),
     "dec_level0": ({"decoder_convs": [1, 1, 1, 1, 1]}, {}),
-    # the decoder layouts of session 8 (docs/NOTES.md): plain "next" on the default channels, and
-    # `train --preset fast`
+    # plain "next" on the default channels (session 8, docs/NOTES.md; `preset:fast` is the layout
+    # that widens the coarse levels too)
     "dec_next": ({"decoder_width": "next"}, {}),
-    "dec_next_wide": ({"decoder_width": "next", "channels": [8, 16, 32, 96, 192]}, {}),
 }
 
 
@@ -230,9 +230,11 @@ def ablation(args) -> int:
           f"{len(ds.train_indices)} train / {len(ds.test_indices)} test animations ({ds.test_subjects})")
     rows = []
     for name in args.variants.split(","):
-        mkw, tkw = VARIANTS[name]
-        cfg = TrainConfig(steps=args.ablation_steps, batch_size=args.batch, log_every=10 ** 9,
-                          checkpoint_every=0, warmup_steps=50, threads=args.threads, seed=args.seed)
+        preset = name[len("preset:"):] if name.startswith("preset:") else None
+        mkw, tkw = ({}, {}) if preset else VARIANTS[name]
+        cfg = TrainConfig.preset(preset).replace(steps=args.ablation_steps, batch_size=args.batch, log_every=10 ** 9,
+                                                 checkpoint_every=0, warmup_steps=50, threads=args.threads,
+                                                 seed=args.seed)
         cfg = cfg.replace(model=mkw, **tkw)
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()

@@ -37,9 +37,8 @@ def _geometry(tmp: Path) -> dict:
 
     ds = tiny_dataset(n=12, subjects=3, classes=3, frames=6)
     ds.extremeness = np.linspace(0.55, 1.0, len(ds.label)).astype(np.float32)  # global != local scaling
-    # decoder_width="same": the layout the outputs were recorded with (the default before session 8)
     small = DenoiserConfig(channels=(8, 16, 16), identity_encoder=True, neutral_input=True, identity_dim=8,
-                           identity_channels=(8, 8), time_dim=16, index_embedding_dim=4, decoder_width="same")
+                           identity_channels=(8, 8), time_dim=16, index_embedding_dim=4)
     cfg = TrainConfig(steps=12, batch_size=8, log_every=4, checkpoint_every=0, warmup_steps=3, seed=0,
                       threads=1, model=small, lr_final=2e-4, schedule=ScheduleConfig(num_steps=50))
     ckpt = train(ds, tmp / "run", cfg, progress=False)
