@@ -1,6 +1,7 @@
 """Training throughput of the default denoiser on a ~5,000-vertex face template.
 
-    python benchmarks/bench_train.py [--steps 10] [--batch 32] [--profile] [--compile] [--backward-ab] [--vertices 5000]
+    python benchmarks/bench_train.py [--steps 10] [--batch 32] [--profile] [--compile] [--backward-ab] [--fused-ab]
+                                     [--vertices 5000]
                                      [--config '{"channels": [8,16,32,64,128]}'] [--device cpu]
 
 Prints frames/s (fwd + bwd + Adam + EMA, the real training step) vs issue #15's 300 frames/s
@@ -49,6 +50,10 @@ def main(argv=None) -> int:
                     help="also time the step with autograd's own backward of the spiral convs (the code before "
                          "session 7), interleaved with the default hand-written one in this run, from the same "
                          "initial weights, and compare their losses")
+    ap.add_argument("--fused-ab", action="store_true",
+                    help="also time the step with the decoder up-sampling and concatenating before its first "
+                         "conv (the code before session 9) in place of up_spiral_conv, interleaved in this run "
+                         "from the same initial weights, and compare their losses")
     ap.add_argument("--ablation", type=str, default=None,
                     help="prepared dataset: train short runs of the variants and compare held-out metrics")
     ap.add_argument("--ablation-steps", type=int, default=600)
@@ -97,7 +102,7 @@ def main(argv=None) -> int:
         if dev.type == "cuda":
             torch.cuda.synchronize()
 
-    if args.compile or args.backward_ab:
+    if args.compile or args.backward_ab or args.fused_ab:
         return compare_steps(args, model, opt, ema, step, sync, B, (x, t, noise, s, nu, alpha_bar), tpl, schedule)
     for i in range(args.warmup):
         step(i)
@@ -147,13 +152,14 @@ def main(argv=None) -> int:
 def compare_steps(args, model, opt, ema, step, sync, B, batch, tpl, schedule) -> int:
     """The default training step vs another way to run it, same initial weights and batch, timed
     interleaved: ``--compile``: through torch.compile (as ``train --compile on`` runs it);
-    ``--backward-ab``: with autograd's own backward of the spiral convs in place of theirs. Prints
+    ``--backward-ab``: with autograd's own backward of the spiral convs in place of theirs;
+    ``--fused-ab``: with the decoder up-sampling and concatenating before its first conv. Prints
     both throughputs, their ratio, a compilation's one-off time and both loss trajectories (the
     same function: they agree to float rounding)."""
     import contextlib
 
     from animateme.nn import build_denoiser
-    from animateme.nn.spiral import autograd_backward
+    from animateme.nn.spiral import autograd_backward, unfused_up
     from animateme.optim import EMA
     from animateme.train import optimisation_step
 
@@ -163,9 +169,9 @@ def compare_steps(args, model, opt, ema, step, sync, B, batch, tpl, schedule) ->
     opt2 = torch.optim.Adam(model2.parameters(), lr=1e-3)
     opt2.load_state_dict(opt.state_dict())
     ema2 = EMA(model2, 0.999)
-    other = "compiled" if args.compile else "autograd-backward"
+    other = "compiled" if args.compile else "unfused-up" if args.fused_ab else "autograd-backward"
     net2 = torch.compile(model2) if args.compile else model2
-    ctx = contextlib.nullcontext if args.compile else autograd_backward
+    ctx = contextlib.nullcontext if args.compile else unfused_up if args.fused_ab else autograd_backward
 
     def cstep(i):
         with ctx():

@@ -52,6 +52,63 @@ def test_spiral_conv_matches_reference_and_grads(template, cin, cout, mode, own_
     torch.testing.assert_close(gb, rgb)
 
 
+@pytest.mark.parametrize("cu,cs,cout", [(8, 4, 3), (6, 5, 7), (4, 4, 16)])
+@pytest.mark.parametrize("own_first", [True, False])
+def test_spiral_conv_of_upsampled_features_without_upsampling_them(template, cu, cs, cout, own_first):
+    """SpiralConv.forward_up(h, skip) (the coarse products and one sparse product with the
+    [S_0 U | ... | S_{L-1} U] operator) equals the conv of [pool_up(h) ; skip], forward and every
+    gradient (h, skip, weight, bias), with and without autograd; and the operator is that matrix."""
+    from animateme.nn.spiral import up_spiral_operator
+
+    u = template.up[0]
+    idx = torch.as_tensor(template.spirals[0])
+    if not own_first:
+        idx = idx.flip(1)
+    n, nc = u.shape
+    op = up_spiral_operator(u, idx.numpy())
+    dense_u = u.toarray()
+    L = idx.shape[1]
+    expect = np.concatenate([dense_u[idx[:, l].numpy()] for l in range(L)], axis=1)
+    assert op.shape == (n, L * nc) and np.allclose(op.toarray(), expect)
+    a, at = scipy_to_torch_csr(op).double(), scipy_to_torch_csr(op.T).double()
+    pu, put = scipy_to_torch_csr(u).double(), scipy_to_torch_csr(u.T).double()
+    conv = SpiralConv(cu + cs, cout, idx).double()
+    with torch.no_grad():
+        conv.bias.normal_()
+    h = torch.randn(nc, 3, cu, dtype=torch.float64, requires_grad=True)
+    skip = torch.randn(n, 3, cs, dtype=torch.float64, requires_grad=True)
+    y = conv.forward_up(h, skip, a, at)
+    ref = conv(torch.cat([sparse_pool(pu, put, h), skip], dim=2))
+    torch.testing.assert_close(y, ref, rtol=1e-12, atol=1e-12)
+    gy = torch.randn_like(y)
+    params = (h, skip, conv.weight, conv.bias)
+    for g, r in zip(torch.autograd.grad(y, params, gy), torch.autograd.grad(ref, params, gy)):
+        torch.testing.assert_close(g, r, rtol=1e-12, atol=1e-12)
+    with torch.no_grad():
+        torch.testing.assert_close(conv.forward_up(h, skip, a, at), ref, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="channels"):
+        conv.forward_up(h, skip[:, :, :1], a, at)
+
+
+def test_output_conv_forward_in_and_out_of_inference_mode(template):
+    """The 3-channel transform conv's forward (its reused product buffer, its CSR slot sum) gives
+    the same result under torch.inference_mode, no_grad and autograd, in any order (a buffer made
+    in inference mode cannot be written outside it)."""
+    idx = torch.as_tensor(template.spirals[0])
+    conv = SpiralConv(8, 3, idx)
+    x = torch.randn(idx.shape[0], 5, 8)
+    with torch.inference_mode():
+        a = conv(x).clone()
+    with torch.no_grad():
+        b = conv(x)
+    c = conv(x.requires_grad_())
+    with torch.inference_mode():
+        d = conv(x.detach()).clone()
+    ref = _naive_spiral(x.detach().transpose(0, 1), idx, conv.weight, conv.bias).transpose(0, 1)
+    for y in (a, b, c, d):
+        torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("k", [4096, 4100, 100])
 def test_weight_gradient_products_in_chunks_equal_the_plain_ones(k):
     """_tn / _nn (the weight gradients' long-K products as one chunked bmm) against the plain
@@ -355,17 +412,19 @@ def test_cat_channels_equals_torch_cat_on_vertex_major_features():
     assert torch.equal(out, torch.cat([a, b], dim=2))
 
 
-@pytest.mark.parametrize("arch", ["unet", "scn", "unet-next"])
+@pytest.mark.parametrize("arch", ["unet", "scn", "unet-next", "unet-dec0"])
 def test_denoiser_gradients_equal_autograds_own_backward(template, arch):
     """The whole network: every parameter's gradient through the spiral convs' hand-written
-    backward equals autograd's backward of the same forward (and the default really takes it)."""
+    backward and the decoder's fused up-sampling (up_spiral_conv) equals autograd's backward of the
+    reference forward (up-sample, concatenate, convolve), and the default really takes both."""
     from animateme.diffusion.schedule import DiffusionSchedule
     from animateme.nn import build_denoiser
     from animateme.nn.spiral import autograd_backward
 
     torch.manual_seed(4)
     cfg = DenoiserConfig(architecture=arch.split("-")[0], channels=(8, 16, 16), scn_channels=(8, 16),
-                         scn_lengths=(9, 12), signal_dim=4, decoder_width="next" if "next" in arch else "same")
+                         scn_lengths=(9, 12), signal_dim=4, decoder_width="next" if "next" in arch else "same",
+                         decoder_convs=(1, 1, 1) if "dec0" in arch else (0, 1, 1, 1, 1))
     m = build_denoiser(template, cfg, DiffusionSchedule()).double()
     with torch.no_grad():
         m.output_conv.weight.normal_()
@@ -392,6 +451,7 @@ def test_denoiser_gradients_equal_autograds_own_backward(template, arch):
             names.append(type(node).__name__)
             seen.extend(f for f, _ in node.next_functions)
     assert any("SpiralConvFn" in k for k in names)
+    assert any("UpSpiralFn" in k for k in names) == arch.startswith("unet")
     torch.testing.assert_close(y_own, y_ref)
     nonzero = 0
     for a, b in zip(g_own, g_ref):

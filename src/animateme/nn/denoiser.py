@@ -16,7 +16,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .spiral import ConditionedSpiralBlock, SpiralConv, _activation, scipy_to_torch_csr, sparse_pool
+from . import spiral as _spiral
+from .spiral import (ConditionedSpiralBlock, SpiralConv, _activation, scipy_to_torch_csr, sparse_pool,
+                     up_spiral_operator)
 
 
 # --------------------------------------------------------------------------------------------
@@ -272,6 +274,23 @@ class _Pooling(nn.Module):
         return sparse_pool(self.up[l], self.up_t[l], x)
 
 
+class _UpSpiral(nn.Module):
+    """Per decoder level l the CSR operator A_l = [S_0 U_l | ... ] of :func:`up_spiral_operator`
+    (and its transpose) for level l's spirals: the decoder's first conv reads [U_l h ; skip]
+    through it without up-sampling h. Constant, built from the hierarchy; moves with .to()."""
+
+    def __init__(self, hierarchy: Hierarchy, spirals: Sequence):
+        super().__init__()
+        ops = [up_spiral_operator(hierarchy.up[l], spirals[l]) for l in range(hierarchy.num_levels - 1)]
+        self.a = [scipy_to_torch_csr(m) for m in ops]
+        self.at = [scipy_to_torch_csr(m.T) for m in ops]
+
+    def _apply(self, fn, recurse=True):
+        for name in ("a", "at"):
+            setattr(self, name, [fn(m) for m in getattr(self, name)])
+        return super()._apply(fn, recurse) if _accepts_recurse() else super()._apply(fn)
+
+
 def _accepts_recurse() -> bool:
     import inspect
 
@@ -419,9 +438,12 @@ class Denoiser(nn.Module):
                 blocks.append(ConditionedSpiralBlock(cin, cout, sp[l], cond, act))
                 cin = cout
             self.dec.append(blocks)
+        self.up_spiral = None
         if not self.scn:
             out_in = ch[0] if (nl == 1 or dec_n[0] > 0) else up_width(0) + ch[0]
             self.output_conv = SpiralConv(out_in, 3, sp[0])
+            # each decoder level's first conv reads [up-sampled ; skip] without up-sampling
+            self.up_spiral = _UpSpiral(hier, sp) if nl > 1 else None
         with torch.no_grad():
             self.output_conv.weight.mul_(0.1)
             self.output_conv.bias.zero_()
@@ -482,9 +504,20 @@ class Denoiser(nn.Module):
             skips.append(h)
         for blk in self.mid:
             h = blk(h, c)
+        # the first conv of each decoder level reads [U h ; skip] through the sparse operator of
+        # up_spiral_conv (the same sums, ~1.2x faster training; autograd_backward() takes the
+        # reference path: up-sample, concatenate, convolve)
+        fused = _spiral.OWN_BACKWARD and _spiral.FUSED_UP
         for l in range(self.num_levels - 2, -1, -1):
-            h = _cat_channels(self.pooling.pool_up(l, h), skips[l])
-            for blk in self.dec[l]:
+            blocks = list(self.dec[l])
+            if fused:
+                a, at = self.up_spiral.a[l], self.up_spiral.at[l]
+                if not blocks:  # level 0 without a decoder block: the output conv reads them
+                    return self.output_conv.forward_up(h, skips[l], a, at).transpose(0, 1)
+                h = blocks.pop(0).forward_up(h, skips[l], a, at, c)
+            else:
+                h = _cat_channels(self.pooling.pool_up(l, h), skips[l])
+            for blk in blocks:
                 h = blk(h, c)
         return self.output_conv(h).transpose(0, 1)
 

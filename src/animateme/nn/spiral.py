@@ -94,15 +94,33 @@ def _channel_gather_index(cols: torch.Tensor, c: int) -> torch.Tensor:
     return (torch.arange(c, device=cols.device).view(c, 1, 1) * n + cols.unsqueeze(0)).reshape(-1)
 
 
+def _channel_slot_ops(cols: torch.Tensor, o: int, dtype=torch.float32) -> torch.Tensor:
+    """The channel-major transform's slot sum as one sparse product: S [O*N, L*O*N] (CSR), row
+    k*N + v summing rows (l*O + k)*N + cols[l, v] of y^T [L*O*N, B] over the slots l. One CSR
+    product with L non-zeros a row in place of L*O gathers and adds: the 3-channel output conv's
+    forward 1.6x faster (docs/NOTES.md, session 9). (Its transpose as the backward's scatter
+    measured slower than the per-slot index_add into a reused buffer.)"""
+    import scipy.sparse as sp
+
+    c = cols.cpu().numpy()
+    L, n = c.shape
+    k = np.arange(o)[:, None, None]
+    rows = np.broadcast_to(k * n + np.arange(n)[None, None, :], (o, L, n))
+    cidx = (np.arange(L)[None, :, None] * o + k) * n + c[None, :, :]
+    m = sp.csr_matrix((np.ones(o * L * n, dtype=np.float32), (rows.ravel(), cidx.ravel())), shape=(o * n, L * o * n))
+    return scipy_to_torch_csr(m, dtype).to(cols.device)
+
+
 def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: str,
                     identity0: bool = False, keep: list | None = None,
-                    gather_index: torch.Tensor | None = None) -> torch.Tensor:
+                    gather_index: torch.Tensor | None = None, slot_ops: torch.Tensor | None = None) -> torch.Tensor:
     """The spiral conv without bias: x [N, B, C], w [L, C, O], cols [L, N] -> [N, B, O].
 
     ``gather``: gather, then project; ``transform``: project, then gather. ``identity0``: slot 0
     is the vertex itself (cols[0] = 0..N-1), so its gather is skipped. ``keep`` (gather order): a
     list that receives the gathered input, for the backward. ``gather_index``: the channel-major
-    gather's :func:`_channel_gather_index` for these C channels, if the caller keeps one.
+    gather's :func:`_channel_gather_index` for these C channels, if the caller keeps one;
+    ``slot_ops``: the channel-major transform's :func:`_channel_slot_ops` for these O outputs.
 
     Row-major (most convs): a loop over the L spiral slots (not over samples), per slot one row
     gather of whole [B*C] rows and one matmul, accumulated in place -- faster on CPU than
@@ -124,12 +142,17 @@ def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: 
             if keep is not None:
                 keep.append(g)
             return (w.permute(1, 0, 2).reshape(c * L, o).t() @ g).t().reshape(n, b, o)
-        # y^T [L*O, N*B] = W^T x^T, one matmul; then per slot a row gather of [O, N, B]
-        yt = (w.permute(0, 2, 1).reshape(L * o, c) @ x.reshape(n * b, c).t()).view(L, o, n, b)
-        out = yt[0] if identity0 else yt[0].index_select(1, cols[0])
-        for l in range(1, L):
-            out.add_(yt[l].index_select(1, cols[l]))
-        return out.permute(1, 2, 0).contiguous()
+        # y^T [L*O, N*B] = W^T x^T, one matmul; then per slot a row gather of [O, N, B]. Into a
+        # reused buffer: CPU matmuls into a fresh result of this shape ran ~2x slower (session 9)
+        wt, xt = w.permute(0, 2, 1).reshape(L * o, c), x.reshape(n * b, c).t()
+        if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):  # autograd's reference path
+            yt = wt @ xt
+        else:
+            yt = torch.mm(wt, xt, out=_workspace("transform-cm-fwd", (L * o, n * b), x))
+        if slot_ops is None:
+            slot_ops = _channel_slot_ops(cols, o, x.dtype)
+        out = torch.sparse.mm(slot_ops, yt.view(L * o * n, b))  # [O*N, B]: the slots' gather-sum
+        return out.view(o, n, b).permute(1, 2, 0).contiguous()
     out = None
     if mode == "gather":
         x2 = x.reshape(n, b * c)
@@ -161,13 +184,29 @@ def _workspace(kind: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
     a fresh multi-MB allocation per step is first touched page by page (a new [9, 3, 5000, 32]
     zero buffer: 1.3 ms, 0.4 ms reused; session 8). Only for tensors that never leave the backward
     (nothing returned may be a view of one); one per (kind, shape, dtype, device)."""
-    key = (kind, tuple(shape), like.dtype, like.device)
+    # tensors made under torch.inference_mode cannot be written outside it (and the reverse)
+    key = (kind, tuple(shape), like.dtype, like.device, torch.is_inference_mode_enabled())
     buf = _WORKSPACES.get(key)
     if buf is None:
         if len(_WORKSPACES) > 64:  # many shapes (tests, several models): keep memory bounded
             _WORKSPACES.clear()
         buf = _WORKSPACES[key] = like.new_empty(shape)
     return buf
+
+
+#: False: the U-Net's decoder up-samples and concatenates instead of :func:`up_spiral_conv` (the
+#: code before session 9; ``bench_train.py --fused-ab`` times both)
+FUSED_UP = True
+
+@contextlib.contextmanager
+def unfused_up():
+    """Within this block the U-Net's decoder up-samples and concatenates (``FUSED_UP = False``)."""
+    global FUSED_UP
+    old, FUSED_UP = FUSED_UP, False
+    try:
+        yield
+    finally:
+        FUSED_UP = old
 
 
 #: False: training takes autograd's backward of :func:`_spiral_forward` (the reference the
@@ -177,7 +216,9 @@ OWN_BACKWARD = True
 
 @contextlib.contextmanager
 def autograd_backward():
-    """Within this block spiral convs train through autograd's own backward (the reference path)."""
+    """Within this block spiral convs train through autograd's own backward, and the U-Net's decoder
+    reads its up-sampled features through ``pool_up`` + concatenation instead of
+    :func:`up_spiral_conv` (the reference path)."""
     global OWN_BACKWARD
     old, OWN_BACKWARD = OWN_BACKWARD, False
     try:
@@ -214,11 +255,11 @@ class _SpiralConvFn(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, w, bias, cols, mode, identity0, gather_index=None):  # noqa: D401
+    def forward(ctx, x, w, bias, cols, mode, identity0, gather_index=None, slot_ops=None):  # noqa: D401
         ctx.mode, ctx.identity0 = mode, identity0
         ctx.channel_major = _channel_major(mode, x.shape[2], w.shape[2])
         keep = [] if mode == "gather" else None
-        out = _spiral_forward(x, w, cols, mode, identity0, keep, gather_index)
+        out = _spiral_forward(x, w, cols, mode, identity0, keep, gather_index, slot_ops)
         if bias is not None:  # in place: one [N, B, O] allocation less than autograd's `y + bias`
             out.add_(bias)
         ctx.save_for_backward(x, w, cols, *(keep or ()))
@@ -289,7 +330,69 @@ class _SpiralConvFn(torch.autograd.Function):
             if need_w:
                 gin = ctx.saved_tensors[3]
                 gw = torch.stack([_tn(gin[l], go) for l in range(L)])
-        return gx, gw, gb, None, None, None, None
+        return gx, gw, gb, None, None, None, None, None
+
+
+def up_spiral_operator(up, spirals):
+    """The sparse operator A [N, L*Nc] = [S_0 U | S_1 U | ... | S_{L-1} U] of a spiral conv that
+    reads up-sampled features: ``up`` U [N, Nc] (scipy, the hierarchy's up-sampling), ``spirals``
+    [N, L] (the conv's spirals, slot l's row gather S_l). Row v, column block l holds U's row
+    ``spirals[v, l]``: sum_l S_l U (h W_l) = A P with P the coarse-level products stacked slot by
+    slot (:func:`up_spiral_conv`)."""
+    import scipy.sparse as sp
+
+    u = sp.csr_matrix(up)
+    cols = np.asarray(spirals, dtype=np.int64)
+    return sp.hstack([u[cols[:, l]] for l in range(cols.shape[1])], format="csr")
+
+
+def _up_products(h: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """P [L*Nc, B*O]: slot l's block is h W_l for h [Nc, B, Cu], w [L, Cu, O] (one matmul with
+    L*O outputs, then laid out slot-major for the sparse product)."""
+    nc, b, cu = h.shape
+    L, o = w.shape[0], w.shape[2]
+    p = h.reshape(nc * b, cu) @ w.permute(1, 0, 2).reshape(cu, L * o)
+    return p.view(nc, b, L, o).permute(2, 0, 1, 3).reshape(L * nc, b * o)
+
+
+class _UpSpiralFn(torch.autograd.Function):
+    """y = A P(h, w) (:func:`up_spiral_conv`) with its backward: dP = A^T dy, then dh = dP W^T and
+    dW = h^T dP at the coarse level, each one matmul."""
+
+    @staticmethod
+    def forward(ctx, h, w, a, at):  # noqa: D401
+        ctx.at = at
+        ctx.save_for_backward(h, w)
+        return torch.sparse.mm(a, _up_products(h, w)).view(a.shape[0], h.shape[1], w.shape[2])
+
+    @staticmethod
+    def backward(ctx, gy):
+        h, w = ctx.saved_tensors
+        nc, b, cu = h.shape
+        L, o = w.shape[0], w.shape[2]
+        gp = torch.sparse.mm(ctx.at, gy.reshape(gy.shape[0], b * o).contiguous())  # [L*Nc, B*O]
+        gp = gp.view(L, nc, b, o).permute(1, 2, 0, 3).reshape(nc * b, L * o)
+        gh = gw = None
+        if ctx.needs_input_grad[0]:
+            gh = (gp @ w.permute(1, 0, 2).reshape(cu, L * o).t()).view(nc, b, cu)
+        if ctx.needs_input_grad[1]:
+            gw = _tn(h.reshape(nc * b, cu), gp).view(cu, L, o).transpose(0, 1)
+        return gh, gw, None, None
+
+
+def up_spiral_conv(h: torch.Tensor, w: torch.Tensor, a: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+    """The spiral conv (no bias) of up-sampled coarse features, without up-sampling them: h [Nc, B, Cu]
+    (vertex-major, the coarser level), w [L, Cu, O] (the conv's weights for these channels), ``a`` /
+    ``at`` the CSR tensors of :func:`up_spiral_operator` and its transpose -> [N, B, O].
+
+    Equals ``SpiralConv`` of ``sparse_pool(U, U^T, h)``: sum_l S_l (U h) W_l = sum_l (S_l U)(h W_l),
+    so the products run at the coarse level (4x fewer rows, one matmul of L*O outputs) and the
+    up-sampling and the spiral gather are one sparse product. The U-Net's decoder convs read
+    [up-sampled ; skip] this way (the skip's share through the ordinary conv): no up-sampled copy,
+    no channel concatenation (docs/NOTES.md, session 9)."""
+    if torch.is_grad_enabled() and (h.requires_grad or w.requires_grad):
+        return _UpSpiralFn.apply(h, w, a, at)
+    return torch.sparse.mm(a, _up_products(h, w)).view(a.shape[0], h.shape[1], w.shape[2])
 
 
 class SpiralConv(nn.Module):
@@ -316,6 +419,7 @@ class SpiralConv(nn.Module):
         # slot 0 is the vertex itself in every spiral this project builds: its gather is a copy
         self.identity0 = bool(torch.equal(idx[:, 0], torch.arange(idx.shape[0])))
         self._gather_index = {}  # (channels, device) -> _channel_gather_index, built on first use
+        self._slot_ops = {}  # (outputs, dtype, device) -> _channel_slot_ops, built on first use
         self.weight = nn.Parameter(torch.empty(self.length * self.in_ch, self.out_ch))
         self.bias = nn.Parameter(torch.zeros(self.out_ch)) if bias else None
         if mode == "auto":
@@ -347,6 +451,19 @@ class SpiralConv(nn.Module):
         mode = "transform" if self.out_ch <= 1.5 * c else "gather"
         return self._conv(x, w, self.bias if bias else None, mode)
 
+    def forward_up(self, h: torch.Tensor, skip: torch.Tensor, a: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+        """The conv of [U h ; skip] (channels: the up-sampled coarse features first) without forming
+        it: h [Nc, B, Cu] at the coarser level, skip [N, B, in_ch - Cu], ``a`` / ``at`` this conv's
+        :func:`up_spiral_operator` (of U and its spirals) as CSR tensors -> [N, B, out_ch]. The same
+        sums as ``forward(cat([pool_up(h), skip]))`` in another order."""
+        cu = h.shape[2]
+        if cu + skip.shape[2] != self.in_ch:
+            raise ValueError(f"forward_up: expected {self.in_ch} channels in all, found {cu} + {skip.shape[2]}")
+        w = self.weight.view(self.length, self.in_ch, self.out_ch)
+        y = up_spiral_conv(h, w[:, :cu], a, at)
+        ys = self.forward_channels(skip, cu, bias=True)
+        return y + ys if torch.is_grad_enabled() else y.add_(ys)
+
     def _conv(self, x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None, mode: str) -> torch.Tensor:
         gidx = None
         if mode == "gather" and _channel_major(mode, x.shape[2], w.shape[2]):
@@ -354,10 +471,16 @@ class SpiralConv(nn.Module):
             gidx = self._gather_index.get(key)
             if gidx is None:
                 gidx = self._gather_index[key] = _channel_gather_index(self.indices, x.shape[2])
+        ops = None
+        if mode == "transform" and _channel_major(mode, x.shape[2], w.shape[2]):
+            key = (w.shape[2], x.dtype, self.indices.device)
+            ops = self._slot_ops.get(key)
+            if ops is None:
+                ops = self._slot_ops[key] = _channel_slot_ops(self.indices, w.shape[2], x.dtype)
         if OWN_BACKWARD and torch.is_grad_enabled() and (x.requires_grad or w.requires_grad
                                                           or (bias is not None and bias.requires_grad)):
-            return _SpiralConvFn.apply(x, w, bias, self.indices, mode, self.identity0, gidx)
-        y = _spiral_forward(x, w, self.indices, mode, self.identity0, gather_index=gidx)
+            return _SpiralConvFn.apply(x, w, bias, self.indices, mode, self.identity0, gidx, ops)
+        y = _spiral_forward(x, w, self.indices, mode, self.identity0, gather_index=gidx, slot_ops=ops)
         return y if bias is None else y.add_(bias)  # (a fresh tensor: in place saves an allocation)
 
     def extra_repr(self) -> str:
@@ -382,7 +505,14 @@ class ConditionedSpiralBlock(nn.Module):
         self.act = _activation(act) if activation else nn.Identity()
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        h = self.conv(x)
+        return self._condition(self.conv(x), c)
+
+    def forward_up(self, h: torch.Tensor, skip: torch.Tensor, a: torch.Tensor, at: torch.Tensor,
+                   c: torch.Tensor) -> torch.Tensor:
+        """The block on [U h ; skip] without forming it (:meth:`SpiralConv.forward_up`)."""
+        return self._condition(self.conv.forward_up(h, skip, a, at), c)
+
+    def _condition(self, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         g = torch.sigmoid(self.gate(c))  # [B, O]
         bb = self.hyper_bias(c)  # [B, O]
         return self.act(torch.addcmul(bb, h, g))
@@ -399,4 +529,5 @@ def _activation(name: str) -> nn.Module:
     raise ValueError(f"activation: expected silu|elu|lrelu, found {name!r}")
 
 
-__all__ = ["SpiralConv", "ConditionedSpiralBlock", "sparse_pool", "scipy_to_torch_csr"]
+__all__ = ["SpiralConv", "ConditionedSpiralBlock", "sparse_pool", "scipy_to_torch_csr", "up_spiral_conv",
+           "up_spiral_operator"]
