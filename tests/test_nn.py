@@ -56,9 +56,10 @@ def test_spiral_conv_matches_reference_and_grads(template, cin, cout, mode, own_
 @pytest.mark.parametrize("own_first", [True, False])
 def test_spiral_conv_of_upsampled_features_without_upsampling_them(template, cu, cs, cout, own_first):
     """SpiralConv.forward_up(h, skip) (the coarse products and one sparse product with the
-    [S_0 U | ... | S_{L-1} U] operator) equals the conv of [pool_up(h) ; skip], forward and every
-    gradient (h, skip, weight, bias), with and without autograd; and the operator is that matrix."""
-    from animateme.nn.spiral import up_spiral_operator
+    [S_0 U | ... | S_{L-1} U] operator; for a 3-channel output both parts channel-major in one
+    product) equals the conv of [pool_up(h) ; skip], forward and every gradient (h, skip, weight,
+    bias), with and without autograd; and the operator is that matrix."""
+    from animateme.nn.spiral import UpSampling, up_spiral_operator
 
     u = template.up[0]
     idx = torch.as_tensor(template.spirals[0])
@@ -70,14 +71,17 @@ def test_spiral_conv_of_upsampled_features_without_upsampling_them(template, cu,
     L = idx.shape[1]
     expect = np.concatenate([dense_u[idx[:, l].numpy()] for l in range(L)], axis=1)
     assert op.shape == (n, L * nc) and np.allclose(op.toarray(), expect)
-    a, at = scipy_to_torch_csr(op).double(), scipy_to_torch_csr(op.T).double()
+    up = UpSampling(u, idx.numpy())
+    up.apply(lambda m: m.double())
     pu, put = scipy_to_torch_csr(u).double(), scipy_to_torch_csr(u.T).double()
     conv = SpiralConv(cu + cs, cout, idx).double()
     with torch.no_grad():
         conv.bias.normal_()
     h = torch.randn(nc, 3, cu, dtype=torch.float64, requires_grad=True)
     skip = torch.randn(n, 3, cs, dtype=torch.float64, requires_grad=True)
-    y = conv.forward_up(h, skip, a, at)
+    y = conv.forward_up(h, skip, up)
+    # a 3-channel output sums both parts' slots channel-major in one sparse product
+    assert (type(y.grad_fn).__name__ == "_UpSpiralCMFnBackward") == (cout <= 4)
     ref = conv(torch.cat([sparse_pool(pu, put, h), skip], dim=2))
     torch.testing.assert_close(y, ref, rtol=1e-12, atol=1e-12)
     gy = torch.randn_like(y)
@@ -85,9 +89,9 @@ def test_spiral_conv_of_upsampled_features_without_upsampling_them(template, cu,
     for g, r in zip(torch.autograd.grad(y, params, gy), torch.autograd.grad(ref, params, gy)):
         torch.testing.assert_close(g, r, rtol=1e-12, atol=1e-12)
     with torch.no_grad():
-        torch.testing.assert_close(conv.forward_up(h, skip, a, at), ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(conv.forward_up(h, skip, up), ref, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="channels"):
-        conv.forward_up(h, skip[:, :, :1], a, at)
+        conv.forward_up(h, skip[:, :, :1], up)
 
 
 def test_output_conv_forward_in_and_out_of_inference_mode(template):

@@ -17,8 +17,7 @@ import torch
 from torch import nn
 
 from . import spiral as _spiral
-from .spiral import (ConditionedSpiralBlock, SpiralConv, _activation, scipy_to_torch_csr, sparse_pool,
-                     up_spiral_operator)
+from .spiral import ConditionedSpiralBlock, SpiralConv, UpSampling, _activation, scipy_to_torch_csr, sparse_pool
 
 
 # --------------------------------------------------------------------------------------------
@@ -275,19 +274,17 @@ class _Pooling(nn.Module):
 
 
 class _UpSpiral(nn.Module):
-    """Per decoder level l the CSR operator A_l = [S_0 U_l | ... ] of :func:`up_spiral_operator`
-    (and its transpose) for level l's spirals: the decoder's first conv reads [U_l h ; skip]
-    through it without up-sampling h. Constant, built from the hierarchy; moves with .to()."""
+    """Per decoder level l an :class:`~animateme.nn.spiral.UpSampling` of U_l and level l's spirals:
+    the decoder's first conv reads [U_l h ; skip] through its sparse operators without up-sampling
+    h. Constant, built from the hierarchy; moves with .to()."""
 
     def __init__(self, hierarchy: Hierarchy, spirals: Sequence):
         super().__init__()
-        ops = [up_spiral_operator(hierarchy.up[l], spirals[l]) for l in range(hierarchy.num_levels - 1)]
-        self.a = [scipy_to_torch_csr(m) for m in ops]
-        self.at = [scipy_to_torch_csr(m.T) for m in ops]
+        self.levels = [UpSampling(hierarchy.up[l], spirals[l]) for l in range(hierarchy.num_levels - 1)]
 
     def _apply(self, fn, recurse=True):
-        for name in ("a", "at"):
-            setattr(self, name, [fn(m) for m in getattr(self, name)])
+        for lv in self.levels:
+            lv.apply(fn)
         return super()._apply(fn, recurse) if _accepts_recurse() else super()._apply(fn)
 
 
@@ -511,10 +508,10 @@ class Denoiser(nn.Module):
         for l in range(self.num_levels - 2, -1, -1):
             blocks = list(self.dec[l])
             if fused:
-                a, at = self.up_spiral.a[l], self.up_spiral.at[l]
+                up = self.up_spiral.levels[l]
                 if not blocks:  # level 0 without a decoder block: the output conv reads them
-                    return self.output_conv.forward_up(h, skips[l], a, at).transpose(0, 1)
-                h = blocks.pop(0).forward_up(h, skips[l], a, at, c)
+                    return self.output_conv.forward_up(h, skips[l], up).transpose(0, 1)
+                h = blocks.pop(0).forward_up(h, skips[l], up, c)
             else:
                 h = _cat_channels(self.pooling.pool_up(l, h), skips[l])
             for blk in blocks:

@@ -395,6 +395,116 @@ def up_spiral_conv(h: torch.Tensor, w: torch.Tensor, a: torch.Tensor, at: torch.
     return torch.sparse.mm(a, _up_products(h, w)).view(a.shape[0], h.shape[1], w.shape[2])
 
 
+def _up_channel_major_operator(up, cols: np.ndarray, o: int):
+    """The channel-major output conv's whole slot sum over [U h ; skip] as one sparse operator
+    [O*N, L*O*(Nc + N)] (scipy CSR): row k*N + v sums, over the slots l, column (l*O + k)*Nc + j of
+    the coarse products (weight U[cols[l, v], j]) and column L*O*Nc + (l*O + k)*N + cols[l, v] of
+    the skip's products (the layout of :func:`_spiral_forward`'s channel-major transform)."""
+    import scipy.sparse as sp
+
+    u = sp.csr_matrix(up)
+    n, nc = u.shape
+    L = cols.shape[1]
+    rows, cidx, vals = [], [], []
+    for l in range(L):
+        ul = u[cols[:, l]].tocoo()
+        for k in range(o):
+            rows += [k * n + ul.row, k * n + np.arange(n)]
+            cidx += [(l * o + k) * nc + ul.col, L * o * nc + (l * o + k) * n + cols[:, l]]
+            vals += [ul.data.astype(np.float32), np.ones(n, dtype=np.float32)]
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cidx))),
+                         shape=(o * n, L * o * (nc + n)))
+
+
+class UpSampling:
+    """One level's up-sampling U [N, Nc] (scipy) with the sparse operators the decoder's fused
+    convs read [U h ; skip] through (:meth:`SpiralConv.forward_up`): ``a`` / ``at`` =
+    :func:`up_spiral_operator` of U and ``spirals`` and its transpose (CSR tensors), and, built on
+    first use per output width, the channel-major output conv's
+    :func:`_up_channel_major_operator` (and the transpose of its coarse block, for the backward).
+    ``apply(fn)`` maps the tensors (device / dtype moves)."""
+
+    def __init__(self, up, spirals):
+        import scipy.sparse as sp
+
+        self.u = sp.csr_matrix(up)
+        self.spirals = np.asarray(spirals, dtype=np.int64)
+        op = up_spiral_operator(self.u, self.spirals)
+        self.a, self.at = scipy_to_torch_csr(op), scipy_to_torch_csr(op.T)
+        self._cm: dict = {}
+
+    def channel_major(self, o: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (o, like.dtype, like.device)
+        ops = self._cm.get(key)
+        if ops is None:
+            m = _up_channel_major_operator(self.u, self.spirals, o)
+            nc = self.u.shape[1]
+            coarse_t = m[:, :self.spirals.shape[1] * o * nc].T
+            ops = self._cm[key] = (scipy_to_torch_csr(m, like.dtype).to(like.device),
+                                   scipy_to_torch_csr(coarse_t, like.dtype).to(like.device))
+        return ops
+
+    def apply(self, fn) -> None:
+        self.a, self.at = fn(self.a), fn(self.at)
+        self._cm.clear()
+
+
+def _up_cm_forward(h, s, w, bias, acm) -> torch.Tensor:
+    """The channel-major output conv of [U h ; s]: both parts' products y^T = W^T x^T into one reused
+    buffer [L*O*(Nc + N), B], one CSR product with ``acm`` -> [N, B, O] (+ bias)."""
+    nc, b, cu = h.shape
+    n, cs = s.shape[0], s.shape[2]
+    L, o = w.shape[0], w.shape[2]
+    y = _workspace("up-cm-fwd", (L * o * (nc + n), b), s)
+    torch.mm(w[:, :cu].permute(0, 2, 1).reshape(L * o, cu), h.reshape(nc * b, cu).t(),
+             out=y[:L * o * nc].view(L * o, nc * b))
+    torch.mm(w[:, cu:].permute(0, 2, 1).reshape(L * o, cs), s.reshape(n * b, cs).t(),
+             out=y[L * o * nc:].view(L * o, n * b))
+    out = torch.sparse.mm(acm, y).view(o, n, b).permute(1, 2, 0).contiguous()
+    return out if bias is None else out.add_(bias)
+
+
+class _UpSpiralCMFn(torch.autograd.Function):
+    """:func:`_up_cm_forward` with its backward: the output gradient channel-major [O, N, B]; the
+    coarse part's adjoint one CSR product (the operator's coarse block, transposed), the skip's the
+    per-slot index_add into a reused buffer (as the channel-major transform's); then dx and dW one
+    matmul each per part."""
+
+    @staticmethod
+    def forward(ctx, h, s, w, bias, acm, aup_t, cols, identity0):  # noqa: D401
+        ctx.aup_t, ctx.identity0 = aup_t, identity0
+        ctx.save_for_backward(h, s, w, cols)
+        return _up_cm_forward(h, s, w, bias, acm)
+
+    @staticmethod
+    def backward(ctx, gy):
+        h, s, w, cols = ctx.saved_tensors
+        nc, b, cu = h.shape
+        n, cs = s.shape[0], s.shape[2]
+        L, o = w.shape[0], w.shape[2]
+        gyt = gy.permute(2, 0, 1).contiguous()  # [O, N, B]
+        gb = gyt.view(o, -1).sum(1) if ctx.needs_input_grad[3] else None
+        gmu = torch.sparse.mm(ctx.aup_t, gyt.view(o * n, b)).view(L * o, nc * b)  # row l*O + k
+        g = _workspace("transform-cm", (L, o, n, b), gy)
+        for l in range(L):
+            if l == 0 and ctx.identity0:
+                g[0].copy_(gyt)
+                continue
+            g[l].zero_()
+            for k in range(o):
+                g[l, k].index_add_(0, cols[l], gyt[k])
+        gms = g.view(L * o, n * b)
+        wu = w[:, :cu].permute(1, 0, 2).reshape(cu, L * o)
+        ws = w[:, cu:].permute(1, 0, 2).reshape(cs, L * o)
+        gh = (gmu.t() @ wu.t()).view(nc, b, cu) if ctx.needs_input_grad[0] else None
+        gs = (gms.t() @ ws.t()).view(n, b, cs) if ctx.needs_input_grad[1] else None
+        gw = None
+        if ctx.needs_input_grad[2]:
+            gw = torch.cat([_nn(gmu, h.reshape(nc * b, cu)).view(L, o, cu).transpose(1, 2),
+                            _nn(gms, s.reshape(n * b, cs)).view(L, o, cs).transpose(1, 2)], dim=1)
+        return gh, gs, gw, gb, None, None, None, None
+
+
 class SpiralConv(nn.Module):
     """Spiral convolution (SpiralNet++): ``y[v] = W · concat(x[s_v,0], ..., x[s_v,L-1]) + b``.
 
@@ -451,16 +561,23 @@ class SpiralConv(nn.Module):
         mode = "transform" if self.out_ch <= 1.5 * c else "gather"
         return self._conv(x, w, self.bias if bias else None, mode)
 
-    def forward_up(self, h: torch.Tensor, skip: torch.Tensor, a: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+    def forward_up(self, h: torch.Tensor, skip: torch.Tensor, up: UpSampling) -> torch.Tensor:
         """The conv of [U h ; skip] (channels: the up-sampled coarse features first) without forming
-        it: h [Nc, B, Cu] at the coarser level, skip [N, B, in_ch - Cu], ``a`` / ``at`` this conv's
-        :func:`up_spiral_operator` (of U and its spirals) as CSR tensors -> [N, B, out_ch]. The same
-        sums as ``forward(cat([pool_up(h), skip]))`` in another order."""
-        cu = h.shape[2]
-        if cu + skip.shape[2] != self.in_ch:
-            raise ValueError(f"forward_up: expected {self.in_ch} channels in all, found {cu} + {skip.shape[2]}")
+        it: h [Nc, B, Cu] at the coarser level, skip [N, B, in_ch - Cu], ``up`` the level's
+        :class:`UpSampling` (U and these spirals) -> [N, B, out_ch]. The same sums as
+        ``forward(cat([pool_up(h), skip]))`` in another order: :func:`up_spiral_conv` for the
+        coarse channels plus the skip's conv; a channel-major conv (the 3-channel output conv)
+        sums both parts' slots in one sparse product instead (:class:`_UpSpiralCMFn`)."""
+        cu, cs = h.shape[2], skip.shape[2]
+        if cu + cs != self.in_ch:
+            raise ValueError(f"forward_up: expected {self.in_ch} channels in all, found {cu} + {cs}")
         w = self.weight.view(self.length, self.in_ch, self.out_ch)
-        y = up_spiral_conv(h, w[:, :cu], a, at)
+        if _channel_major("transform", cs, self.out_ch) and self.out_ch <= 1.5 * cs:
+            acm, aup_t = up.channel_major(self.out_ch, skip)
+            if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (h, skip, w, self.bias)):
+                return _UpSpiralCMFn.apply(h, skip, w, self.bias, acm, aup_t, self.indices, self.identity0)
+            return _up_cm_forward(h, skip, w, self.bias, acm)
+        y = up_spiral_conv(h, w[:, :cu], up.a, up.at)
         ys = self.forward_channels(skip, cu, bias=True)
         return y + ys if torch.is_grad_enabled() else y.add_(ys)
 
@@ -507,10 +624,9 @@ class ConditionedSpiralBlock(nn.Module):
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         return self._condition(self.conv(x), c)
 
-    def forward_up(self, h: torch.Tensor, skip: torch.Tensor, a: torch.Tensor, at: torch.Tensor,
-                   c: torch.Tensor) -> torch.Tensor:
+    def forward_up(self, h: torch.Tensor, skip: torch.Tensor, up: UpSampling, c: torch.Tensor) -> torch.Tensor:
         """The block on [U h ; skip] without forming it (:meth:`SpiralConv.forward_up`)."""
-        return self._condition(self.conv.forward_up(h, skip, a, at), c)
+        return self._condition(self.conv.forward_up(h, skip, up), c)
 
     def _condition(self, h: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         g = torch.sigmoid(self.gate(c))  # [B, O]
@@ -530,4 +646,4 @@ def _activation(name: str) -> nn.Module:
 
 
 __all__ = ["SpiralConv", "ConditionedSpiralBlock", "sparse_pool", "scipy_to_torch_csr", "up_spiral_conv",
-           "up_spiral_operator"]
+           "up_spiral_operator", "UpSampling"]
