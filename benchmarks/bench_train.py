@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     from animateme.diffusion.schedule import DiffusionSchedule
     from animateme.diffusion.schedule import ScheduleConfig
     from animateme.nn import DenoiserConfig, build_denoiser, count_parameters
-    from animateme.optim import EMA
+    from animateme.optim import EMA, fused_adam
     from animateme.train import optimisation_step
     from animateme.utils import resolve_device
 
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     torch.manual_seed(0)
     model = build_denoiser(tpl, cfg, schedule).to(dev)
     ema = EMA(model, 0.999)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    opt = fused_adam(model.parameters(), lr=1e-3)  # as the trainer's
     alpha_bar = schedule.alpha_bar.to(dev, torch.float32)
     B, N = args.batch, tpl.level_sizes[0]
     g = torch.Generator().manual_seed(0)
@@ -110,14 +110,18 @@ def main(argv=None) -> int:
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     t0, c0 = time.perf_counter(), time.process_time()
+    times = []
     for i in range(args.steps):
+        t1 = time.perf_counter()
         step(i)
-    sync()
-    dt = (time.perf_counter() - t0) / args.steps
+        sync()
+        times.append(time.perf_counter() - t1)
+    dt_mean = (time.perf_counter() - t0) / args.steps
     dc = (time.process_time() - c0) / args.steps
+    dt = sorted(times)[len(times) // 2]  # the median: one slow step (another process) moves it least
     fps = B / dt
-    print(f"train step: {dt * 1e3:.1f} ms wall  ->  {fps:.1f} frames/s  (target {TARGET_FPS:.0f}: "
-          f"ratio {fps / TARGET_FPS:.2f}x)")
+    print(f"train step: {dt * 1e3:.1f} ms wall (median of {args.steps}; mean {dt_mean * 1e3:.1f} ms = "
+          f"{B / dt_mean:.1f} frames/s)  ->  {fps:.1f} frames/s  (target {TARGET_FPS:.0f}: ratio {fps / TARGET_FPS:.2f}x)")
     print(f"  CPU time per step {dc * 1e3:.1f} ms over {torch.get_num_threads()} threads; load average "
           f"{os.getloadavg()[0]:.2f} (other processes slow the wall-clock number down)")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -160,13 +164,13 @@ def compare_steps(args, model, opt, ema, step, sync, B, batch, tpl, schedule) ->
 
     from animateme.nn import build_denoiser
     from animateme.nn.spiral import autograd_backward, unfused_up
-    from animateme.optim import EMA
+    from animateme.optim import EMA, fused_adam
     from animateme.train import optimisation_step
 
     x, t, noise, s, nu, alpha_bar = batch
     model2 = build_denoiser(tpl, model.config, schedule).to(x.device)  # (sparse CSR buffers: no deepcopy)
     model2.load_state_dict(model.state_dict())
-    opt2 = torch.optim.Adam(model2.parameters(), lr=1e-3)
+    opt2 = fused_adam(model2.parameters(), lr=1e-3)
     opt2.load_state_dict(opt.state_dict())
     ema2 = EMA(model2, 0.999)
     other = "compiled" if args.compile else "unfused-up" if args.fused_ab else "autograd-backward"

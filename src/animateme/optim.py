@@ -6,7 +6,7 @@ import math
 
 import torch
 
-__all__ = ["warmup_lr", "ema_decay", "ema_update_", "EMA"]
+__all__ = ["warmup_lr", "ema_decay", "ema_update_", "EMA", "fused_adam"]
 
 
 def warmup_lr(step: int, total: int, warmup: int, lr: float, lr_final: float, schedule: str = "cosine") -> float:
@@ -22,6 +22,19 @@ def warmup_lr(step: int, total: int, warmup: int, lr: float, lr_final: float, sc
     if schedule == "cosine":
         return lr_final + 0.5 * (lr - lr_final) * (1 + math.cos(math.pi * frac))
     return lr * (lr_final / lr) ** frac
+
+
+def fused_adam(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
+    """``torch.optim.Adam`` with ``fused=True`` (one kernel over all parameters) where torch has it
+    for the parameters' device, else the default implementation. On the CPU the default runs a
+    Python loop of ~10 ops per parameter: 3.1 ms a step for the default denoiser's 53 tensors
+    against 0.6 ms fused (docs/NOTES.md, session 9). The update is the same formula (float
+    rounding may differ). A checkpoint keeps its optimiser's kind: an older run resumes unfused."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, ValueError):  # a device / dtype without the fused kernel
+        return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
 
 
 def ema_decay(step: int, decay: float) -> float:

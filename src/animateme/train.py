@@ -34,7 +34,7 @@ from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, check
 from .diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from .errors import AnimateMeError
 from .nn.denoiser import DenoiserConfig, Hierarchy, build_denoiser, count_parameters
-from .optim import EMA, warmup_lr  # noqa: F401  (EMA: also importable from here)
+from .optim import EMA, fused_adam, warmup_lr  # noqa: F401  (EMA: also importable from here)
 from .training import InterruptGuard, MetricsLog, TrainingInterrupted, rng_state, set_rng_state
 from .utils import resolve_device
 
@@ -621,7 +621,7 @@ class GeometryTrainer:
         random.seed(cfg.seed)
         self.model = model = build_denoiser(data.template, cfg.model, self.schedule).to(device)
         self.ema = EMA(model, cfg.ema_decay)
-        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.opt = fused_adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + 7919 * di.rank + 17)
         self.step_count = 0
         self.elapsed0 = 0.0

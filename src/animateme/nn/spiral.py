@@ -194,6 +194,23 @@ def _workspace(kind: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
     return buf
 
 
+def _scatter_channel_major(gyt: torch.Tensor, cols: torch.Tensor, identity0: bool) -> torch.Tensor:
+    """The channel-major transform's adjoint: gyt [O, N, B] scattered by every slot's spiral
+    (S_l^T) into a reused buffer [L*O, N*B], row l*O + k (slot 0 copied when it is the vertex
+    itself). Per slot and channel an index_add: as one CSR product it measured no faster."""
+    o, n, b = gyt.shape
+    L = cols.shape[0]
+    g = _workspace("transform-cm", (L, o, n, b), gyt)
+    for l in range(L):
+        if l == 0 and identity0:
+            g[0].copy_(gyt)
+            continue
+        g[l].zero_()
+        for k in range(o):
+            g[l, k].index_add_(0, cols[l], gyt[k])
+    return g.view(L * o, n * b)
+
+
 #: False: the U-Net's decoder up-samples and concatenates instead of :func:`up_spiral_conv` (the
 #: code before session 9; ``bench_train.py --fused-ab`` times both)
 FUSED_UP = True
@@ -276,15 +293,7 @@ class _SpiralConvFn(torch.autograd.Function):
         gb = gy.view(-1, o).sum(0) if need_b else None
         if ctx.mode == "transform" and ctx.channel_major:
             gyt = gy.permute(2, 0, 1).contiguous()  # [O, N, B]
-            g = _workspace("transform-cm", (L, o, n, b), gy)
-            for l in range(L):
-                if l == 0 and ctx.identity0:
-                    g[0].copy_(gyt)
-                    continue
-                g[l].zero_()
-                for j in range(o):
-                    g[l, j].index_add_(0, cols[l], gyt[j])
-            gm = g.view(L * o, n * b)  # row l*O + j
+            gm = _scatter_channel_major(gyt, cols, ctx.identity0)  # row l*O + j
             if need_x:
                 wt = w.permute(1, 0, 2).reshape(c, L * o)  # [C, L*O], column l*O + j
                 gx = (gm.t() @ wt.t()).view(n, b, c)
@@ -485,15 +494,7 @@ class _UpSpiralCMFn(torch.autograd.Function):
         gyt = gy.permute(2, 0, 1).contiguous()  # [O, N, B]
         gb = gyt.view(o, -1).sum(1) if ctx.needs_input_grad[3] else None
         gmu = torch.sparse.mm(ctx.aup_t, gyt.view(o * n, b)).view(L * o, nc * b)  # row l*O + k
-        g = _workspace("transform-cm", (L, o, n, b), gy)
-        for l in range(L):
-            if l == 0 and ctx.identity0:
-                g[0].copy_(gyt)
-                continue
-            g[l].zero_()
-            for k in range(o):
-                g[l, k].index_add_(0, cols[l], gyt[k])
-        gms = g.view(L * o, n * b)
+        gms = _scatter_channel_major(gyt, cols, ctx.identity0)
         wu = w[:, :cu].permute(1, 0, 2).reshape(cu, L * o)
         ws = w[:, cu:].permute(1, 0, 2).reshape(cs, L * o)
         gh = (gmu.t() @ wu.t()).view(nc, b, cu) if ctx.needs_input_grad[0] else None
