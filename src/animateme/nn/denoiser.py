@@ -537,7 +537,7 @@ class Denoiser(nn.Module):
             feats = [x_vm]
             if self.config.neutral_input:
                 feats.append(nvm if nvm is not None else x_vm.new_zeros(n, b, 3))
-            h = self.input_conv(torch.cat(feats, dim=2) if len(feats) > 1 else x_vm.contiguous())
+            h = self.input_conv(torch.cat(feats, dim=2) if len(feats) > 1 else x_vm)
             if self.index_embedding is not None:
                 h = h + self.index_conv(self.index_embedding[:, None, :])
         h = self.act0(torch.addcmul(self.input_hbias(c), h, torch.sigmoid(self.input_gate(c))))

@@ -469,7 +469,8 @@ def _up_cm_forward(h, s, w, bias, acm) -> torch.Tensor:
              out=y[:L * o * nc].view(L * o, nc * b))
     torch.mm(w[:, cu:].permute(0, 2, 1).reshape(L * o, cs), s.reshape(n * b, cs).t(),
              out=y[L * o * nc:].view(L * o, n * b))
-    out = torch.sparse.mm(acm, y).view(o, n, b).permute(1, 2, 0).contiguous()
+    # laid out [B, N, O] (returned as its [N, B, O] view): the network's output is batch-major
+    out = torch.sparse.mm(acm, y).view(o, n, b).permute(2, 1, 0).contiguous().transpose(0, 1)
     return out if bias is None else out.add_(bias)
 
 
@@ -580,7 +581,7 @@ class SpiralConv(nn.Module):
             return _up_cm_forward(h, skip, w, self.bias, acm)
         y = up_spiral_conv(h, w[:, :cu], up.a, up.at)
         ys = self.forward_channels(skip, cu, bias=True)
-        return y + ys if torch.is_grad_enabled() else y.add_(ys)
+        return y + ys if torch.is_grad_enabled() else y.add_(ys)  # (a custom Function's output is a view)
 
     def _conv(self, x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None, mode: str) -> torch.Tensor:
         gidx = None
