@@ -252,9 +252,9 @@ TRAIN_PRESETS = {
     "paper": dict(normalisation="face",
                   model=dict(architecture="scn", identity_encoder=False, neutral_input=False,
                              time_embedding="learned", time_dim=128)),
-    # the decoder narrowed before each up-sampling, the two coarsest levels wider: 1.26x the
-    # default's training throughput, held-out eps-MSE +2.3% [-0.8, +5.4] at equal steps
-    # (docs/NOTES.md, session 8)
+    # the decoder narrowed before each up-sampling, the two coarsest levels wider: 1.13x the
+    # default's training throughput (1.26x before session 9), held-out eps-MSE +2.3% [-0.8, +5.4]
+    # at equal steps (docs/NOTES.md, session 8)
     "fast": dict(model=dict(decoder_width="next", channels=(8, 16, 32, 96, 192))),
 }
 

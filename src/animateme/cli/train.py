@@ -29,7 +29,7 @@ def register(app: typer.Typer) -> None:
         preset: Optional[str] = typer.Option(
             None, "--preset", help="paper: the paper's network (--architecture scn, no identity inputs, a learned "
                                    "128-d timestep embedding) and face-scale deformations; sample it with "
-                                   "`generate --preset paper`. fast: a narrower decoder (1.26x the training "
+                                   "`generate --preset paper`. fast: a narrower decoder (1.13x the training "
                                    "throughput, ~2% higher held-out loss at equal steps). --config and flags "
                                    "override either."),
         architecture: Optional[str] = typer.Option(

@@ -114,7 +114,8 @@ class DenoiserConfig:
         arrive at twice it); "next" -- the last block of each decoder level (and of the
         bottleneck) narrows to the next finer level's width before up-sampling, so every decoder
         level reads 2x its width. ``train --preset fast`` is "next" with channels 8/16/32/96/192
-        (wider at the two coarsest, cheap levels): 1.26x the training throughput, held-out eps-MSE
+        (wider at the two coarsest, cheap levels): 1.13x the training throughput (1.26x before the
+        decoder read its up-sampled features through up_spiral_conv, session 9), held-out eps-MSE
         +2.3% [-0.8, +5.4] at 2,000 steps over six seeds (docs/NOTES.md, session 8). Configs
         saved without the field are "same".
     time_embedding: "luo" ([beta_t, sin beta_t, cos beta_t], Luo & Hu 2021), "sinusoidal"
