@@ -72,6 +72,7 @@ def test_checkpoint_contents_weights_only_and_roundtrip(dataset, tmp_path):
         assert key in d, key
     assert not [k for k in d if k.startswith("graph/")]  # the hierarchy is stored once, in template/
     assert d["step"] == 12 and d["format"] == "animateme-checkpoint"
+    assert d["optimizer"]["param_groups"][0]["fused"] is True  # the trainer's Adam is the fused kernel
     lm = load_model(ck)
     assert lm.template is not None and lm.template.topology_hash == dataset.template.topology_hash
     assert lm.classes == dataset.classes and lm.step == 12

@@ -57,3 +57,41 @@ def test_metrics_log_resume_drops_rows_after_the_step_of_one_stage(tmp_path):
     assert log.resume(1) == 0.1 and rows() == [("1", "ae")]          # no stage: every row's step
     with pytest.raises(ValueError, match="stage column"):
         MetricsLog(tmp_path / "m.csv", header).resume(1, stage="ae")
+
+
+def test_fused_adam_is_fused_on_the_cpu_and_steps_as_torchs_adam(monkeypatch):
+    """optim.fused_adam: torch's fused Adam kernel on the CPU (one call for all tensors), the same
+    updates as the default Adam to float rounding over several steps with weight decay; where the
+    fused kernel is refused it falls back to the default implementation."""
+    from animateme.optim import fused_adam
+
+    g = torch.Generator().manual_seed(0)
+    init = [torch.randn(7, 5, generator=g), torch.randn(5, generator=g)]
+    grads = [[torch.randn_like(p) for p in init] for _ in range(4)]
+
+    def run(make):
+        ps = [p.clone().requires_grad_() for p in init]
+        opt = make(ps)
+        for gs in grads:
+            for p, gr in zip(ps, gs):
+                p.grad = gr.clone()
+            opt.step()
+        return opt, [p.detach() for p in ps]
+
+    fused, a = run(lambda ps: fused_adam(ps, lr=1e-2, weight_decay=0.1))
+    plain, b = run(lambda ps: torch.optim.Adam(ps, lr=1e-2, weight_decay=0.1))
+    assert fused.defaults["fused"] is True and not plain.defaults.get("fused")
+    for x, y in zip(a, b):
+        assert not torch.equal(x, init[0] if x.dim() == 2 else init[1])  # it stepped
+        torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-7)
+
+    real = torch.optim.Adam
+
+    def refuses_fused(params, **kw):
+        if kw.get("fused"):
+            raise RuntimeError("`fused=True` requires all the params to be floating point Tensors of supported devices")
+        return real(params, **kw)
+
+    monkeypatch.setattr(torch.optim, "Adam", refuses_fused)
+    fallback = fused_adam([init[0].clone().requires_grad_()], lr=1e-3)
+    assert isinstance(fallback, real) and not fallback.defaults.get("fused")
