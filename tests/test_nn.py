@@ -491,3 +491,44 @@ def test_decoder_width_next_narrows_before_upsampling_and_old_configs_stay_same(
                                                   decoder_width="next"), DiffusionSchedule())
     assert [[(b.conv.in_ch, b.conv.out_ch) for b in blocks] for blocks in nob.dec] == [[], [(24, 4)]]
     assert DenoiserConfig().decoder_width == "same"
+
+
+def test_passes_in_two_threads_at_once_match_one_thread(template):
+    """The spiral convs' reused scratch buffers are per thread: two threads running the network's
+    forward (the output conv's buffered product and slot sum) and backward at the same time get
+    exactly what each gets alone."""
+    import threading
+
+    from animateme.diffusion.schedule import DiffusionSchedule
+    from animateme.nn import build_denoiser
+
+    torch.manual_seed(0)
+    m = build_denoiser(template, DenoiserConfig(channels=(8, 16, 16), signal_dim=4), DiffusionSchedule())
+    n = template.vertices.shape[0]
+    g = torch.Generator().manual_seed(1)
+    inputs = [(torch.randn(6, n, 3, generator=g), torch.randint(0, 1000, (6,), generator=g),
+               torch.rand(6, 4, generator=g)) for _ in range(2)]
+
+    def run(i):
+        x, t, s = inputs[i]
+        y = m(x, t, s)
+        (gw,) = torch.autograd.grad(y.square().sum(), [m.output_conv.weight])
+        with torch.no_grad():
+            return y.detach(), gw, m(x, t, s)
+
+    alone = [run(0), run(1)]
+    out = [None, None]
+
+    def worker(i):
+        for _ in range(20):
+            out[i] = run(i)
+            if not all(torch.equal(a, b) for a, b in zip(out[i], alone[i])):
+                return
+
+    ths = [threading.Thread(target=worker, args=(i,)) for i in range(2)]
+    for th in ths:
+        th.start()
+    for th in ths:
+        th.join()
+    for i in range(2):
+        assert all(torch.equal(a, b) for a, b in zip(out[i], alone[i])), i

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 
 import numpy as np
 import torch
@@ -176,21 +177,25 @@ def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: 
     return out.view(n, b, o)
 
 
-_WORKSPACES: dict = {}
+_WORKSPACES = threading.local()  # per thread: two threads running passes must not share buffers
 
 
 def _workspace(kind: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
-    """A scratch tensor (uninitialised) for one backward's temporaries, kept across training steps:
-    a fresh multi-MB allocation per step is first touched page by page (a new [9, 3, 5000, 32]
-    zero buffer: 1.3 ms, 0.4 ms reused; session 8). Only for tensors that never leave the backward
-    (nothing returned may be a view of one); one per (kind, shape, dtype, device)."""
+    """A scratch tensor (uninitialised) for one pass's temporaries, kept across calls: a fresh
+    multi-MB allocation per step is first touched page by page (a new [9, 3, 5000, 32] zero
+    buffer: 1.3 ms, 0.4 ms reused; session 8). Only for tensors that never leave the function that
+    fills them (nothing returned or saved for backward may be a view of one); one per (kind,
+    shape, dtype, device, inference mode) and thread."""
+    bufs = getattr(_WORKSPACES, "bufs", None)
+    if bufs is None:
+        bufs = _WORKSPACES.bufs = {}
     # tensors made under torch.inference_mode cannot be written outside it (and the reverse)
     key = (kind, tuple(shape), like.dtype, like.device, torch.is_inference_mode_enabled())
-    buf = _WORKSPACES.get(key)
+    buf = bufs.get(key)
     if buf is None:
-        if len(_WORKSPACES) > 64:  # many shapes (tests, several models): keep memory bounded
-            _WORKSPACES.clear()
-        buf = _WORKSPACES[key] = like.new_empty(shape)
+        if len(bufs) > 64:  # many shapes (tests, several models): keep memory bounded
+            bufs.clear()
+        buf = bufs[key] = like.new_empty(shape)
     return buf
 
 
