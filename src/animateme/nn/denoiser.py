@@ -503,8 +503,8 @@ class Denoiser(nn.Module):
         for blk in self.mid:
             h = blk(h, c)
         # the first conv of each decoder level reads [U h ; skip] through the sparse operator of
-        # up_spiral_conv (the same sums, ~1.2x faster training; autograd_backward() takes the
-        # reference path: up-sample, concatenate, convolve)
+        # up_spiral_conv (the same sums in another order, ~1.25x faster training);
+        # autograd_backward() takes the reference path: up-sample, concatenate, convolve
         fused = _spiral.OWN_BACKWARD and _spiral.FUSED_UP
         for l in range(self.num_levels - 2, -1, -1):
             blocks = list(self.dec[l])
