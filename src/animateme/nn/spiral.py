@@ -82,6 +82,12 @@ def _nn(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.bmm(a.view(m, ch, k // ch).transpose(0, 1), b.view(ch, k // ch, -1)).sum(0)
 
 
+def _auto_mode(c: int, o: int) -> str:
+    """The cheaper evaluation order for ``c`` inputs and ``o`` outputs: "transform" (project, then
+    gather) unless the outputs are over 1.5x the inputs."""
+    return "transform" if o <= 1.5 * c else "gather"
+
+
 def _channel_major(mode: str, c: int, o: int) -> bool:
     """Whether a conv with ``c`` inputs and ``o`` outputs runs channel-major (its narrow side --
     outputs in transform order, inputs in gather order -- has at most ``CHANNEL_MAJOR_MAX``)."""
@@ -95,21 +101,25 @@ def _channel_gather_index(cols: torch.Tensor, c: int) -> torch.Tensor:
     return (torch.arange(c, device=cols.device).view(c, 1, 1) * n + cols.unsqueeze(0)).reshape(-1)
 
 
-def _channel_slot_ops(cols: torch.Tensor, o: int, dtype=torch.float32) -> torch.Tensor:
-    """The channel-major transform's slot sum as one sparse product: S [O*N, L*O*N] (CSR), row
-    k*N + v summing rows (l*O + k)*N + cols[l, v] of y^T [L*O*N, B] over the slots l. One CSR
-    product with L non-zeros a row in place of L*O gathers and adds: the 3-channel output conv's
-    forward 1.6x faster (docs/NOTES.md, session 9). (Its transpose as the backward's scatter
-    measured slower than the per-slot index_add into a reused buffer.)"""
+def _channel_slot_matrix(cols: np.ndarray, o: int):
+    """The channel-major transform's slot sum as a scipy CSR matrix S [O*N, L*O*N]: row k*N + v sums
+    rows (l*O + k)*N + cols[l, v] of y^T [L*O*N, B] over the slots l (``cols`` [L, N])."""
     import scipy.sparse as sp
 
-    c = cols.cpu().numpy()
-    L, n = c.shape
+    L, n = cols.shape
     k = np.arange(o)[:, None, None]
     rows = np.broadcast_to(k * n + np.arange(n)[None, None, :], (o, L, n))
-    cidx = (np.arange(L)[None, :, None] * o + k) * n + c[None, :, :]
-    m = sp.csr_matrix((np.ones(o * L * n, dtype=np.float32), (rows.ravel(), cidx.ravel())), shape=(o * n, L * o * n))
-    return scipy_to_torch_csr(m, dtype).to(cols.device)
+    cidx = (np.arange(L)[None, :, None] * o + k) * n + cols[None, :, :]
+    return sp.csr_matrix((np.ones(o * L * n, dtype=np.float32), (rows.ravel(), cidx.ravel())),
+                         shape=(o * n, L * o * n))
+
+
+def _channel_slot_ops(cols: torch.Tensor, o: int, dtype=torch.float32) -> torch.Tensor:
+    """:func:`_channel_slot_matrix` as a CSR tensor on ``cols``' device. One CSR product with L
+    non-zeros a row in place of L*O gathers and adds: the 3-channel output conv's forward 1.6x
+    faster (docs/NOTES.md, session 9). (Its transpose as the backward's scatter measured slower
+    than the per-slot index_add into a reused buffer.)"""
+    return scipy_to_torch_csr(_channel_slot_matrix(cols.cpu().numpy(), o), dtype).to(cols.device)
 
 
 def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: str,
@@ -143,8 +153,8 @@ def _spiral_forward(x: torch.Tensor, w: torch.Tensor, cols: torch.Tensor, mode: 
             if keep is not None:
                 keep.append(g)
             return (w.permute(1, 0, 2).reshape(c * L, o).t() @ g).t().reshape(n, b, o)
-        # y^T [L*O, N*B] = W^T x^T, one matmul; then per slot a row gather of [O, N, B]. Into a
-        # reused buffer: CPU matmuls into a fresh result of this shape ran ~2x slower (session 9)
+        # y^T [L*O, N*B] = W^T x^T, one matmul (into a reused buffer: CPU matmuls into a fresh
+        # result of this shape ran ~2x slower, session 9); then the slots' sum, one CSR product
         wt, xt = w.permute(0, 2, 1).reshape(L * o, c), x.reshape(n * b, c).t()
         if torch.is_grad_enabled() and (x.requires_grad or w.requires_grad):  # autograd's reference path
             yt = wt @ xt
@@ -409,25 +419,27 @@ def up_spiral_conv(h: torch.Tensor, w: torch.Tensor, a: torch.Tensor, at: torch.
     return torch.sparse.mm(a, _up_products(h, w)).view(a.shape[0], h.shape[1], w.shape[2])
 
 
-def _up_channel_major_operator(up, cols: np.ndarray, o: int):
+def _up_channel_major_operator(up, spirals: np.ndarray, o: int):
     """The channel-major output conv's whole slot sum over [U h ; skip] as one sparse operator
     [O*N, L*O*(Nc + N)] (scipy CSR): row k*N + v sums, over the slots l, column (l*O + k)*Nc + j of
-    the coarse products (weight U[cols[l, v], j]) and column L*O*Nc + (l*O + k)*N + cols[l, v] of
-    the skip's products (the layout of :func:`_spiral_forward`'s channel-major transform)."""
+    the coarse products (weight U[spirals[v, l], j]) and, after them, the skip's products as
+    :func:`_channel_slot_matrix` sums them (the layout of :func:`_spiral_forward`'s channel-major
+    transform). ``spirals`` [N, L]."""
     import scipy.sparse as sp
 
     u = sp.csr_matrix(up)
     n, nc = u.shape
-    L = cols.shape[1]
+    L = spirals.shape[1]
     rows, cidx, vals = [], [], []
     for l in range(L):
-        ul = u[cols[:, l]].tocoo()
+        ul = u[spirals[:, l]].tocoo()
         for k in range(o):
-            rows += [k * n + ul.row, k * n + np.arange(n)]
-            cidx += [(l * o + k) * nc + ul.col, L * o * nc + (l * o + k) * n + cols[:, l]]
-            vals += [ul.data.astype(np.float32), np.ones(n, dtype=np.float32)]
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cidx))),
-                         shape=(o * n, L * o * (nc + n)))
+            rows.append(k * n + ul.row)
+            cidx.append((l * o + k) * nc + ul.col)
+            vals.append(ul.data.astype(np.float32))
+    coarse = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cidx))),
+                           shape=(o * n, L * o * nc))
+    return sp.hstack([coarse, _channel_slot_matrix(spirals.T, o)], format="csr")
 
 
 class UpSampling:
@@ -540,7 +552,7 @@ class SpiralConv(nn.Module):
         self.weight = nn.Parameter(torch.empty(self.length * self.in_ch, self.out_ch))
         self.bias = nn.Parameter(torch.zeros(self.out_ch)) if bias else None
         if mode == "auto":
-            mode = "transform" if self.out_ch <= 1.5 * self.in_ch else "gather"
+            mode = _auto_mode(self.in_ch, self.out_ch)
         if mode not in ("gather", "transform"):
             raise ValueError(f"SpiralConv mode: expected gather|transform|auto, found {mode!r}")
         self.mode = mode
@@ -565,8 +577,7 @@ class SpiralConv(nn.Module):
         can be computed once and reused. The evaluation order is picked for these channels."""
         c = x.shape[2]
         w = self.weight.view(self.length, self.in_ch, self.out_ch)[:, start:start + c]
-        mode = "transform" if self.out_ch <= 1.5 * c else "gather"
-        return self._conv(x, w, self.bias if bias else None, mode)
+        return self._conv(x, w, self.bias if bias else None, _auto_mode(c, self.out_ch))
 
     def forward_up(self, h: torch.Tensor, skip: torch.Tensor, up: UpSampling) -> torch.Tensor:
         """The conv of [U h ; skip] (channels: the up-sampled coarse features first) without forming
@@ -579,7 +590,7 @@ class SpiralConv(nn.Module):
         if cu + cs != self.in_ch:
             raise ValueError(f"forward_up: expected {self.in_ch} channels in all, found {cu} + {cs}")
         w = self.weight.view(self.length, self.in_ch, self.out_ch)
-        if _channel_major("transform", cs, self.out_ch) and self.out_ch <= 1.5 * cs:
+        if _auto_mode(cs, self.out_ch) == "transform" and _channel_major("transform", cs, self.out_ch):
             acm, aup_t = up.channel_major(self.out_ch, skip)
             if torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (h, skip, w, self.bias)):
                 return _UpSpiralCMFn.apply(h, skip, w, self.bias, acm, aup_t, self.indices, self.identity0)
