@@ -21,7 +21,8 @@ with a bootstrap 95% interval over animations; ratios to mean interpolation are 
 animations, the interval from the same resamples).
 
     python benchmarks/bench_generalisation.py --data data/prepared.npz --ckpt runs/x/checkpoint.pt \\
-        [--samples 4] [--sampler ddim --steps 25 | --sampler dpm++2m-sde --steps 10] [--max-items 36] [--json out.json]
+        [--samples 4] [--sampler ddim --steps 25 | --sampler dpm++2m-sde --steps 10] [--max-items 36] \\
+        [--no-anchor] [--json out.json]
 """
 from __future__ import annotations
 
@@ -85,7 +86,8 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
     return np.asarray([a for a in tr if int(ds.subject[a]) in subj], dtype=np.int64)
 
 
-def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, scaling, sampler="ddim") -> dict:
+def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, scaling, sampler="ddim",
+                   anchor=True) -> dict:
     """Every row for ``items``; on a training animation the class mean leaves that animation out
     (leave-one-out), so mean interpolation is not scored on its own input."""
     own = ds.expression_signal(scaling)
@@ -105,7 +107,7 @@ def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, sca
         rows["gt_spread"].append(spec_mm(mean, gt))
         gt_apex = float(np.linalg.norm(gt[-1], axis=-1).mean())
         neu = ds.neutral[a]
-        kw = dict(sampler=sampler, steps=steps, seed=seed + a, branch_step=None)
+        kw = dict(sampler=sampler, steps=steps, seed=seed + a, branch_step=None, anchor=anchor)
         x = sample_deformations(model, neu, tm_signal[lab], samples=samples, **kw)
         rows["tm_t1"].append(float(np.mean([spec_mm(s, gt) for s in x])))
         rows["tm_mean"].append(spec_mm(x.mean(0), gt))
@@ -152,6 +154,8 @@ def main(argv=None) -> int:
                     help="ddim (the external evaluation's, with --steps 25) or any of animateme's samplers, "
                          "e.g. dpm++2m-sde (generate's default, with --steps 10); t_s = T")
     ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--no-anchor", action="store_true",
+                    help="the raw sampler output, without the neutral anchor (the sessions 4-9 numbers)")
     ap.add_argument("--max-items", type=int, default=None, help="at most this many animations per split")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
@@ -170,13 +174,14 @@ def main(argv=None) -> int:
     print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
     n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
     splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj)}
-    result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T"}
+    result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T",
+              "anchor": not args.no_anchor}
     for name, items in splits.items():
         if args.max_items:
             step = max(1, len(items) // args.max_items)
             items = items[::step][: args.max_items]
         rows = evaluate_items(model, ds, items, means, tm, args.samples, args.steps, args.seed, scaling,
-                              args.sampler)
+                              args.sampler, anchor=not args.no_anchor)
         result[name] = {"summary": summarise(rows), "rows": rows}
         s = result[name]["summary"]
         print(f"\n{name} ({s['n']} animations; mm, bootstrap 95% interval; ratio to mean interpolation, paired)")

@@ -260,10 +260,13 @@ def test_ours_adapter_passes_the_protocol_inputs(data, clf, monkeypatch, tmp_pat
         assert e[0] == v[0] == data.classes[data.label[a]]
         assert e[1] == 1.0 and v[1] == pytest.approx(float(data.extremeness[a]))
         assert np.array_equal(e[2], data.progression[a]) and e[3] == 3 and e[4] == 5 + a
-        assert e[5] == "ddim" and e[6] == {"steps": 7, "temperature": 1.0} and v[5] == "dpm++2m-sde"
+        assert e[5] == "ddim" and e[6] == {"steps": 7, "temperature": 1.0, "anchor": True} and v[5] == "dpm++2m-sde"
     rows = {r["key"]: r for r in res["rows"]}
     assert rows["ours-varying"]["intensity"] == "varying" and rows["ours-extreme"]["sampler"] == "ddim (7 steps), t_s = T"
     assert rows["ours-extreme"]["animations"] == 3 * test.size
+    calls.clear()  # the neutral anchor can be turned off (evaluate --no-anchor)
+    run_evaluation(data, [ours_method("fake.pt", "ours-extreme", data.classes, anchor=False)], clf, samples=1, seed=5)
+    assert len(calls) == test.size and all(c[6]["anchor"] is False for c in calls)
 
 
 def test_ours_end_to_end_with_a_tiny_checkpoint(data, clf, tmp_path):
@@ -292,7 +295,8 @@ def test_ours_end_to_end_with_a_tiny_checkpoint(data, clf, tmp_path):
     assert t0["animations"] == 3 and t0["samples_per_item"] == 1 and t0["diversity_mm"] == 0.0
     assert t0["specificity_of_sample_mean_mm"]["mean"] == pytest.approx(t0["specificity_mm"]["mean"], rel=1e-6)
     assert "Ours-Varying (τ = 0)" in (tmp_path / "rep" / "report.md").read_text()
-    assert res["config"]["extra_temperatures"] == [0.0]
+    assert "- Ours rows: neutral anchor on" in (tmp_path / "rep" / "report.md").read_text()
+    assert res["config"]["extra_temperatures"] == [0.0] and res["config"]["anchor"] is True
 
 
 def test_cli_user_errors_are_one_line(tmp_path, capsys):

@@ -110,10 +110,14 @@ def test_default_branch_step_is_T_every_frame_from_the_shared_noise(trained):
 
 def test_consistent_sampler_identical_conditions_identical_frames(trained):
     ds, _, model = trained
-    # intensity 0: every frame gets the same (zero) expression signal
+    # intensity 0: every frame gets the same (zero) expression signal (the raw output: anchored,
+    # every frame would be exactly the neutral)
     T = model.schedule.num_steps  # 50
     res = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, branch_step=T // 5,
-                   sampler="consistent")
+                   sampler="consistent", anchor=False)
+    anchored = generate(_neutral(ds), "bareteeth", 0.0, frames=4, checkpoint=model, branch_step=T // 5,
+                        sampler="consistent")
+    assert np.abs(anchored.deformations).max() <= 1e-4 * np.abs(res.deformations).max()
     d = res.deformations[0]
     scale = np.abs(d).max() + 1e-9
     for k in range(1, 4):
@@ -214,7 +218,8 @@ def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sam
     sig = np.zeros((4, len(m.classes)), np.float32)
     sig[:, 0] = np.linspace(0, 1, 4)
     kw = dict(samples=2, seed=3, sampler=sampler, branch_step=m.schedule.num_steps // 2,
-              steps=None if sampler == "consistent" else 6)  # consistent: the full 50-step chain
+              steps=None if sampler == "consistent" else 6,  # consistent: the full 50-step chain
+              anchor=False)  # the passes themselves (the anchor's subtraction would cancel most of them)
     a = sample_deformations(m, neu.astype(np.float32), sig, **kw)
     b = sample_deformations(GeometryPipeline(Plain(m.model), m.schedule, m.normalisation),
                             neu.astype(np.float32), sig, **kw)

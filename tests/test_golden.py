@@ -45,15 +45,17 @@ def _geometry(tmp: Path) -> dict:
     lm = load_model(ckpt)
     neu = ds.neutral[int(ds.test_indices[0])]
     out = {}
+    # anchor=False: the sampler's raw output, as recorded (the neutral anchor, session 10, is an
+    # exact subtraction on top of it, tested in test_pipelines.py)
     r = generate(neu, "cheeks_in=0.7,eyebrow=0.3", 0.8, frames=5, samples=2, seed=3, sampler="ddim", steps=6,
-                 checkpoint=lm, progression="ease-in-out")
+                 checkpoint=lm, progression="ease-in-out", anchor=False)
     out["geo_ddim"] = r.deformations
     out["geo_ddim_signal"] = r.signal
     r = generate(neu, "bareteeth", 0.9, frames=4, samples=1, seed=1, sampler="consistent", branch_step=20,
-                 checkpoint=lm)
+                 checkpoint=lm, anchor=False)
     out["geo_consistent"] = r.deformations
     r = generate(neu, timeline="0:neutral, 2:cheeks_in=1, 4:bareteeth=0.5+eyebrow=0.5", intensity=0.9,
-                 sampler="dpm++2m", steps=5, checkpoint=lm, seed=2, temperature=0.5)
+                 sampler="dpm++2m", steps=5, checkpoint=lm, seed=2, temperature=0.5, anchor=False)
     out["geo_timeline"] = r.deformations
     out["geo_timeline_signal"] = r.signal
     out["lm_signal"] = np.asarray(lm.signal("eyebrow", [0.0, 0.5, 1.0], 0.7))
@@ -75,10 +77,11 @@ def _texture(tmp: Path, tpl, layout) -> dict:
     model = tiny_texture_model(layout, classes=("eyebrow", "mouth_open"), size=32, seed=0, num_steps=50)
     neutral_tex = neutral_texture(tpl.vertices, tpl.faces, skin=2, size=32, layout=layout)
     sig = (np.linspace(0, 1, 3)[:, None] * np.array([[0.2, 0.9]])).astype(np.float32)
-    out["tex_ddim"] = sample_textures(model, neutral_tex, sig, seed=4, sampler="ddim", steps=4, branch_step=40)
+    out["tex_ddim"] = sample_textures(model, neutral_tex, sig, seed=4, sampler="ddim", steps=4, branch_step=40,
+                                      anchor=False)  # the raw output, as recorded (anchor: test_texture_generate)
     anim = np.stack([tpl.vertices, open_mouth(tpl, 0.006), open_mouth(tpl, 0.012)])[None].astype(np.float32)
     res = generate_textured(anim, tpl.faces, neutral_tex, checkpoint=model, expression="mouth_open", intensity=0.8,
-                            seed=1, sampler="consistent", branch_step=30)
+                            seed=1, sampler="consistent", branch_step=30, anchor=False)
     out["tex_consistent"] = res.textures
     out["tex_consistent_signal"] = res.signal
     # training: the autoencoder's and the denoiser's loops (LR schedules, EMA)
@@ -135,7 +138,7 @@ def _evaluation(tmp: Path) -> dict:
     res = evaluate(data, tmp / "rep", ckpt=ckpt, methods="ours-extreme,ours-varying,lstm,mean", samples=2,
                    sampler="ddim", steps=3, classifier_config=ClassifierConfig(pca_dim=8, hidden=16, fc_hidden=16,
                                                                                steps=30, seed=0),
-                   train_baselines=True, baseline_steps=15, max_items=4, training_gap=False)
+                   train_baselines=True, baseline_steps=15, max_items=4, training_gap=False, anchor=False)
     keys = ("accuracy", "specificity_mm", "specificity_best_of_samples_mm", "specificity_of_sample_mean_mm",
             "per_frame_mm", "diversity_mm", "acceleration_mm", "fd")
     out = {}

@@ -54,13 +54,70 @@ def test_geometry_pipeline_from_a_checkpoint_samples_what_generate_and_the_hand_
     with torch.no_grad():
         x = sample(lambda x, t, c: lm.eps(x, t, c["signal"], c["neutral"]), cond, tuple(nn_.shape),
                    schedule=lm.schedule, seed=3, sampler="ddim", steps=5, branch_step=40)
-    np.testing.assert_allclose(d, lm.denormalise(x).numpy(), rtol=1e-4, atol=1e-7)
+    raw = lm.denormalise(x).numpy()
+    np.testing.assert_allclose(pipe(neu, r.signal, samples=2, seed=3, settings=settings.replace(anchor=False)),
+                               raw, rtol=1e-4, atol=1e-7)
+    # the neutral anchor: the signal starts at the neutral, so each take's frame 0 is subtracted
+    np.testing.assert_allclose(d, raw - raw[:, :1], rtol=1e-4, atol=1e-7)
     # the samples depend on the seed and on the schedule the pipeline holds
     assert not np.allclose(pipe(neu, r.signal, samples=2, seed=4, settings=settings), d)
     from animateme.diffusion.schedule import DiffusionSchedule
 
     other = GeometryPipeline(pipe.model, DiffusionSchedule(num_steps=40, beta_end=0.03), pipe.normalisation)
     assert not np.allclose(other(neu, r.signal, samples=2, seed=3, settings=settings), d)
+
+
+@pytest.mark.parametrize("sampler,steps,branch", [("ddim", 5, None), ("dpm++2m-sde", 4, None),
+                                                   ("consistent", None, 12), ("unipc", 4, 20)])
+def test_the_neutral_anchor_subtracts_each_takes_own_neutral_output(trained, sampler, steps, branch):
+    ds, ckpt = trained
+    pipe = GeometryPipeline.from_checkpoint(ckpt)
+    neu = ds.neutral[int(ds.test_indices[0])]
+    st = SamplingSettings(sampler, steps=steps, branch_step=branch)
+    prog = np.array([0.0, 0.3, 0.7, 1.0], np.float32)
+    sig = (prog[:, None] * np.array([[0.0, 0.8, 0.3]])).astype(np.float32)   # starts at the neutral
+    raw = pipe(neu, sig, samples=3, seed=5, settings=st.replace(anchor=False))
+    d = pipe(neu, sig, samples=3, seed=5, settings=st)
+    assert float(np.abs(raw[:, 0]).max()) > 1e-5          # the raw take does not start at the neutral
+    assert np.array_equal(d[:, 0], np.zeros_like(d[:, 0]))  # the anchored one does, exactly
+    np.testing.assert_allclose(d, raw - raw[:, :1], rtol=1e-5, atol=1e-8)
+    # a signal that does not start at the neutral: one extra neutral frame, sampled with the same
+    # noise (appended last), is the anchor; the K frames are the raw ones of that longer signal
+    sig2 = (np.array([0.5, 0.7, 1.0], np.float32)[:, None] * np.array([[0.0, 0.8, 0.3]])).astype(np.float32)
+    d2 = pipe(neu, sig2, samples=2, seed=6, settings=st)
+    ext = np.concatenate([sig2, np.zeros((1, 3), np.float32)])
+    raw2 = pipe(neu, ext, samples=2, seed=6, settings=st.replace(anchor=False))
+    assert d2.shape == (2, 3, ds.num_vertices, 3)
+    np.testing.assert_allclose(d2, raw2[:, :-1] - raw2[:, -1:], rtol=1e-5, atol=1e-8)
+    assert float(np.abs(d2[:, 0]).max()) > 0   # frame 0 is not the neutral here, so not zeroed
+    # one neutral per sample and per-sample signals: each take anchored on its own
+    many = pipe(np.stack([neu, neu]), np.stack([sig, sig]), samples=2, seed=5, settings=st)
+    np.testing.assert_allclose(many, d[:2], rtol=1e-5, atol=1e-8)
+
+
+def test_the_independent_sampler_is_not_anchored(trained):
+    ds, ckpt = trained
+    pipe = GeometryPipeline.from_checkpoint(ckpt)
+    sig = (np.linspace(0, 1, 3, dtype=np.float32)[:, None] * np.array([[0.0, 0.8, 0.3]])).astype(np.float32)
+    st = SamplingSettings("independent")
+    assert not st.anchored and st.anchor and SamplingSettings("ddim").anchored
+    a = pipe(ds.neutral[0], sig, seed=1, settings=st)
+    np.testing.assert_array_equal(a, pipe(ds.neutral[0], sig, seed=1, settings=st.replace(anchor=False)))
+    assert float(np.abs(a[:, 0]).max()) > 1e-5   # its frames' noises differ, so frame 0 is no anchor
+
+
+def test_the_shipped_model_starts_at_the_neutral_only_when_anchored():
+    """The shipped model's raw frame 0 is a visible offset (about 0.25 mm on the varied default's
+    held-out faces); the anchor removes it from every frame of the take."""
+    from animateme.generation import generate
+
+    a = generate(None, "high_smile", 1.0, frames=6, samples=2, seed=0, sampler="ddim", steps=6)
+    r = generate(None, "high_smile", 1.0, frames=6, samples=2, seed=0, sampler="ddim", steps=6, anchor=False)
+    off = np.linalg.norm(r.deformations[:, 0], axis=-1).mean() * 1e3
+    assert off > 0.05, off                                    # mm
+    assert np.array_equal(a.animations[:, 0], np.repeat(a.neutral[None], 2, 0))
+    np.testing.assert_allclose(a.deformations, r.deformations - r.deformations[:, :1], atol=1e-7)
+    assert a.metadata["anchor"] is True and r.metadata["anchor"] is False
 
 
 def test_geometry_pipeline_checks_settings_against_its_schedule(trained):
@@ -102,3 +159,39 @@ def test_texture_pipeline_from_a_checkpoint_samples_what_sample_textures_does(tm
     res = generate_textured(anim, tpl.faces, nt, checkpoint=model, signal=sig, seed=2, sampler="ddim", steps=4)
     np.testing.assert_array_equal(res.textures, a)             # generate_textured composes it
     assert res.metadata["branch_step"] == 40                   # 0.8 T of its own 50-step schedule
+
+
+def test_the_texture_anchor_returns_the_neutral_texture_plus_each_frames_change(tmp_path, layout, tpl):
+    """Anchored texture frames = the given neutral texture + (decoded frame - decoded neutral frame
+    of the same take), in float before rounding: frame 0 is the neutral texture itself."""
+    from _texture_fixtures import tiny_texture_model
+
+    from animateme.texture.autoencoder import images_to_tensor, tensor_to_images
+    from animateme.texture.synth import neutral_texture
+
+    model = tiny_texture_model(layout, num_steps=50)
+    pipe = TexturePipeline.from_model(model)
+    nt = neutral_texture(tpl.vertices, tpl.faces, skin=1, size=model.size, layout=layout)
+    sig = (np.linspace(0, 1, 3)[:, None] * np.array([[0.2, 0.9]])).astype(np.float32)
+    st = SamplingSettings("ddim", steps=4)
+    a = pipe(nt, sig, seed=2, settings=st, samples=2)
+    raw, lat = pipe(nt, sig, seed=2, settings=st.replace(anchor=False), samples=2, return_latents=True)
+    assert np.array_equal(a[:, 0], np.repeat(nt[None], 2, 0))
+    assert np.abs(raw[:, 0].astype(int) - nt).max() > 0          # the raw frame 0 is not the neutral
+    with torch.inference_mode():
+        x = model.autoencoder.decode(lat.reshape(-1, *lat.shape[2:]).to(pipe.device)).float().reshape(2, 3, 3, *nt.shape[:2])
+        want = tensor_to_images((x - x[:, :1] + images_to_tensor(nt)[:, None]).reshape(6, 3, *nt.shape[:2]))
+    d = np.abs(a.reshape(want.shape).astype(int) - want)
+    assert d.max() <= 1 and (d > 0).mean() < 1e-3                # float rounding of the decoder only
+    # a signal that does not start at the neutral gets one extra neutral frame as its anchor
+    sig2 = sig[1:]
+    b = pipe(nt, sig2, seed=2, settings=st)
+    _, lat2 = pipe(nt, np.concatenate([sig2, np.zeros_like(sig2[:1])]), seed=2, settings=st.replace(anchor=False),
+                   return_latents=True)
+    with torch.inference_mode():
+        x = model.autoencoder.decode(lat2[0].to(pipe.device)).float()
+        want = tensor_to_images(x[:-1] - x[-1:] + images_to_tensor(nt))
+    assert b.shape == (1, 2, model.size, model.size, 3)
+    assert np.abs(b[0].astype(int) - want).max() <= 1
+    np.testing.assert_array_equal(pipe(nt, sig, seed=2, settings=SamplingSettings("independent")),
+                                  pipe(nt, sig, seed=2, settings=SamplingSettings("independent", anchor=False)))

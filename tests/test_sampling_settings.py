@@ -22,9 +22,11 @@ def test_checks_and_resolution():
     assert SamplingSettings("dpm++2m").network_steps(1000) == 20   # the sampler's default
     kw = s.for_schedule(50).sample_kwargs()
     assert kw == {"sampler": "ddim", "steps": 10, "branch_step": 50, "eta": 0.5, "temperature": 1.0}
+    assert s.anchor and s.anchored and not s.replace(anchor=False).anchored   # the pipeline's, not in kw
     for kwargs, flag in (({"sampler": "nope"}, "sampler"), ({"steps": 0}, "steps"), ({"eta": 1.5}, "eta"),
                          ({"temperature": 2.5}, "temperature"), ({"branch_step": -1}, "branch-step"),
-                         ({"branch_step": 2.5}, "branch-step")):
+                         ({"branch_step": 2.5}, "branch-step"), ({"anchor": "yes"}, "anchor"),
+                         ({"anchor": 1}, "anchor")):
         with pytest.raises(AnimateMeError, match=flag):
             SamplingSettings(**kwargs)
     with pytest.raises(AnimateMeError, match="branch-step: expected 0..50, found 51"):

@@ -315,7 +315,7 @@ def test_evaluation_report_texture_section(tmp_path):
     assert fmt_num(tx["autoencoder_ceiling"]["psnr_db"]["mean"]) in ceil
     per = next(line for line in md.splitlines() if line.startswith("| Texture LDM | ") and line.count("|") == 7)
     assert [c.strip() for c in per.strip("|").split("|")][1:] == [fmt_num(v, 1) for v in tx["psnr_per_frame_db"]]
-    assert re.search(r"Sampler: ddim-3 with consistent noise", md)
+    assert re.search(r"Sampler: ddim-3 with consistent noise \(t_s = \d+, neutral anchor on\)", md) and tx["anchor"] is True
 
 
 # ----------------------------------------------------------------------------- the shipped model

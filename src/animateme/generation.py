@@ -245,19 +245,20 @@ def write_template(out: str | os.PathLike, *, builtin: int | None = None, checkp
 def sample_deformations(model, neutral: np.ndarray, signal: np.ndarray, *, samples: int = 1, seed: int = 0,
                         sampler: str = "consistent", steps: int | None = None,
                         branch_step: int | None = DEFAULT_BRANCH_STEP, eta: float = 0.0, temperature: float = 1.0,
-                        sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None,
+                        anchor: bool = True, sample_ids=None, max_batch: int = 256, stats: SamplerStats | None = None,
                         progress=None, settings: SamplingSettings | None = None) -> np.ndarray:
     """Batched sampling: deformations float32 [S, K, N, 3] metres.
 
     ``neutral`` is [N, 3] (shared) or [S, N, 3] (one per sample); ``signal`` is [K, M] (shared) or
     [S, K, M]. Sample s uses noise key ``sample_ids[s]`` (default s) of ``seed``. ``progress``:
     the sampler's ``progress(network calls done, total)`` callback. ``settings``: a
-    :class:`SamplingSettings` instead of sampler / steps / branch_step / eta / temperature.
+    :class:`SamplingSettings` instead of sampler / steps / branch_step / eta / temperature / anchor
+    (the neutral anchor, see :class:`~animateme.pipelines.GeometryPipeline`).
     ``model``: a LoadedModel, a :class:`~animateme.pipelines.GeometryPipeline` or a checkpoint
     path; this is ``GeometryPipeline(...)(neutral, signal, ...)``.
     """
     if settings is None:
-        settings = SamplingSettings(sampler, steps, branch_step, eta, temperature)
+        settings = SamplingSettings(sampler, steps, branch_step, eta, temperature, anchor)
     return as_pipeline(model)(neutral, signal, samples=samples, seed=seed, settings=settings,
                               sample_ids=sample_ids, max_batch=max_batch, stats=stats, progress=progress)
 
@@ -285,8 +286,8 @@ def check_fps(fps, flag: str = "fps") -> float:
 def generate(neutral=None, expression: str | Mapping[str, float] | None = None, intensity: float = 1.0, *,
              frames: int | None = None, progression="linear", timeline=None, samples: int = 1, seed: int = 0,
              sampler: str = DEFAULT_SAMPLER, steps: int | None = None, branch_step: int | None = DEFAULT_BRANCH_STEP,
-             eta: float = 0.0, temperature: float = 1.0, checkpoint=None, subject: str | None = None, data=None, builtin_seed: int = 0,
-             device: str | None = None, out: str | os.PathLike | None = None,
+             eta: float = 0.0, temperature: float = 1.0, anchor: bool = True, checkpoint=None, subject: str | None = None,
+             data=None, builtin_seed: int = 0, device: str | None = None, out: str | os.PathLike | None = None,
              formats: Sequence[str] | str = DEFAULT_FORMATS, render_size: int = DEFAULT_RENDER_SIZE,
              fps: float = DEFAULT_FPS, quantize: bool = False, supersample: int = DEFAULT_SUPERSAMPLE,
              texture: bool = False, texture_checkpoint=None, neutral_texture=None,
@@ -313,6 +314,9 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             None = T: every frame starts from the shared initial noise; see ``DEFAULT_BRANCH_STEP``).
         temperature: scale of every noise draw (1 = the learned distribution; lower = less
             diverse takes closer to the model's average animation; 0 = one deterministic take).
+        anchor: subtract from every frame of a take its own output at the neutral signal, so the
+            animation starts exactly at ``neutral`` (default; see
+            :class:`animateme.pipelines.GeometryPipeline`). False gives the raw sampler output.
         out: if given, write the outputs there: ``formats`` from ply|obj (per-frame meshes), npz
             (animation.npz), glb, mp4, gif, png (strip.png: neutral / mid / apex / heat map);
             metadata.json is always written.
@@ -350,7 +354,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     intensity = check_number(intensity, "intensity", 0.0, 1.0)
     samples = check_number(samples, "samples", 1, 10000, integer=True)
     seed = check_number(seed, "seed", 0, None, integer=True)
-    settings = SamplingSettings(sampler, steps, branch_step, eta, temperature)  # every sampling check
+    settings = SamplingSettings(sampler, steps, branch_step, eta, temperature, anchor)  # every sampling check
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
     formats = check_formats(formats)
     fps = check_fps(fps)
@@ -416,7 +420,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         "samples": int(samples), "seed": int(seed), "sampler": geo.sampler,
         "steps": geo.network_steps(model.schedule.num_steps),
         "branch_step": int(geo.branch_step), "eta": float(geo.eta), "temperature": float(geo.temperature),
-        "neutral": neutral_source,
+        "anchor": bool(geo.anchored), "neutral": neutral_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         (SHIPPED_MODEL if checkpoint is None else "object"),
         "classes": list(model.classes), "units": "metres",
@@ -592,7 +596,7 @@ def texture_animation(animation=None, *, neutral_texture=0, checkpoint=None, geo
                       geometry_branch_step: int | None = None, sampler: str = "consistent", steps: int | None = None,
                       branch_step: int | None = None, seed: int = 0, device: str | None = None,
                       out: str | os.PathLike | None = None, formats: Sequence[str] = ("obj", "glb", "png", "mp4"),
-                      render_size: int = 256, overwrite: bool = False, progress=None):
+                      render_size: int = 256, overwrite: bool = False, progress=None, anchor: bool = True):
     """``animateme generate-texture``: the textures of a geometry animation, and textured outputs.
 
     ``animation``: an ``animation.npz`` of :func:`generate` (read with :func:`read_animation`), a
@@ -602,8 +606,8 @@ def texture_animation(animation=None, *, neutral_texture=0, checkpoint=None, geo
     the geometry's default, T). Then :func:`animateme.texture.generate.generate_textured` with
     ``neutral_texture`` (an image path or a skin seed), the texture model ``checkpoint`` (None =
     shipped), ``branch_step`` (None = 0.8 T), ``out`` / ``formats`` / ``render_size`` /
-    ``overwrite``. ``device`` and ``out`` are checked before any work; ``progress(stage, done,
-    total)``. Returns the :class:`~animateme.texture.generate.TexturedResult`."""
+    ``overwrite``; ``anchor``: the neutral anchor of both (default on). ``device`` and ``out`` are
+    checked before any work; ``progress(stage, done, total)``. Returns the :class:`~animateme.texture.generate.TexturedResult`."""
     from .texture.generate import generate_textured
     from .utils import check_output_dir, resolve_device
 
@@ -614,7 +618,7 @@ def texture_animation(animation=None, *, neutral_texture=0, checkpoint=None, geo
         kw = {} if geometry_branch_step is None else {"branch_step": geometry_branch_step}
         geo = generate(None, expression, intensity, frames=frames, sampler=sampler, steps=steps, seed=seed,
                        checkpoint=None if geometry_checkpoint is None else str(geometry_checkpoint), device=device,
-                       progress=progress, **kw)
+                       progress=progress, anchor=anchor, **kw)
     elif isinstance(animation, (str, os.PathLike)):
         geo = read_animation(animation)
     else:
@@ -622,7 +626,7 @@ def texture_animation(animation=None, *, neutral_texture=0, checkpoint=None, geo
     return generate_textured(geo, neutral_texture=neutral_texture,
                              checkpoint=None if checkpoint is None else str(checkpoint), sampler=sampler,
                              steps=steps, branch_step=branch_step, seed=seed, device=device, out=out,
-                             formats=formats, render_size=render_size, overwrite=overwrite,
+                             formats=formats, render_size=render_size, overwrite=overwrite, anchor=anchor,
                              progress=None if progress is None else lambda d, t: progress("texture sampling", d, t))
 
 

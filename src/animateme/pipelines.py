@@ -31,6 +31,16 @@ class GeometryPipeline:
     expression names in order (optional); ``template``: the mesh Template (optional);
     ``default_branch_step``: t_s when the settings leave it None (None = T: every frame from the
     shared initial noise, :data:`animateme.generation.DEFAULT_BRANCH_STEP`).
+
+    **The neutral anchor** (``SamplingSettings.anchor``, on by default): every frame of a take is
+    denoised from the same noise, and the network turns that noise into a small deformation of its
+    own even where the signal asks for none (about 0.25 mm at frame 0 for the shipped model, where
+    the data's deformation is exactly 0). That offset is common to the take's frames, so it is
+    subtracted from all of them: the take's own output at the neutral signal -- frame 0 when every
+    take starts at the neutral (signal 0, as every progression and a timeline from ``neutral``
+    do), else one extra neutral frame sampled with the same noise (1 / K more work). The animation
+    then starts exactly at the given neutral, and every frame is closer to the data (docs/NOTES.md,
+    "Session 10"). The ``independent`` sampler gives each frame its own noise, so it is not anchored.
     """
 
     def __init__(self, model: torch.nn.Module, schedule: DiffusionSchedule, normalisation: Normalisation, *,
@@ -102,12 +112,18 @@ class GeometryPipeline:
             neu = neu.expand(samples, *neu.shape)
         if sig.dim() == 2:
             sig = sig.expand(samples, *sig.shape)
+        anchor = settings.anchored
+        extra = anchor and not bool((sig[:, 0] == 0).all())  # no neutral frame 0: sample one beside
+        if extra:
+            sig = torch.cat([sig, sig.new_zeros(sig.shape[0], 1, sig.shape[2])], dim=1)
         frame_shape = tuple(neu.shape[1:])
         with torch.inference_mode():
             eps_fn, cond = self.eps_fn(neu, sig.contiguous(), shared=np.asarray(neutral).ndim == 2)
             x = sample(eps_fn, cond, frame_shape, schedule=self.schedule, seed=seed, **settings.sample_kwargs(),
                        sample_ids=sample_ids, device=dev, max_batch=max_batch, stats=stats, progress=progress)
             d = norm.denormalise(x.float())
+            if anchor:
+                d = (d[:, :-1] - d[:, -1:]) if extra else d - d[:, :1]
         return d.float().cpu().numpy()
 
 

@@ -104,6 +104,8 @@ def register(app: typer.Typer) -> None:
                                                               "temperatures, e.g. 0.5,0 (diversity vs specificity)."),
         branch_step: Optional[int] = typer.Option(None, "--branch-step",
                                                   help="Branch step t_s of the Ours rows (default: T, as generate)."),
+        anchor: bool = typer.Option(True, "--anchor/--no-anchor",
+                                    help="The Ours rows' neutral anchor, as generate's (default on)."),
         training_gap: bool = typer.Option(True, "--training-gap/--no-training-gap",
                                           help="Also score the Ours rows and mean interpolation on training subjects "
                                                "(the held-out / training gap)."),
@@ -170,7 +172,7 @@ def register(app: typer.Typer) -> None:
                            device=device, landmarks=lm, progress=progress,
                            texture_ckpt=texture_ckpt, texture_data=texture_data, texture_samples=texture_samples,
                            texture_sampler=texture_sampler, texture_steps=texture_steps,
-                           temperature=temperature, extra_temperatures=taus, branch_step=branch_step,
+                           temperature=temperature, extra_temperatures=taus, branch_step=branch_step, anchor=anchor,
                            training_gap=training_gap, noise_floor_mm=noise_floor)
         table = Table(title=f"{out}/report.md")
         for col in ("Method", "Accuracy (%)", "Specificity (mm)", "Diversity (mm)", "s / anim"):

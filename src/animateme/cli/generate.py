@@ -56,6 +56,10 @@ def register(app: typer.Typer) -> None:
         temperature: float = typer.Option(1.0, "--temperature", "-t",
                                           help="Noise scale in [0, 2]: 1 = the learned variety of takes, lower = "
                                                "takes closer to the average animation, 0 = one deterministic take."),
+        anchor: bool = typer.Option(True, "--anchor/--no-anchor",
+                                    help="Subtract each take's own output at the neutral signal from its frames, "
+                                         "so the animation starts exactly at the neutral (default; closer to "
+                                         "real performances, see README)."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         subject: Optional[str] = typer.Option(None, help="Use this subject's neutral from --data."),
         data: Optional[Path] = typer.Option(None, help="Prepared dataset (for --subject)."),
@@ -114,7 +118,7 @@ def register(app: typer.Typer) -> None:
             res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
                            progression=progression, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
                            steps=steps, fps=fps, quantize=quantize, render_size=render_size,
-                           branch_step=branch_step, eta=eta, temperature=temperature,
+                           branch_step=branch_step, eta=eta, temperature=temperature, anchor=anchor,
                            checkpoint=str(ckpt) if ckpt else None,
                            subject=subject, data=str(data) if data else None, builtin_seed=builtin,
                            device=device, out=out, formats=kinds,

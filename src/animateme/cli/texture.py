@@ -122,6 +122,9 @@ def register(app: typer.Typer) -> None:
         geometry_branch_step: Optional[int] = typer.Option(
             None, help="Geometry branch step (when generating it; default: the model's T, see animateme.generation.DEFAULT_BRANCH_STEP)."),
         seed: int = typer.Option(0, help="Noise seed."),
+        anchor: bool = typer.Option(True, "--anchor/--no-anchor",
+                                    help="The neutral anchor: every frame is the neutral texture plus its change "
+                                         "from the take's own neutral frame (default; see README)."),
         out: Path = typer.Option(Path("out_textured"), "--out", "-o"),
         size: int = typer.Option(256, "--render-size", help="Preview video size."),
         no_video: bool = typer.Option(False, "--no-video"),
@@ -141,7 +144,8 @@ def register(app: typer.Typer) -> None:
                                     checkpoint=ckpt, geometry_checkpoint=geometry_ckpt, expression=expression,
                                     intensity=intensity, frames=frames, geometry_branch_step=geometry_branch_step,
                                     sampler=sampler, steps=steps, branch_step=branch_step, seed=seed, device=device,
-                                    out=out, formats=formats, render_size=size, overwrite=overwrite, progress=report)
+                                    out=out, formats=formats, render_size=size, overwrite=overwrite, progress=report,
+                                    anchor=anchor)
         m = res.metadata
         typer.echo(f"{m['samples']} textured animation(s) of {m['frames']} frames ({m['texture_size']}px), "
                    f"{m['sampler']} sampler, {m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")

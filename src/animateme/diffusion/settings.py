@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 
+import numpy as np
+
 from ..errors import AnimateMeError
 from .samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS
 
@@ -58,13 +60,17 @@ class SamplingSettings:
     """How to sample: ``sampler`` (one of ``SAMPLERS``), ``steps`` (network calls of a few-step
     sampler; None = its ``DEFAULT_STEPS``; the others run all T), ``branch_step`` (t_s; None = the
     caller's default for the schedule, see the module docstring; ``"paper"`` = 0.4 T), ``eta`` (DDIM stochasticity,
-    [0, 1]), ``temperature`` (noise scale, [0, 2])."""
+    [0, 1]), ``temperature`` (noise scale, [0, 2]), ``anchor`` (the neutral anchor: subtract from
+    every frame of a take that take's own output at the neutral signal, so the animation starts
+    exactly at the given neutral; see :class:`animateme.pipelines.GeometryPipeline` and, in image
+    space, :class:`animateme.texture.pipeline.TexturePipeline`)."""
 
     sampler: str = DEFAULT_SAMPLER
     steps: int | None = None
     branch_step: int | str | None = None
     eta: float = 0.0
     temperature: float = 1.0
+    anchor: bool = True
 
     def __post_init__(self):
         from ..utils import check_number
@@ -80,6 +86,9 @@ class SamplingSettings:
             object.__setattr__(self, "branch_step", int(b))
         object.__setattr__(self, "eta", check_number(self.eta, "eta", 0.0, 1.0))
         object.__setattr__(self, "temperature", check_temperature(self.temperature))
+        if not isinstance(self.anchor, (bool, np.bool_)):
+            raise AnimateMeError(f"anchor: expected true or false, found {self.anchor!r}")
+        object.__setattr__(self, "anchor", bool(self.anchor))
 
     def for_schedule(self, num_steps: int, default_branch_step: int | None = None) -> "SamplingSettings":
         """These settings checked against a schedule of T = ``num_steps`` steps, with the branch step
@@ -109,7 +118,15 @@ class SamplingSettings:
         :meth:`for_schedule`, so ``branch_step`` is an int)."""
         if self.branch_step is None:
             raise AnimateMeError("branch-step: resolve the settings for the model's schedule first (for_schedule)")
-        return asdict(self)
+        kw = asdict(self)
+        kw.pop("anchor")  # the pipeline's, not the sampler's
+        return kw
+
+    @property
+    def anchored(self) -> bool:
+        """Whether a geometry pipeline anchors the takes: ``anchor`` with a sampler whose frames
+        share their noise (every one but ``independent``, whose frames' offsets are unrelated)."""
+        return self.anchor and self.sampler != "independent"
 
     def replace(self, **changes) -> "SamplingSettings":
         """A copy with ``changes`` (validated again)."""

@@ -75,7 +75,7 @@ def from_baseline(baseline, key: str | None = None) -> Method:
 
 def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = None, sampler: str = "dpm++2m-sde",
                 steps: int | None = None, branch_step: int | None = None, device=None,
-                temperature: float = 1.0) -> Method:
+                temperature: float = 1.0, anchor: bool = True) -> Method:
     """"Ours" through :func:`animateme.generation.generate`, with the model loaded once.
 
     checkpoint: a path or an already loaded ``animateme.checkpoint.LoadedModel``.
@@ -85,12 +85,13 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
     of one item are drawn in one batched call (noise keys 0..S-1 of the item's seed).
     temperature: the sampler's noise scale (1 = the learned distribution; the row's name gets
     it appended when it is not 1). A key "ours-varying@0.5" is an extra Ours-Varying row.
+    anchor: the neutral anchor of :class:`animateme.pipelines.GeometryPipeline` (default on).
     """
     from ..diffusion.settings import SamplingSettings, check_temperature
     from ..generation import generate, load_checkpoint
 
     temperature = check_temperature(temperature, "--temperature")
-    SamplingSettings(sampler, steps, branch_step, temperature=temperature)  # bad settings fail before any work
+    SamplingSettings(sampler, steps, branch_step, temperature=temperature, anchor=anchor)  # bad settings fail before any work
     model = load_checkpoint(checkpoint, device)
     model_classes = list(model.classes)
     names = list(classes) if classes is not None else model_classes
@@ -105,7 +106,7 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
         prog = np.asarray(progression, dtype=np.float32).reshape(-1)
         res = generate(np.asarray(neutral, np.float32), names[int(label)], float(min(max(intensity, 0.0), 1.0)),
                        frames=int(prog.shape[0]), progression=prog, samples=int(n_samples), seed=int(seed),
-                       sampler=sampler, temperature=temperature, checkpoint=model, **extra)
+                       sampler=sampler, temperature=temperature, anchor=anchor, checkpoint=model, **extra)
         return np.asarray(res.deformations, dtype=np.float32)
 
     base = key.split("@")[0]

@@ -107,6 +107,7 @@ class EvalSettings:
     temperature: float = 1.0
     extra_temperatures: Sequence[float] = ()
     branch_step: int | None = None
+    anchor: bool = True
     training_gap: bool = True
     noise_floor_mm: float | None = None
 
@@ -131,7 +132,8 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     (default DDIM 25 steps with consistent noise): the report's ``texture`` section (see
     :func:`animateme.texture.evaluate.evaluate_texture`). temperature: the sampling temperature of
     every "ours" row; extra_temperatures: more Ours-Varying rows at these temperatures (the
-    specificity / diversity trade-off); branch_step: t_s of the Ours rows (default None = T).
+    specificity / diversity trade-off); branch_step: t_s of the Ours rows (default None = T);
+    anchor: the Ours rows' neutral anchor (:class:`animateme.pipelines.GeometryPipeline`).
     training_gap: also score every Ours row and mean interpolation on as many *training* subjects
     as there are held-out ones (the report's "training subjects vs held-out" table; a model that
     memorises its training faces shows a larger gap than the average). noise_floor_mm: printed
@@ -150,7 +152,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     texture_ckpt, texture_data, texture_samples = st.texture_ckpt, st.texture_data, st.texture_samples
     texture_sampler, texture_steps, texture_max_items = st.texture_sampler, st.texture_steps, st.texture_max_items
     extra_temperatures, branch_step, training_gap = st.extra_temperatures, st.branch_step, st.training_gap
-    noise_floor_mm = st.noise_floor_mm
+    noise_floor_mm, anchor = st.noise_floor_mm, st.anchor
     t_start = time.perf_counter()
     from ..utils import check_output_location, resolve_device
 
@@ -210,10 +212,10 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
                 skipped.append({"key": key, "name": name, "reason": why})
                 continue
             ms = [ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device,
-                              temperature=temperature, branch_step=branch_step)]
+                              temperature=temperature, branch_step=branch_step, anchor=anchor)]
             if key == "ours-varying":
                 ms.extend(ours_method(path, f"ours-varying@{tau:g}", data.classes, sampler=sampler, steps=steps,
-                                      device=device, temperature=tau, branch_step=branch_step)
+                                      device=device, temperature=tau, branch_step=branch_step, anchor=anchor)
                           for tau in map(float, extra_temperatures) if tau != float(temperature))
             slots.append(ms)
             continue
@@ -270,7 +272,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     results["classifier"] = clf_info
     results["config"] = {"ckpt": None if ckpt is None else str(ckpt), "local_ckpt": None if local_ckpt is None else str(local_ckpt),
                          "methods": keys, "baseline_ckpts": bck, "samples": samples, "sampler": sampler, "steps": steps,
-                         "temperature": float(temperature), "branch_step": branch_step, "extra_temperatures": [float(t) for t in extra_temperatures],
+                         "temperature": float(temperature), "branch_step": branch_step, "anchor": bool(anchor), "extra_temperatures": [float(t) for t in extra_temperatures],
                          "seed": seed, "max_items": max_items}
     if tex_model is not None:
         from ..texture.evaluate import DEFAULT_SAMPLER, DEFAULT_STEPS, evaluate_texture
@@ -279,7 +281,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
         results["texture"] = evaluate_texture(
             tex_model, texture_data, samples=texture_samples, sampler=ts,
             steps=(texture_steps or DEFAULT_STEPS) if ts in ("ddim", "dpm++2m", "dpm++2m-sde", "unipc") else None,
-            seed=seed,
+            seed=seed, anchor=anchor,
             max_items=texture_max_items, device=device, progress=progress)
         results["texture"]["checkpoint"] = ("animateme_texture.pt (shipped)" if str(texture_ckpt) == "shipped"
                                             else str(texture_ckpt))

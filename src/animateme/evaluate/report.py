@@ -68,6 +68,11 @@ def render_markdown(results: dict) -> str:
     lines.append("- Specificity: per generated animation, the mean over frames and vertices of the Euclidean distance "
                  "to the held-out animation of the same subject and expression (mm); mean ± std over generated animations. "
                  "Accuracy: the classifier's accuracy on all generated animations (target = requested expression).")
+    anchor = (results.get("config") or {}).get("anchor")
+    if anchor is not None:
+        lines.append("- Ours rows: neutral anchor " + (
+            "on (each take's own output at the neutral signal is subtracted from its frames, so it starts at the "
+            "neutral)" if anchor else "off (the sampler's raw output)") + ".")
     lines.append("- Diversity: mean pairwise distance between the samples of one subject + expression. Accel.: mean "
                  "vertex acceleration |x[k+1] - 2x[k] + x[k-1]|; Accel. / GT compares it with the held-out animations'.")
     lines.append("- Spec. of the sample mean: the specificity of the average of an item's S samples (= the specificity "
@@ -153,7 +158,8 @@ def render_texture_markdown(tx: dict) -> list[str]:
              f"Texture model `{tx['checkpoint']}` ({tx['texture_size']}x{tx['texture_size']} UV textures) on "
              f"{tx['test_animations']} held-out animations of {', '.join(tx['test_subjects'])} ({tx['frames']} frames; "
              f"{tx['samples_per_item']} sample(s) per animation, from the ground truth's neutral texture and expression "
-             f"signal). Sampler: {tx['sampler']}{steps} with consistent noise (t_s = {tx['branch_step']}), seed "
+             f"signal). Sampler: {tx['sampler']}{steps} with consistent noise (t_s = {tx['branch_step']}"
+             f"{'' if tx.get('anchor') is None else ', neutral anchor ' + ('on' if tx['anchor'] else 'off')}), seed "
              f"{tx['seed']}; {fmt_num(tx['seconds_per_animation'])} s per animation, "
              f"{fmt_num(tx['total_seconds'], 1)} s in all. Measured on the {tx['mask']}.", "",
              "| Textures | PSNR (dB) | Apex PSNR, dynamic texels (dB) | Flicker (levels/frame) | Flicker / GT |",

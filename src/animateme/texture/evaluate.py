@@ -55,12 +55,13 @@ def load_eval_texture_data(model, data_root, texture_root=None):
 def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, sampler: str = DEFAULT_SAMPLER,
                      steps: int | None = DEFAULT_STEPS, branch_step: int | None = None, seed: int = 0,
                      max_items: int | None = None, device=None,
-                     progress: Callable[[str, int, int], None] | None = None) -> dict:
+                     progress: Callable[[str, int, int], None] | None = None, anchor: bool = True) -> dict:
     """Evaluate the texture model ``checkpoint`` (path, None = shipped, or a TextureModel) on the
     held-out animations of ``data`` (a textured CoMA-layout folder, or a prepared
     :class:`~animateme.texture.train.TextureData`); ``branch_step`` None: the generator's default
-    (:func:`~animateme.texture.generate.default_texture_branch_step`, 800 of 1000). Returns the
-    JSON-ready report section."""
+    (:func:`~animateme.texture.generate.default_texture_branch_step`, 800 of 1000); ``anchor``:
+    the neutral anchor (:class:`~animateme.texture.pipeline.TexturePipeline`, default on). Returns
+    the JSON-ready report section."""
     import torch
 
     from .generate import _load_model
@@ -75,7 +76,7 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     model = _load_model(checkpoint, device)
     pipe = TexturePipeline.from_model(model)
     settings = pipe.resolve(SamplingSettings(sampler, steps if sampler in FEW_STEP_SAMPLERS else None,
-                                             branch_step))  # before any sampling
+                                             branch_step, anchor=anchor))  # before any sampling
     branch_step = settings.branch_step
     ck_name = (str(checkpoint) if isinstance(checkpoint, (str, Path)) else
                SHIPPED_TEXTURE_MODEL if checkpoint is None else "object")
@@ -122,7 +123,7 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
         "test_animations": int(A), "test_subjects": sorted({n.split("/")[0] for n in np.asarray(td.names)[te]}),
         "frames": int(K), "texture_size": int(model.size), "samples_per_item": int(samples),
         "sampler": sampler, "steps": int(steps) if sampler in FEW_STEP_SAMPLERS and steps else model.schedule.num_steps,
-        "branch_step": int(branch_step), "seed": int(seed), "mask": "texels the mesh uses (face + mouth interior)",
+        "branch_step": int(branch_step), "anchor": bool(settings.anchored), "seed": int(seed), "mask": "texels the mesh uses (face + mouth interior)",
         "psnr_frames": "1..K-1 (frame 0 is the given neutral texture)",
         "psnr_db": scores["psnr"], "psnr_per_frame_db": scores["psnr_per_frame"],
         "psnr_late_db": scores["psnr_late"], "psnr_dynamic_db": scores["psnr_dynamic"],

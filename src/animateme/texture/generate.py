@@ -63,7 +63,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
                     sampler: str = "consistent", steps: int | None = None,
                     branch_step: int | None = None, eta: float = 0.0, sample_ids=None, max_batch: int = 64,
                     stats: SamplerStats | None = None, return_latents: bool = False, progress=None,
-                    settings: SamplingSettings | None = None):
+                    settings: SamplingSettings | None = None, anchor: bool = True):
     """Sample texture sequences.
 
     Args:
@@ -77,12 +77,13 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
             eta / sample_ids: as :func:`animateme.diffusion.samplers.sample`, except that
             ``branch_step`` None is :func:`default_texture_branch_step` (0.8 T); or ``settings``, a
             :class:`~animateme.diffusion.settings.SamplingSettings` instead of the loose ones.
+        anchor: the neutral anchor (:class:`~animateme.texture.pipeline.TexturePipeline`; default on).
     Returns:
         uint8 [S,K,H,W,3] (and the latents [S,K,C,h,w] with ``return_latents``).
     """
     pipe = model if isinstance(model, TexturePipeline) else TexturePipeline.from_model(_load_model(model))
     if settings is None:
-        settings = SamplingSettings(sampler, steps, branch_step, eta)
+        settings = SamplingSettings(sampler, steps, branch_step, eta, anchor=anchor)
     return pipe(neutral_texture, signal, label, samples=samples, seed=seed, settings=settings, sample_ids=sample_ids,
                 max_batch=max_batch, stats=stats, progress=progress, return_latents=return_latents)
 
@@ -131,7 +132,8 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
                       device: str | None = None, out: str | os.PathLike | None = None,
                       formats: Sequence[str] = ("obj", "glb", "mp4"), render_size: int = 256,
                       fps: float = 24, mouth_fill: bool = True, overwrite: bool = False,
-                      progress=None, settings: SamplingSettings | None = None) -> TexturedResult:
+                      progress=None, settings: SamplingSettings | None = None,
+                      anchor: bool = True) -> TexturedResult:
     """Textures for a geometry animation, and textured outputs.
 
     Args:
@@ -146,7 +148,9 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
         sampler: consistent (default) | ddim | independent | shared (the geometry sampler);
             ``branch_step`` t_s: None = :func:`default_texture_branch_step` (0.8 T: 800 of 1000),
             not the geometry's T. ``settings``: a :class:`SamplingSettings` instead of sampler /
-            steps / branch_step / eta.
+            steps / branch_step / eta / anchor (the neutral anchor, default on: every frame is the
+            given neutral texture plus its change from the take's own neutral frame, see
+            :class:`~animateme.texture.pipeline.TexturePipeline`).
         out: write outputs there: ``obj`` (per frame textured OBJ+MTL+PNG), ``glb`` (textured
             animated flipbook), ``mp4`` / ``gif`` (textured preview), ``png`` (the textures).
         mouth_fill: close the mouth slit with the textured mouth-interior fill in the outputs.
@@ -160,7 +164,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     if bad:
         raise AnimateMeError(f"formats: expected some of {', '.join(FORMATS)}, found {', '.join(sorted(bad))}")
     if settings is None:
-        settings = SamplingSettings(sampler, steps, branch_step, eta)  # every sampling check
+        settings = SamplingSettings(sampler, steps, branch_step, eta, anchor=anchor)  # every sampling check
     seed = check_number(seed, "seed", 0, None, integer=True)
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
     fps = check_number(fps, "fps", 1, 240, integer=True)
@@ -209,7 +213,8 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     metadata = {
         "texture_size": model.size, "frames": int(K), "samples": int(S), "seed": int(seed),
         "sampler": settings.sampler, "steps": settings.network_steps(model.schedule.num_steps),
-        "branch_step": int(settings.branch_step), "eta": float(settings.eta), "neutral_texture": nt_source,
+        "branch_step": int(settings.branch_step), "eta": float(settings.eta), "anchor": bool(settings.anchored),
+        "neutral_texture": nt_source,
         "checkpoint": str(checkpoint) if isinstance(checkpoint, (str, os.PathLike)) else
         ("animateme_texture.pt" if checkpoint is None else "object"),
         "classes": list(model.classes), "uv_method": layout.method, "mouth_fill": bool(mouth_fill),

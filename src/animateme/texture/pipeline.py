@@ -15,6 +15,7 @@ from ..diffusion.samplers import SamplerStats, sample
 from ..diffusion.schedule import DiffusionSchedule
 from ..diffusion.settings import SamplingSettings
 from ..errors import AnimateMeError
+from .autoencoder import images_to_tensor, tensor_to_images
 
 __all__ = ["TexturePipeline", "label_from_signal", "default_texture_branch_step", "TEXTURE_BRANCH_STEP"]
 
@@ -46,6 +47,15 @@ class TexturePipeline:
     schedule the denoiser was trained with; ``classes``: the signal's M expression names;
     ``layout``: the UV layout (optional here, used by the exporters). ``default_branch_step``: t_s
     when the settings leave it None (None = :func:`default_texture_branch_step`, 0.8 T).
+
+    **The neutral anchor** (``SamplingSettings.anchor``, default on; not for the ``independent``
+    sampler), as the geometry's: every frame of a take shares its noise, and the decoded frames
+    share an error of their own (the autoencoder's reconstruction of the face and the noise's
+    offset: frame 0 is not the given neutral texture). Each frame is therefore returned as the
+    given neutral texture plus its change from the take's own neutral-signal frame (frame 0 when
+    the signal starts at the neutral, else one extra neutral frame with the same noise), in the
+    decoder's float output before rounding. Unchanged texels are then the neutral's exactly; the
+    latents (``return_latents``) are the raw ones. Measured in docs/NOTES.md, "Session 10".
     """
 
     def __init__(self, autoencoder, denoiser, schedule: DiffusionSchedule, *, classes, layout=None,
@@ -135,6 +145,10 @@ class TexturePipeline:
         size, m = self.size, len(self.classes)
         dev = self.device
         ae, den, schedule = self.autoencoder, self.denoiser, self.schedule
+        anchor = settings.anchored
+        extra = anchor and not bool((sig[:, 0] == 0).all())  # no neutral frame 0: sample one beside
+        if extra:
+            sig = np.concatenate([sig, np.zeros_like(sig[:, :1])], axis=1)
         with torch.inference_mode():
             z0_all = ae.encode_images(nt, device=dev).to(dev)              # [S|1,C,h,w]
             z0 = z0_all.expand(S, *z0_all.shape[1:]) if len(z0_all) == 1 else z0_all
@@ -154,7 +168,17 @@ class TexturePipeline:
                        progress=progress)                                  # [S,K,C,h,w]
             K = y.shape[1]
             z = den.from_target(y.reshape(S * K, *frame_shape), z0.repeat_interleave(K, 0))
-            imgs = ae.decode_latents(z).reshape(S, K, size, size, 3)
+            if anchor:  # the neutral anchor, in image space before rounding (see the class docstring)
+                x = torch.cat([ae.decode(z[a:a + 32].float()).float() for a in range(0, len(z), 32)])
+                x = x.reshape(S, K, *x.shape[1:])
+                ref = x[:, -1:] if extra else x[:, :1]
+                if extra:
+                    x, K = x[:, :-1], K - 1
+                    z = z.reshape(S, K + 1, *frame_shape)[:, :-1].reshape(S * K, *frame_shape)
+                base = images_to_tensor(nt, dev)[:, None]                # [S|1,1,3,H,W]
+                imgs = tensor_to_images((x - ref + base).reshape(S * K, *x.shape[2:])).reshape(S, K, size, size, 3)
+            else:
+                imgs = ae.decode_latents(z).reshape(S, K, size, size, 3)
         if return_latents:
             return imgs, z.reshape(S, K, *frame_shape).float().cpu()
         return imgs
