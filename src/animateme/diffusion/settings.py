@@ -124,7 +124,7 @@ class SamplingSettings:
 
     @property
     def anchored(self) -> bool:
-        """Whether a geometry pipeline anchors the takes: ``anchor`` with a sampler whose frames
+        """Whether the pipelines anchor the takes: ``anchor`` with a sampler whose frames
         share their noise (every one but ``independent``, whose frames' offsets are unrelated)."""
         return self.anchor and self.sampler != "independent"
 
