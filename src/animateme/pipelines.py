@@ -18,7 +18,7 @@ import torch
 from .checkpoint import LoadedModel, Normalisation, load_checkpoint
 from .diffusion.samplers import SamplerStats, sample
 from .diffusion.schedule import DiffusionSchedule
-from .diffusion.settings import SamplingSettings
+from .diffusion.settings import SamplingSettings, split_anchor
 
 __all__ = ["GeometryPipeline"]
 
@@ -112,18 +112,16 @@ class GeometryPipeline:
             neu = neu.expand(samples, *neu.shape)
         if sig.dim() == 2:
             sig = sig.expand(samples, *sig.shape)
-        anchor = settings.anchored
-        extra = anchor and not bool((sig[:, 0] == 0).all())  # no neutral frame 0: sample one beside
-        if extra:
-            sig = torch.cat([sig, sig.new_zeros(sig.shape[0], 1, sig.shape[2])], dim=1)
+        sig, extra = settings.anchor_signal(sig)
         frame_shape = tuple(neu.shape[1:])
         with torch.inference_mode():
             eps_fn, cond = self.eps_fn(neu, sig.contiguous(), shared=np.asarray(neutral).ndim == 2)
             x = sample(eps_fn, cond, frame_shape, schedule=self.schedule, seed=seed, **settings.sample_kwargs(),
                        sample_ids=sample_ids, device=dev, max_batch=max_batch, stats=stats, progress=progress)
             d = norm.denormalise(x.float())
-            if anchor:
-                d = (d[:, :-1] - d[:, -1:]) if extra else d - d[:, :1]
+            if settings.anchored:
+                d, ref = split_anchor(d, extra)
+                d = d - ref
         return d.float().cpu().numpy()
 
 

@@ -18,11 +18,12 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+import torch
 
 from ..errors import AnimateMeError
 from .samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS
 
-__all__ = ["SamplingSettings", "check_temperature", "sampling_preset", "PAPER_BRANCH_FRACTION", "SAMPLING_PRESETS"]
+__all__ = ["SamplingSettings", "split_anchor", "check_temperature", "sampling_preset", "PAPER_BRANCH_FRACTION", "SAMPLING_PRESETS"]
 
 PAPER_BRANCH_FRACTION = 0.4  # the paper's t_s = 400 of T = 1,000 (``branch_step="paper"``)
 
@@ -128,6 +129,21 @@ class SamplingSettings:
         share their noise (every one but ``independent``, whose frames' offsets are unrelated)."""
         return self.anchor and self.sampler != "independent"
 
+    def anchor_signal(self, signal: torch.Tensor) -> tuple[torch.Tensor, bool]:
+        """The signal [S, K, M] a pipeline samples under these settings, and whether one neutral
+        (zero) frame was appended to it: the anchor of takes whose frame 0 is not the neutral
+        (when every take's frame 0 is, frame 0 is the anchor). See :func:`split_anchor`."""
+        extra = self.anchored and not bool((signal[:, 0] == 0).all())
+        if extra:
+            signal = torch.cat([signal, signal.new_zeros(signal.shape[0], 1, signal.shape[2])], dim=1)
+        return signal, extra
+
     def replace(self, **changes) -> "SamplingSettings":
         """A copy with ``changes`` (validated again)."""
         return replace(self, **changes)
+
+
+def split_anchor(x: torch.Tensor, extra: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """The K frames [S, K, ...] of takes sampled under :meth:`SamplingSettings.anchor_signal`'s
+    signal, and each take's anchor, its output at the neutral signal [S, 1, ...]."""
+    return (x[:, :-1], x[:, -1:]) if extra else (x, x[:, :1])

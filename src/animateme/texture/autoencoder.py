@@ -149,13 +149,17 @@ class TextureAutoencoder(nn.Module):
         return torch.cat(out, 0) if out else torch.zeros((0,) + self.config.latent_shape)
 
     @torch.no_grad()
+    def decode_float(self, z: torch.Tensor, batch: int = 32) -> torch.Tensor:
+        """Scaled latents [B,C,h,w] -> the decoder's float output [B,3,H,W] (about [-1,1], not
+        clamped), on the model's device, ``batch`` latents per pass."""
+        device = next(self.parameters()).device
+        out = [self.decode(z[a:a + batch].to(device).float()).float() for a in range(0, len(z), batch)]
+        return torch.cat(out, 0) if out else torch.zeros((0, 3, self.config.size, self.config.size), device=device)
+
+    @torch.no_grad()
     def decode_latents(self, z: torch.Tensor, batch: int = 32) -> np.ndarray:
         """Scaled latents [B,C,h,w] -> uint8 [B,H,W,3]."""
-        device = next(self.parameters()).device
-        out = []
-        for a in range(0, len(z), batch):
-            out.append(tensor_to_images(self.decode(z[a:a + batch].to(device).float())))
-        return np.concatenate(out, 0) if out else np.zeros((0, self.config.size, self.config.size, 3), np.uint8)
+        return tensor_to_images(self.decode_float(z, batch))
 
 
 AE_STATE_FORMAT = "animateme.texture_ae_state"

@@ -13,7 +13,7 @@ import torch
 
 from ..diffusion.samplers import SamplerStats, sample
 from ..diffusion.schedule import DiffusionSchedule
-from ..diffusion.settings import SamplingSettings
+from ..diffusion.settings import SamplingSettings, split_anchor
 from ..errors import AnimateMeError
 from .autoencoder import images_to_tensor, tensor_to_images
 
@@ -145,15 +145,12 @@ class TexturePipeline:
         size, m = self.size, len(self.classes)
         dev = self.device
         ae, den, schedule = self.autoencoder, self.denoiser, self.schedule
-        anchor = settings.anchored
-        extra = anchor and not bool((sig[:, 0] == 0).all())  # no neutral frame 0: sample one beside
-        if extra:
-            sig = np.concatenate([sig, np.zeros_like(sig[:, :1])], axis=1)
         with torch.inference_mode():
             z0_all = ae.encode_images(nt, device=dev).to(dev)              # [S|1,C,h,w]
             z0 = z0_all.expand(S, *z0_all.shape[1:]) if len(z0_all) == 1 else z0_all
             sig_t = torch.as_tensor(sig, device=dev)
             sig_t = sig_t.expand(S, *sig_t.shape[1:]) if len(sig_t) == 1 else sig_t
+            sig_t, extra = settings.anchor_signal(sig_t)
             lab_t = torch.as_tensor(lab, device=dev)
             lab_t = lab_t.expand(S, m) if len(lab_t) == 1 else lab_t
             cond = {"signal": sig_t.contiguous(), "label": lab_t[:, None].contiguous(),
@@ -168,17 +165,13 @@ class TexturePipeline:
                        progress=progress)                                  # [S,K,C,h,w]
             K = y.shape[1]
             z = den.from_target(y.reshape(S * K, *frame_shape), z0.repeat_interleave(K, 0))
-            if anchor:  # the neutral anchor, in image space before rounding (see the class docstring)
-                x = torch.cat([ae.decode(z[a:a + 32].float()).float() for a in range(0, len(z), 32)])
-                x = x.reshape(S, K, *x.shape[1:])
-                ref = x[:, -1:] if extra else x[:, :1]
-                if extra:
-                    x, K = x[:, :-1], K - 1
-                    z = z.reshape(S, K + 1, *frame_shape)[:, :-1].reshape(S * K, *frame_shape)
-                base = images_to_tensor(nt, dev)[:, None]                # [S|1,1,3,H,W]
-                imgs = tensor_to_images((x - ref + base).reshape(S * K, *x.shape[2:])).reshape(S, K, size, size, 3)
-            else:
-                imgs = ae.decode_latents(z).reshape(S, K, size, size, 3)
+            x = ae.decode_float(z).reshape(S, K, 3, size, size)
+            if settings.anchored:  # the neutral anchor, in image space before rounding (class docstring)
+                x, ref = split_anchor(x, extra)
+                x = x - ref + images_to_tensor(nt, dev)[:, None]           # [S|1,1,3,H,W] neutral
+                z = z.reshape(S, K, *frame_shape)[:, :x.shape[1]].reshape(-1, *frame_shape)
+                K = x.shape[1]
+            imgs = tensor_to_images(x.reshape(S * K, 3, size, size)).reshape(S, K, size, size, 3)
         if return_latents:
             return imgs, z.reshape(S, K, *frame_shape).float().cpu()
         return imgs
