@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import socket
@@ -247,10 +248,12 @@ def test_cli_train_with_toml_and_overrides(dataset_path, tmp_path, capsys):
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as ok:
         main(["train", "--data", str(dataset_path), "--out", str(out), "--config", str(toml), "--steps", "4",
-              "--quiet", "--time-embedding", "luo", "--export", str(tmp_path / "m.pt")])
+              "--quiet", "--time-embedding", "luo", "--export", str(tmp_path / "m.pt"),
+              "--identity-dropout", "0.25"])
     assert ok.value.code in (0, None)
     d = read_checkpoint(out / "checkpoint.pt")
     assert d["step"] == 4
+    assert json.loads((out / "config.json").read_text())["identity_dropout"] == 0.25
     lm = load_model(tmp_path / "m.pt")
     assert lm.config.time_embedding == "luo" and lm.config.channels == (4, 8, 8)
     # --resume without --config reuses the run's own config.json (model [4, 8, 8]); --steps extends
@@ -342,6 +345,73 @@ def test_identity_swap_is_validated():
 
     with pytest.raises(AnimateMeError, match="identity_swap"):
         TrainConfig(identity_swap=1.5).validate()
+
+
+def test_identity_keep_mask():
+    from animateme.train import identity_keep
+
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    assert identity_keep(16, 0.0, g) is None
+    assert torch.equal(g.get_state(), state)            # p = 0 consumes no randomness
+    keep = identity_keep(4000, 0.3, g)
+    assert keep.shape == (4000, 1, 1) and set(keep.unique().tolist()) == {0.0, 1.0}
+    assert abs(keep.mean().item() - 0.7) < 0.03
+    assert identity_keep(50, 1.0, g).sum().item() == 0
+
+
+def test_identity_dropout_conditions_a_share_of_frames_on_the_mean_face(dataset, tmp_path, monkeypatch):
+    """Every training frame reaches the network with its own normalised neutral or, with
+    probability identity_dropout, with a zero one (the mean face); without dropout never zero."""
+    import animateme.train as T
+
+    seen, real_step = [], T.optimisation_step
+
+    def spy(net, model, opt, ema, step, x0, t, noise, signal, neutral, *a, **kw):
+        seen.append(neutral.detach().clone())
+        return real_step(net, model, opt, ema, step, x0, t, noise, signal, neutral, *a, **kw)
+
+    monkeypatch.setattr(T, "optimisation_step", spy)
+    fractions = []
+    for p in (0.0, 0.5):
+        seen.clear()
+        train(dataset, tmp_path / f"p{p}", _cfg(steps=25, batch_size=16, checkpoint_every=0, identity_dropout=p),
+              progress=False)
+        rows = torch.cat(seen).flatten(1)
+        assert rows.shape[0] == 25 * 16
+        zero = (rows == 0).all(dim=1)
+        assert (rows[~zero].abs().amax(dim=1) > 1e-3).all()   # the others are real faces, not scaled
+        fractions.append(zero.float().mean().item())
+    assert fractions[0] == 0.0
+    assert 0.38 < fractions[1] < 0.62, fractions
+    with pytest.raises(AnimateMeError, match="identity_dropout"):
+        TrainConfig(identity_dropout=-0.1).validate()
+
+
+def test_training_sweeps_subnormal_weights_ema_and_adam_moments(dataset, tmp_path, monkeypatch):
+    """Values below float32's normal range slow CPU arithmetic 10-100x; every
+    SUBNORMAL_SWEEP_EVERY steps the trainer passes all of its float state (the weights, their EMA,
+    Adam's two moments) through optim.zero_subnormals_, whose own test checks what it zeroes."""
+    import animateme.train as T
+    from animateme.optim import SUBNORMAL_SWEEP_EVERY, zero_subnormals_
+
+    calls = []
+
+    def spy(tensors):
+        tensors = list(tensors)
+        with torch.no_grad():                       # plant three (as bits: this thread flushes)
+            tensors[0].detach().view(-1)[:3].view(torch.int32).fill_(1)
+        calls.append((len(tensors), sum(t.numel() for t in tensors)))
+        assert zero_subnormals_(tensors) == 3
+        return 3
+
+    monkeypatch.setattr(T, "zero_subnormals_", spy)
+    steps = 2 * SUBNORMAL_SWEEP_EVERY + 5
+    train(dataset, tmp_path, _cfg(steps=steps, checkpoint_every=0), progress=False)
+    d = read_checkpoint(tmp_path / "checkpoint.pt")
+    params = [v for v in d["model"].values() if v.is_floating_point()]
+    n_par, n_val = len(params), sum(v.numel() for v in params)
+    assert calls == [(4 * n_par, 4 * n_val)] * 2    # two sweeps: weights, EMA, exp_avg, exp_avg_sq
 
 
 def test_preset_paper_trains_the_full_resolution_network_at_face_scale_and_samples_at_0_4_t(

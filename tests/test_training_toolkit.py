@@ -61,8 +61,8 @@ def test_metrics_log_resume_drops_rows_after_the_step_of_one_stage(tmp_path):
 
 def test_fused_adam_is_fused_on_the_cpu_and_steps_as_torchs_adam(monkeypatch):
     """optim.fused_adam: torch's fused Adam kernel on the CPU (one call for all tensors), the same
-    updates as the default Adam to float rounding over several steps with weight decay; where the
-    fused kernel is refused it falls back to the default implementation."""
+    updates as torch's AdamW (decoupled weight decay) to float rounding over several steps; where
+    the fused kernel is refused it falls back to the default implementation."""
     from animateme.optim import fused_adam
 
     g = torch.Generator().manual_seed(0)
@@ -79,11 +79,16 @@ def test_fused_adam_is_fused_on_the_cpu_and_steps_as_torchs_adam(monkeypatch):
         return opt, [p.detach() for p in ps]
 
     fused, a = run(lambda ps: fused_adam(ps, lr=1e-2, weight_decay=0.1))
-    plain, b = run(lambda ps: torch.optim.Adam(ps, lr=1e-2, weight_decay=0.1))
+    plain, b = run(lambda ps: torch.optim.AdamW(ps, lr=1e-2, weight_decay=0.1))
+    _, coupled = run(lambda ps: torch.optim.Adam(ps, lr=1e-2, weight_decay=0.1))
+    _, no_decay = run(lambda ps: fused_adam(ps, lr=1e-2))
+    _, adam = run(lambda ps: torch.optim.Adam(ps, lr=1e-2))
     assert fused.defaults["fused"] is True and not plain.defaults.get("fused")
-    for x, y in zip(a, b):
+    for x, y, c, n, m in zip(a, b, coupled, no_decay, adam):
         assert not torch.equal(x, init[0] if x.dim() == 2 else init[1])  # it stepped
         torch.testing.assert_close(x, y, rtol=1e-6, atol=1e-7)
+        assert (x - c).abs().max() > 1e-4                                 # not Adam's L2 term
+        torch.testing.assert_close(n, m, rtol=1e-6, atol=1e-7)            # no decay: plain Adam
 
     real = torch.optim.Adam
 
@@ -95,3 +100,29 @@ def test_fused_adam_is_fused_on_the_cpu_and_steps_as_torchs_adam(monkeypatch):
     monkeypatch.setattr(torch.optim, "Adam", refuses_fused)
     fallback = fused_adam([init[0].clone().requires_grad_()], lr=1e-3)
     assert isinstance(fallback, real) and not fallback.defaults.get("fused")
+
+
+def test_zero_subnormals_and_the_flush_mode():
+    """optim.zero_subnormals_ zeroes exactly the entries below float32's normal range (returning
+    how many); optim.flush_denormals flushes them on the calling thread inside the block and
+    restores the mode after it."""
+    from animateme.optim import _flush_denormal_state, flush_denormals, zero_subnormals_
+
+    tiny = torch.finfo(torch.float32).tiny
+    x = torch.tensor([0.0, -0.0, tiny / 8, -tiny / 2, tiny, -tiny, 1e-30, -3.0, float("inf")])
+    y = torch.tensor([tiny / 3, 5e-324], dtype=torch.float64)   # normal in float64, then subnormal
+    h = torch.tensor([1e-6, 1e-4, 0.0], dtype=torch.float16)    # float16: 1e-6 is subnormal
+    assert zero_subnormals_([x, y, h, torch.arange(3), None]) == 4
+    assert x.tolist() == [0.0, 0.0, 0.0, 0.0, tiny, -tiny, pytest.approx(1e-30), -3.0, float("inf")]
+    assert torch.signbit(x[1]) and y.tolist() == [tiny / 3, 0.0] and h[0] == 0 and h[1] > 0
+    assert zero_subnormals_([x, y, h]) == 0
+
+    if _flush_denormal_state() is not False:
+        pytest.skip("this process already flushes subnormals")
+    sub = torch.full((8,), tiny / 2)
+    assert ((sub * 1.5) != 0).all()
+    with flush_denormals() as on:
+        if not on:
+            pytest.skip("torch cannot set the flush mode on this CPU")
+        assert _flush_denormal_state() is True and ((sub * 1.5) == 0).all()
+    assert _flush_denormal_state() is False and ((sub * 1.5) != 0).all()

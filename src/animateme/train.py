@@ -34,7 +34,8 @@ from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, check
 from .diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from .errors import AnimateMeError
 from .nn.denoiser import DenoiserConfig, Hierarchy, build_denoiser, count_parameters
-from .optim import EMA, fused_adam, warmup_lr  # noqa: F401  (EMA: also importable from here)
+from .optim import (EMA, SUBNORMAL_SWEEP_EVERY, flush_denormals, fused_adam,  # noqa: F401  (EMA: also
+                    warmup_lr, zero_subnormals_)                            # importable from here)
 from .training import InterruptGuard, MetricsLog, TrainingInterrupted, rng_state, set_rng_state
 from .utils import resolve_device
 
@@ -48,10 +49,15 @@ class TrainConfig:
     steps: optimisation steps; batch_size: frames per step (global, split across ranks);
     lr -> lr_final: cosine (or exponential) decay over ``steps`` after ``warmup_steps`` linear warm-up;
     ema_decay: EMA of weights, with warm-up decay_t = min(ema_decay, (1+t)/(10+t));
-    grad_clip: max global gradient norm (0 = off); identity_swap: probability that a training
+    grad_clip: max global gradient norm (0 = off); weight_decay: decoupled (AdamW's: w <- w - lr *
+    weight_decay * w; :func:`animateme.optim.fused_adam`); identity_swap: probability that a training
     frame's deformation is paired with another training animation's neutral (all animations share
     the topology), which decouples identity and motion so the model cannot key a subject's
-    performance style to its face; scaling: expression-signal scaling
+    performance style to its face; identity_dropout: probability that a training frame is
+    conditioned on the mean face (a zero normalised neutral) instead of its own, so a model with
+    identity inputs (``model.identity_encoder`` / ``neutral_input``) must also denoise without
+    them and cannot rely on the face alone (no effect without identity inputs: the network never
+    reads the neutral then); scaling: expression-signal scaling
     ("global" = onehot*progression*extremeness, "local" = without extremeness);
     normalisation: the deformation scale, saved with the model: "global" (one scalar RMS: unit
     variance) | "per_vertex" | "face" (the neutral face's RMS size, the paper's scale);
@@ -82,6 +88,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     weight_decay: float = 0.0
     identity_swap: float = 0.0
+    identity_dropout: float = 0.0
     scaling: str = "global"
     normalisation: str = "global"
     frame_sampling: str = "progression"
@@ -121,6 +128,8 @@ class TrainConfig:
             bad("ema_decay", "in [0, 1)", self.ema_decay)
         if not 0.0 <= float(self.identity_swap) <= 1.0:
             bad("identity_swap", "a probability in [0, 1]", self.identity_swap)
+        if not 0.0 <= float(self.identity_dropout) <= 1.0:
+            bad("identity_dropout", "a probability in [0, 1]", self.identity_dropout)
         if self.scaling not in ("global", "local"):
             bad("scaling", "global|local", self.scaling)
         if self.normalisation not in ("global", "per_vertex", "face"):
@@ -311,6 +320,15 @@ def swap_identities(anim: torch.Tensor, train_idx: torch.Tensor, p: float, gen: 
     b = anim.shape[0]
     other = train_idx[torch.randint(0, len(train_idx), (b,), generator=gen)]
     return torch.where(torch.rand(b, generator=gen) < p, other, anim)
+
+
+def identity_keep(batch: int, p: float, gen: torch.Generator) -> torch.Tensor | None:
+    """Identity dropout: a [batch, 1, 1] float mask, 0 (the frame sees the mean face: a zero
+    normalised neutral) with probability ``p``, else 1; None for p = 0, which draws nothing from
+    ``gen`` (runs without it stay bit-identical)."""
+    if p <= 0:
+        return None
+    return (torch.rand(batch, generator=gen) >= p).float().view(batch, 1, 1)
 
 
 @dataclass
@@ -508,7 +526,8 @@ def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, r
     import torch.distributed as dist
 
     try:
-        path = GeometryTrainer(data, out, cfg, resume=resume, progress=progress, dist_info=dist_info).run(callback)
+        with flush_denormals():  # subnormal weights / Adam moments are 10-100x slower on the CPU
+            path = GeometryTrainer(data, out, cfg, resume=resume, progress=progress, dist_info=dist_info).run(callback)
         if export is not None and dist_info.main:
             from .checkpoint import export_model
 
@@ -695,13 +714,22 @@ class GeometryTrainer:
     # ---- step ------------------------------------------------------------------------------
     def draw(self) -> tuple[torch.Tensor, ...]:
         """One local batch from the run's generator: (animation [B], frame [B], t [B], noise
-        [B,N,3], whose neutral [B]), in this order of draws (resume depends on it)."""
+        [B,N,3], whose neutral [B], identity-dropout keep mask [B,1,1] or None), in this order of
+        draws (resume depends on it)."""
         b, n_vert = self.local_batch, self.deformations.shape[2]
         a, k = self.sampler.draw(b, self.gen)
         t = torch.randint(0, self.schedule.num_steps, (b,), generator=self.gen)
         noise = torch.randn(b, n_vert, 3, generator=self.gen)
         a_neu = swap_identities(a, self.train_idx_t, self.cfg.identity_swap, self.gen)
-        return a, k, t, noise, a_neu
+        keep = identity_keep(b, float(self.cfg.identity_dropout), self.gen)
+        return a, k, t, noise, a_neu, keep
+
+    def _state_tensors(self):
+        """The run's float state: weights, their EMA, Adam's moments."""
+        yield from self.model.parameters()
+        yield from self.ema.shadow
+        for st in self.opt.state.values():
+            yield from (v for k, v in st.items() if k != "step")
 
     def step(self) -> torch.Tensor:
         """One optimisation step at ``self.step_count`` (LR, batch, :func:`optimisation_step`);
@@ -710,11 +738,14 @@ class GeometryTrainer:
         self.lr = lr = learning_rate(cfg, self.step_count)
         for gparam in self.opt.param_groups:
             gparam["lr"] = lr
-        a, k, t, noise, a_neu = self.draw()
+        a, k, t, noise, a_neu, keep = self.draw()
         a_d, k_d, t_d = a.to(dev), k.to(dev), t.to(dev)
         x0 = self.norm_dev.normalise(self.deformations[a_d, k_d])
+        neutral = self.neutral_n[a_neu.to(dev)]
+        if keep is not None:
+            neutral = neutral * keep.to(dev)
         args = (self.model, self.opt, self.ema, self.step_count, x0, t_d, noise.to(dev), self.signal[a_d, k_d],
-                self.neutral_n[a_neu.to(dev)], self.alpha_bar, cfg.grad_clip)
+                neutral, self.alpha_bar, cfg.grad_clip)
         kw = {"schedule": self.schedule}
         if self.compiled is not None:
             try:
@@ -731,6 +762,8 @@ class GeometryTrainer:
         else:
             loss = optimisation_step(self.net, *args, **kw)
         self.step_count += 1
+        if self.step_count % SUBNORMAL_SWEEP_EVERY == 0:
+            zero_subnormals_(self._state_tensors())
         lval = loss.detach().double().cpu()
         self._win_loss += lval
         self._win_n += 1

@@ -46,7 +46,10 @@ def register(app: typer.Typer) -> None:
         identity_swap: Optional[float] = typer.Option(
             None, "--identity-swap", help="Probability of pairing a training frame's deformation with another "
                                           "training subject's neutral (decouples identity and motion)."),
-        weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Adam weight decay."),
+        identity_dropout: Optional[float] = typer.Option(
+            None, "--identity-dropout", help="Probability of conditioning a training frame on the mean face "
+                                             "instead of its own (with --identity-encoder)."),
+        weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Decoupled (AdamW) weight decay."),
         compile_: Optional[str] = typer.Option(
             None, "--compile", help="auto (the default: eager, measured faster) | on | off: train "
                                     "through torch.compile after a one-off compilation."),
@@ -63,7 +66,8 @@ def register(app: typer.Typer) -> None:
         over = dict(steps=steps, batch_size=batch_size, lr=lr, lr_final=lr_final, device=device,
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
-                    threads=threads, identity_swap=identity_swap, weight_decay=weight_decay, compile=compile_)
+                    threads=threads, identity_swap=identity_swap,
+                    identity_dropout=identity_dropout, weight_decay=weight_decay, compile=compile_)
         model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder,
                                        architecture=architecture).items()
                  if v is not None}
