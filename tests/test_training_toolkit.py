@@ -106,7 +106,7 @@ def test_zero_subnormals_and_the_flush_mode():
     """optim.zero_subnormals_ zeroes exactly the entries below float32's normal range (returning
     how many); optim.flush_denormals flushes them on the calling thread inside the block and
     restores the mode after it."""
-    from animateme.optim import _flush_denormal_state, flush_denormals, zero_subnormals_
+    from animateme.optim import _flushes_subnormals, flush_denormals, zero_subnormals_
 
     tiny = torch.finfo(torch.float32).tiny
     x = torch.tensor([0.0, -0.0, tiny / 8, -tiny / 2, tiny, -tiny, 1e-30, -3.0, float("inf")])
@@ -117,12 +117,12 @@ def test_zero_subnormals_and_the_flush_mode():
     assert torch.signbit(x[1]) and y.tolist() == [tiny / 3, 0.0] and h[0] == 0 and h[1] > 0
     assert zero_subnormals_([x, y, h]) == 0
 
-    if _flush_denormal_state() is not False:
+    if _flushes_subnormals():
         pytest.skip("this process already flushes subnormals")
     sub = torch.full((8,), tiny / 2)
     assert ((sub * 1.5) != 0).all()
     with flush_denormals() as on:
         if not on:
             pytest.skip("torch cannot set the flush mode on this CPU")
-        assert _flush_denormal_state() is True and ((sub * 1.5) == 0).all()
-    assert _flush_denormal_state() is False and ((sub * 1.5) != 0).all()
+        assert _flushes_subnormals() and ((sub * 1.5) == 0).all()
+    assert not _flushes_subnormals() and ((sub * 1.5) != 0).all()

@@ -58,22 +58,18 @@ def flush_denormals():
     session 11). torch sets the mode for the calling thread only, so with several threads the
     pool's other threads still compute with subnormals: :func:`zero_subnormals_` keeps a run's
     state free of them. A no-op where torch cannot set the mode."""
-    before = _flush_denormal_state()
+    before = _flushes_subnormals()
     on = torch.set_flush_denormal(True)
     try:
         yield on
     finally:
-        if on and before is False:
+        if on and not before:
             torch.set_flush_denormal(False)
 
 
-def _flush_denormal_state() -> bool | None:
-    """Whether the calling thread flushes subnormals now (None: cannot tell)."""
-    tiny = torch.tensor(torch.finfo(torch.float32).tiny)
-    try:
-        return bool((tiny / 4).item() == 0.0)
-    except RuntimeError:  # pragma: no cover
-        return None
+def _flushes_subnormals() -> bool:
+    """Whether the calling thread flushes subnormals now (a subnormal result comes out 0)."""
+    return bool((torch.tensor(torch.finfo(torch.float32).tiny) / 4).item() == 0.0)
 
 
 _EXPONENT_BITS = {torch.float32: (torch.int32, 0x7F800000), torch.float64: (torch.int64, 0x7FF0000000000000),
