@@ -7,6 +7,9 @@ compare a checkpoint with per-class mean interpolation, using only what a user h
   mean extremeness (nothing from the held-out animation), ``--samples`` takes at temperature 1,
   the specificity of their mean, and one take at temperature 0;
 - **Ours (own signal)**: the held-out animation's own progression and extremeness (Ours-Varying);
+- with ``--sampled-signal``, **Ours (sampled training signal)**: every take the progression and
+  extremeness of a random training animation of the class, so the takes vary in timing and
+  amplitude as real performances do (the training-mean signal pins both);
 - **mean interpolation**: the per-class mean training deformation curve;
 - **diversity** (mean pairwise distance between the takes) against the ground truth's spread
   around its class mean (the mean interpolation's error on the same animations);
@@ -14,11 +17,23 @@ compare a checkpoint with per-class mean interpolation, using only what a user h
   on the training subjects (leave-one-out). Specificity is a mean *Euclidean* distance, which an
   under-expressed prediction can win when performances spread widely (on the default data 0.6x
   the class mean scores 20% better than the mean itself), so a model must also beat this row, and
-  the apex magnitude ratio (generated / ground truth at the last frame) shows under-expression.
+  the apex magnitude ratio (generated / ground truth at the last frame) shows under-expression;
+- **median interpolation**: per class, frame and vertex the *geometric median* of the training
+  deformations, the face-blind constant that the mean Euclidean distance rewards (as the class
+  mean is the one squared error rewards): how much of a row's gain over the class mean a guess
+  with no model at all gets from the metric;
+- **RMS** (root-mean-square vertex distance, mm) of the class mean, the sample mean and the
+  τ = 0 take: in squared error the class mean is the best face-blind guess, so a sample mean
+  that beats it in specificity but not in RMS gains from calmness, not from knowing more.
 
 Every number is the report's specificity (mean vertex distance over frames and vertices, mm)
 with a bootstrap 95% interval over animations; ratios to mean interpolation are paired (same
-animations, the interval from the same resamples).
+animations, the interval from the same resamples), and each ratio also gets its interval over
+*subjects* (a cluster bootstrap). With three held-out subjects that one is wide, and it should
+be: subjects differ far more than animations (on the default data one performs at 0.53x its
+class means, another at 1.83x), so which three are held out moves every ratio. The JSON keeps
+every animation's numbers and subject; ``benchmarks/bench_crossval.py`` pools the JSONs of
+models trained with each subject held out once (subject-level cross-validation).
 
     python benchmarks/bench_generalisation.py --data data/prepared.npz --ckpt runs/x/checkpoint.pt \\
         [--samples 4] [--sampler ddim --steps 25 | --sampler dpm++2m-sde --steps 10] [--max-items 36] \\
@@ -35,7 +50,7 @@ import torch
 
 from animateme.data.prepare import PreparedDataset
 from animateme.expression import dataset_signal
-from animateme.evaluate.metrics import diversity
+from animateme.evaluate.metrics import diversity, geometric_median
 from animateme.evaluate.run import bootstrap_ci, paired_ratio, training_mean_signal
 from animateme.generation import load_checkpoint, sample_deformations
 
@@ -43,6 +58,11 @@ from animateme.generation import load_checkpoint, sample_deformations
 def spec_mm(gen: np.ndarray, gt: np.ndarray) -> float:
     """Mean vertex distance (mm) of [K,N,3] or [S,K,N,3] (mean over samples) to ``gt`` [K,N,3]."""
     return float(np.linalg.norm(gen - gt, axis=-1).mean() * 1e3)
+
+
+def rms_mm(gen: np.ndarray, gt: np.ndarray) -> float:
+    """Root-mean-square vertex distance (mm) of [K,N,3] to ``gt`` [K,N,3]."""
+    return float(np.sqrt(np.mean(np.sum((gen - gt) ** 2, axis=-1))) * 1e3)
 
 
 def bootstrap(values) -> tuple[float, float, float]:
@@ -87,22 +107,30 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
 
 
 def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, scaling, sampler="ddim",
-                   anchor=True) -> dict:
+                   anchor=True, medians=None, sampled_signal=False) -> dict:
     """Every row for ``items``; on a training animation the class mean leaves that animation out
     (leave-one-out), so mean interpolation is not scored on its own input."""
     own = ds.expression_signal(scaling)
     rows = {k: [] for k in ("mean", "shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div",
-                            "gt_spread", "apex_t0", "apex_t1")}
+                            "gt_spread", "apex_t0", "apex_t1", "median", "mean_rms", "median_rms",
+                            "tm_mean_rms", "tm_t0_rms")}
+    if sampled_signal:
+        rows.update({k: [] for k in ("ts_t1", "ts_mean", "ts_div")})
     tr = ds.train_indices
     for j, a in enumerate(items):
         a = int(a)
         gt = ds.deformations[a]
         lab = int(ds.label[a])
         mean = means[lab]
+        median = medians[lab] if medians is not None else mean
         if not ds.is_test[a]:
             others = tr[(ds.label[tr] == lab) & (tr != a)]
             mean = ds.deformations[others].mean(0)
+            median = geometric_median(ds.deformations[others])
         rows["mean"].append(spec_mm(mean, gt))
+        rows["median"].append(spec_mm(median, gt))
+        rows["mean_rms"].append(rms_mm(mean, gt))
+        rows["median_rms"].append(rms_mm(median, gt))
         rows["shrunk"].append(spec_mm(ALPHA[0] * mean, gt))
         rows["gt_spread"].append(spec_mm(mean, gt))
         gt_apex = float(np.linalg.norm(gt[-1], axis=-1).mean())
@@ -111,38 +139,75 @@ def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, sca
         x = sample_deformations(model, neu, tm_signal[lab], samples=samples, **kw)
         rows["tm_t1"].append(float(np.mean([spec_mm(s, gt) for s in x])))
         rows["tm_mean"].append(spec_mm(x.mean(0), gt))
+        rows["tm_mean_rms"].append(rms_mm(x.mean(0), gt))
         rows["div"].append(diversity(x))
         x0 = sample_deformations(model, neu, tm_signal[lab], samples=1, temperature=0.0, **kw)
         rows["tm_t0"].append(spec_mm(x0[0], gt))
+        rows["tm_t0_rms"].append(rms_mm(x0[0], gt))
         rows["apex_t0"].append(float(np.linalg.norm(x0[0, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
         rows["apex_t1"].append(float(np.linalg.norm(x[:, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
         xo = sample_deformations(model, neu, own[a], samples=samples, **kw)
         rows["own_t1"].append(float(np.mean([spec_mm(s, gt) for s in xo])))
         rows["own_mean"].append(spec_mm(xo.mean(0), gt))
+        if sampled_signal:
+            # every take its own signal: a random training animation of the class (its progression
+            # and extremeness), so the takes vary in timing and amplitude as real performances do
+            pool = tr[(ds.label[tr] == lab) & (tr != a)]
+            picks = np.random.default_rng(seed + 7919 * a).choice(pool, samples, replace=pool.size < samples)
+            xt = sample_deformations(model, neu, own[picks], samples=samples, **kw)
+            rows["ts_t1"].append(float(np.mean([spec_mm(s, gt) for s in xt])))
+            rows["ts_mean"].append(spec_mm(xt.mean(0), gt))
+            rows["ts_div"].append(diversity(xt))
     return rows
 
 
-def summarise(rows: dict) -> dict:
+RATIOS = {**{k: "mean" for k in ("shrunk", "median", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "ts_t1",
+                                  "ts_mean")},
+          **{k: "mean_rms" for k in ("median_rms", "tm_mean_rms", "tm_t0_rms")}}
+
+
+def summarise(rows: dict, groups=None) -> dict:
+    """Means with bootstrap intervals over animations, paired ratios to mean interpolation; with
+    ``groups`` (the subject of each animation) also the ratios' intervals over *subjects*
+    (``"<key>/mean@subjects"``, a cluster bootstrap): the animations of one subject are not
+    independent, and the subject is the unit a model has to generalise to."""
     out = {k: bootstrap(v) for k, v in rows.items()}
-    for k in ("shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean"):
-        out[f"{k}/mean"] = ratio_ci(rows[k], rows["mean"])
+    ratios = {k: ref for k, ref in RATIOS.items() if k in rows}
+    divs = [d for d in ("div", "ts_div") if d in rows]
+    for k, ref in ratios.items():
+        out[f"{k}/mean"] = ratio_ci(rows[k], rows[ref])
     for k in ("tm_t1", "tm_mean", "tm_t0"):
         out[f"{k}/shrunk"] = ratio_ci(rows[k], rows["shrunk"])
-    out["div/gt_spread"] = ratio_ci(rows["div"], rows["gt_spread"])
+    for d in divs:
+        out[f"{d}/gt_spread"] = ratio_ci(rows[d], rows["gt_spread"])
+    if groups is not None and len(set(groups)) >= 2:
+        for k, ref in ratios.items():
+            r = paired_ratio(rows[k], rows[ref], groups=groups)
+            out[f"{k}/mean@subjects"] = (r["ratio"], r["ci95"][0], r["ci95"][1])
+        for d in divs:
+            r = paired_ratio(rows[d], rows["gt_spread"], groups=groups)
+            out[f"{d}/gt_spread@subjects"] = (r["ratio"], r["ci95"][0], r["ci95"][1])
     out["n"] = len(rows["mean"])
+    out["n_subjects"] = len(set(groups)) if groups is not None else None
     return out
 
 
 ALPHA = [1.0]   # the shrinkage of the "shrunk" row, fitted in main()
 
 LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subjects)",
-          "shrunk": "shrunk mean interpolation (alpha fitted on training subjects)", "tm_t1": "Ours (training-mean signal), τ = 1",
+          "shrunk": "shrunk mean interpolation (alpha fitted on training subjects)",
+          "median": "median interpolation (per-point geometric median of the training animations)", "tm_t1": "Ours (training-mean signal), τ = 1",
           "tm_mean": "Ours (training-mean signal), mean of the takes", "tm_t0": "Ours (training-mean signal), τ = 0",
           "own_t1": "Ours (own signal = Ours-Varying), τ = 1", "own_mean": "Ours (own signal), mean of the takes",
           "div": "diversity (mean pairwise distance of the takes)",
           "gt_spread": "ground truth's spread around its class mean",
           "apex_t0": "apex magnitude / ground truth, τ = 0 (ratio, not mm)",
-          "apex_t1": "apex magnitude / ground truth, τ = 1 (ratio, not mm)"}
+          "apex_t1": "apex magnitude / ground truth, τ = 1 (ratio, not mm)",
+          "mean_rms": "RMS: per-class mean interpolation", "median_rms": "RMS: median interpolation",
+          "tm_mean_rms": "RMS: Ours (training-mean signal), mean of the takes",
+          "tm_t0_rms": "RMS: Ours (training-mean signal), τ = 0",
+          "ts_t1": "Ours (sampled training signal), τ = 1", "ts_mean": "Ours (sampled training signal), mean of the takes",
+          "ts_div": "diversity of the sampled-signal takes"}
 
 
 def main(argv=None) -> int:
@@ -157,6 +222,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-anchor", action="store_true",
                     help="the raw sampler output, without the neutral anchor (the sessions 4-9 numbers)")
     ap.add_argument("--max-items", type=int, default=None, help="at most this many animations per split")
+    ap.add_argument("--sampled-signal", action="store_true",
+                    help="also score takes that each get the signal of a random training animation of the class")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
@@ -169,6 +236,7 @@ def main(argv=None) -> int:
         getattr(model, "train_config", None), dict) else "global"
     tr = ds.train_indices
     means = np.stack([ds.deformations[tr[ds.label[tr] == c]].mean(0) for c in range(ds.num_classes)])
+    medians = np.stack([geometric_median(ds.deformations[tr[ds.label[tr] == c]]) for c in range(ds.num_classes)])
     tm = training_mean_signals(ds, scaling)
     ALPHA[0] = fit_shrinkage(ds)
     print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
@@ -181,19 +249,31 @@ def main(argv=None) -> int:
             step = max(1, len(items) // args.max_items)
             items = items[::step][: args.max_items]
         rows = evaluate_items(model, ds, items, means, tm, args.samples, args.steps, args.seed, scaling,
-                              args.sampler, anchor=not args.no_anchor)
-        result[name] = {"summary": summarise(rows), "rows": rows}
+                              args.sampler, anchor=not args.no_anchor, medians=medians,
+                              sampled_signal=args.sampled_signal)
+        subjects = [str(ds.subjects[int(ds.subject[a])]) for a in items]
+        result[name] = {"summary": summarise(rows, subjects), "rows": rows, "items": [int(a) for a in items],
+                        "subjects": subjects}
         s = result[name]["summary"]
-        print(f"\n{name} ({s['n']} animations; mm, bootstrap 95% interval; ratio to mean interpolation, paired)")
+        print(f"\n{name} ({s['n']} animations of {s['n_subjects']} subjects; mm, bootstrap 95% interval; ratio to "
+              "mean interpolation, paired, its interval over animations and (in brackets) over subjects)")
         for k, label in LABELS.items():
+            if k not in s:
+                continue
             m, lo, hi = s[k]
             r = s.get(f"{k}/mean")
             rtxt = f"   ×{r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]" if r else ""
+            r3 = s.get(f"{k}/mean@subjects")
+            rtxt += f" (subjects [{r3[1]:.3f}, {r3[2]:.3f}])" if r3 else ""
             r2 = s.get(f"{k}/shrunk")
             rtxt += f"   vs shrunk ×{r2[0]:.3f} [{r2[1]:.3f}, {r2[2]:.3f}]" if r2 else ""
             print(f"  {label:52s} {m:.3f} [{lo:.3f}, {hi:.3f}]{rtxt}")
-        r = s["div/gt_spread"]
-        print(f"  {'diversity / ground-truth spread':52s} {r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]")
+        for d, label in (("div", "diversity / ground-truth spread"), ("ts_div", "… of the sampled-signal takes")):
+            if f"{d}/gt_spread" not in s:
+                continue
+            r, r3 = s[f"{d}/gt_spread"], s.get(f"{d}/gt_spread@subjects")
+            print(f"  {label:52s} {r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]"
+                  + (f" (subjects [{r3[1]:.3f}, {r3[2]:.3f}])" if r3 else ""))
     h, t = result["held-out subjects"]["summary"], result["training subjects"]["summary"]
     gap = h["tm_t0"][0] / t["tm_t0"][0]
     gap_mean = h["mean"][0] / t["mean"][0]

@@ -100,6 +100,33 @@ def test_metrics_known_values():
         M.per_frame_error(gt[:, :10], gt)
 
 
+def test_geometric_median_minimises_the_mean_distance():
+    # five collinear points with an outlier: the median is the middle one, the mean is dragged away
+    pts = np.zeros((5, 1, 3))
+    pts[:, 0, 0] = [0.0, 1.0, 2.0, 3.0, 100.0]
+    gm = M.geometric_median(pts)
+    assert gm.shape == (1, 3) and gm[0] == pytest.approx([2.0, 0, 0], abs=1e-4)
+    # an equilateral triangle: the Fermat point is the centroid; a square with its centre: the centre
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0.5, np.sqrt(3) / 2, 0]], float)[:, None]
+    assert M.geometric_median(tri)[0] == pytest.approx(tri.mean(0)[0], abs=1e-5)
+    sq = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [2, 2, 0], [1, 1, 0]], float)[:, None]
+    assert M.geometric_median(sq)[0] == pytest.approx([1, 1, 0], abs=1e-6)
+    # batched [M,K,N,3]: every point on its own, and no perturbation does better
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((9, 4, 6, 3)) * np.array([1.0, 0.2, 3.0])
+    x[0] += 8.0                                           # one far sample per point
+    y = M.geometric_median(x).astype(np.float64)
+    cost = lambda c: np.linalg.norm(x - c[None], axis=-1).mean(0)   # [K,N]
+    c0 = cost(y)
+    assert np.all(c0 <= cost(x.mean(0)) + 1e-9) and (c0 < cost(x.mean(0)) - 1e-3).mean() > 0.9
+    for _ in range(20):
+        assert np.all(c0 <= cost(y + 1e-3 * rng.standard_normal(y.shape)) + 1e-9)
+    assert M.geometric_median(x[:, 1:2, 2:3])[0, 0] == pytest.approx(y[1, 2], abs=1e-5)
+    assert np.allclose(M.geometric_median(x[:2]), x[:2].mean(0), atol=1e-6)   # M = 2: the mean
+    with pytest.raises(AnimateMeError):
+        M.geometric_median(np.zeros((3, 4, 2)))
+
+
 # ------------------------------------------------------------------------------------ classifier
 def test_classifier_separates_classes_and_round_trips(data, clf, tmp_path):
     test = data.test_indices
@@ -318,6 +345,33 @@ def test_cli_user_errors_are_one_line(tmp_path, capsys):
         assert e.value.code == 2 and needle in err and "\n" not in err  # checked before the data is read
 
 
+def test_cluster_bootstrap_resamples_whole_subjects():
+    from animateme.evaluate.run import bootstrap_ci, paired_ratio
+
+    rng = np.random.default_rng(0)
+    # 4 subjects x 30 animations; two subjects score 0, two score 10: the animations are not
+    # independent draws, and only resampling subjects shows how little 4 subjects pin the mean down
+    groups = np.repeat(["a", "b", "c", "d"], 30)
+    v = np.repeat([0.0, 0.0, 10.0, 10.0], 30) + 0.1 * rng.standard_normal(120)
+    lo, hi = bootstrap_ci(v)
+    glo, ghi = bootstrap_ci(v, groups=groups)
+    assert hi - lo < 2.5 and lo < 5.0 < hi                  # items: about +-1.8 around 5
+    assert glo < 1.5 and ghi > 8.5                           # subjects: nearly 0 to 10
+    # one item per group is the item bootstrap itself, resample for resample
+    assert bootstrap_ci(v, groups=np.arange(120)) == pytest.approx(bootstrap_ci(v), abs=1e-12)
+    # the paired ratio keeps the pairing inside the drawn subjects
+    den = 1.0 + np.repeat([1.0, 2.0, 3.0, 4.0], 30)
+    num = 0.9 * den                                          # exactly 0.9 in every subject
+    r = paired_ratio(num, den, groups=groups)
+    assert r["ratio"] == pytest.approx(0.9) and r["ci95"] == pytest.approx([0.9, 0.9], abs=1e-9)
+    num2 = den * np.repeat([0.6, 0.8, 1.0, 1.2], 30)          # the ratio differs by subject
+    ri, rg = paired_ratio(num2, den), paired_ratio(num2, den, groups=groups)
+    assert rg["ratio"] == ri["ratio"] and (rg["ci95"][1] - rg["ci95"][0]) > 2 * (ri["ci95"][1] - ri["ci95"][0])
+    assert bootstrap_ci(v, groups=np.zeros(120)) is None and paired_ratio(num, den, groups=np.zeros(120)) is None
+    with pytest.raises(ValueError):
+        bootstrap_ci(v, groups=groups[:119])
+
+
 def test_training_mean_signal_intervals_and_paired_ratios(data, clf, tmp_path):
     """The "training-mean" row gets each class's training mean progression and extremeness (nothing
     from the held-out animation); rows carry bootstrap intervals and paired ratios to mean
@@ -353,6 +407,21 @@ def test_training_mean_signal_intervals_and_paired_ratios(data, clf, tmp_path):
     assert res["gt_spread_mm"]["mean"] == pytest.approx(sp["mean"], rel=1e-5)
     md = render_markdown(res)
     assert "## Intervals and the simplest baseline" in md and "×1.000 [1.000, 1.000]" in md
+    # the same ratios over held-out subjects (cluster bootstrap) and per subject
+    osub = res["over_subjects"]
+    names = sorted({data.subjects[data.subject[a]] for a in data.test_indices})
+    assert sorted(osub["subjects"]) == names and len(names) >= 2 and set(osub["rows"]) == {"tm", "far"}
+    assert all(v == pytest.approx(1.0) for v in osub["rows"]["tm"]["per_subject"].values())
+    fs = osub["rows"]["far"]
+    assert all(v > 1.0 for v in fs["per_subject"].values())
+    assert fs["specificity_over_mean_interpolation"]["ratio"] == pytest.approx(f["ratio"])
+    lo, hi = fs["specificity_over_mean_interpolation"]["ci95"]
+    assert min(fs["per_subject"].values()) - 1e-9 <= lo <= f["ratio"] <= hi <= max(fs["per_subject"].values()) + 1e-9
+    ref = np.asarray(res["per_item_specificity_mm"]["mean"])
+    test_subj = np.asarray([data.subjects[data.subject[a]] for a in data.test_indices])
+    for n in names:
+        assert osub["mean_interpolation_mm"][n] == pytest.approx(ref[test_subj == n].mean())
+    assert "### Over subjects" in md and f"{names[0]} (spec. ratio)" in md
     # through the pipeline: the held-out / training-subject gap of mean interpolation
     out = evaluate(data, tmp_path / "rep", methods="mean", classifier=clf, noise_floor_mm=0.2)
     g = out["training_subjects"]

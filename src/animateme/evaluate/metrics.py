@@ -12,6 +12,9 @@ distances between the meshes themselves.
 - :func:`mean_acceleration` — temporal smoothness (mean vertex acceleration, mm / frame²).
 - :func:`frechet_distance` — between two sets of feature vectors (classifier LSTM features).
 - :func:`confusion_matrix`, :func:`accuracy`.
+- :func:`geometric_median` — per vertex and frame, the point that minimises the mean Euclidean
+  distance to a set of animations (what a face-blind constant guess should be under specificity,
+  as the class mean is under squared error).
 """
 from __future__ import annotations
 
@@ -32,6 +35,7 @@ __all__ = [
     "confusion_matrix",
     "accuracy",
     "mean_std",
+    "geometric_median",
 ]
 
 
@@ -166,3 +170,36 @@ def mean_std(values) -> tuple[float, float]:
     if v.size == 0:
         return float("nan"), float("nan")
     return float(v.mean()), float(v.std())
+
+
+def geometric_median(animations, iters: int = 200, tol: float = 1e-10) -> np.ndarray:
+    """Per point the geometric median of ``animations`` float [M,...,3] over its first axis: the
+    ``y`` that minimises the mean Euclidean distance ``mean_m |x_m - y|`` (Weiszfeld's iteration
+    from the mean, every point at once, float64; a point that lands on a sample is kept there
+    when that sample is the minimiser, i.e. when the other samples' unit pull is at most 1).
+    Returns float32 [...,3]. For M <= 2 any point between the samples is a minimiser; the mean
+    is returned."""
+    x = np.asarray(animations, dtype=np.float64)
+    if x.ndim < 2 or x.shape[-1] != 3 or x.shape[0] == 0:
+        raise AnimateMeError(f"animations: expected [M,...,3] with M >= 1, found shape {list(x.shape)}")
+    y = x.mean(0)
+    if x.shape[0] <= 2:
+        return y.astype(np.float32)
+    scale = max(float(np.abs(x).max()), 1e-30)
+    for _ in range(int(iters)):
+        d = np.linalg.norm(x - y[None], axis=-1)                 # [M,...]
+        on = d <= 1e-12 * scale
+        w = np.where(on, 0.0, 1.0 / np.maximum(d, 1e-300))
+        wsum = w.sum(0)
+        t = (w[..., None] * x).sum(0) / np.maximum(wsum, 1e-300)[..., None]
+        # Vardi & Zhang: at a sample point, move only if the pull of the others exceeds 1
+        if on.any():
+            r = np.linalg.norm((w[..., None] * (x - y[None])).sum(0), axis=-1)
+            eta = on.sum(0)
+            lam = np.where(eta > 0, np.minimum(1.0, eta / np.maximum(r, 1e-300)), 0.0)
+            t = (1.0 - lam)[..., None] * t + lam[..., None] * y
+        step = float(np.abs(t - y).max())
+        y = t
+        if step <= tol * scale:
+            break
+    return y.astype(np.float32)

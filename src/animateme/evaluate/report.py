@@ -132,6 +132,22 @@ def render_intervals(results: dict) -> list[str]:
         lines += ["", f"Ground truth's spread around its class's training mean: {fmt_num(sp.get('mean'))} mm "
                   f"{_ci(sp.get('ci95'))} (diversity is compared with it: a sampler as varied as real performances "
                   "has a diversity near √2 times that spread)."]
+    subj = results.get("over_subjects")
+    if subj and subj.get("rows"):
+        names = subj["subjects"]
+        lines += ["", "### Over subjects", "",
+                  f"The same paired ratios with their intervals over the {len(names)} held-out *subjects* (a cluster "
+                  "bootstrap: a subject's animations are not independent draws), and per subject. Subjects differ far "
+                  "more than animations do: a restrained held-out subject rewards a restrained method, an expressive "
+                  "one punishes it, so an interval over animations alone can make a tie look like a win.", "",
+                  "| Method | Spec. / mean interp. | Sample mean / mean interp. | "
+                  + " | ".join(f"{n} (spec. ratio)" for n in names) + " |",
+                  "|---|---:|---:|" + "---:|" * len(names),
+                  "| Mean interpolation (mm) | | | " + " | ".join(fmt_num(subj["mean_interpolation_mm"][n]) for n in names) + " |"]
+        for key, g in subj["rows"].items():
+            lines.append(f"| {g['name']} | {_ratio(g.get('specificity_over_mean_interpolation'))} | "
+                         f"{_ratio(g.get('sample_mean_over_mean_interpolation'))} | "
+                         + " | ".join(f"×{fmt_num(g['per_subject'][n], 3)}" for n in names) + " |")
     gap = results.get("training_subjects")
     if gap:
         lines += ["", "### Training subjects vs held-out subjects", "",

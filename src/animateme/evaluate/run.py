@@ -52,23 +52,78 @@ def heatmap_items(data: PreparedDataset, test: np.ndarray, count: int = 3) -> li
 BOOTSTRAP = 2000
 
 
-def bootstrap_ci(values, n: int = BOOTSTRAP, seed: int = 0) -> list[float] | None:
-    """95% percentile interval of the mean of ``values`` over ``n`` resamples (None for < 2)."""
+def _resample(size: int, n: int, seed: int, groups):
+    """``n`` cluster-bootstrap resamples as a weight matrix float64 [n, size]: whole groups (one
+    label per item) are drawn with replacement, and item i weighs as often as its group was drawn,
+    so items that are not independent (the animations of one subject) do not narrow the interval.
+    Singleton groups in item order draw exactly the item bootstrap's resamples."""
+    rng = np.random.default_rng(seed)
+    g = np.asarray(groups)
+    if g.shape != (size,):
+        raise ValueError(f"groups: expected one label per item ({size}), found shape {list(g.shape)}")
+    _, gid = np.unique(g, return_inverse=True)
+    ng = int(gid.max()) + 1
+    counts = np.zeros((n, ng))
+    np.add.at(counts, (np.arange(n)[:, None], rng.integers(0, ng, size=(n, ng))), 1.0)
+    return counts[:, gid]
+
+
+def bootstrap_ci(values, n: int = BOOTSTRAP, seed: int = 0, groups=None) -> list[float] | None:
+    """95% percentile interval of the mean of ``values`` over ``n`` resamples (None for < 2 items,
+    or < 2 groups). ``groups``: resample whole groups (e.g. subjects) instead of items."""
     v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.size < 2:
+    if v.size < 2 or (groups is not None and len(set(np.asarray(groups).tolist())) < 2):
         return None
-    m = v[np.random.default_rng(seed).integers(0, v.size, size=(n, v.size))].mean(1)
+    if groups is None:
+        m = v[np.random.default_rng(seed).integers(0, v.size, size=(n, v.size))].mean(1)
+    else:
+        w = _resample(v.size, n, seed, groups)
+        m = (w @ v) / np.maximum(w.sum(1), 1e-12)
     return [float(np.percentile(m, 2.5)), float(np.percentile(m, 97.5))]
 
 
-def paired_ratio(num, den, n: int = BOOTSTRAP, seed: int = 0) -> dict | None:
-    """mean(num) / mean(den) over the same items, with its paired bootstrap 95% interval."""
+def paired_ratio(num, den, n: int = BOOTSTRAP, seed: int = 0, groups=None) -> dict | None:
+    """mean(num) / mean(den) over the same items, with its paired bootstrap 95% interval
+    (``groups``: a cluster bootstrap over them, see :func:`bootstrap_ci`)."""
     a, b = np.asarray(num, float), np.asarray(den, float)
     if a.size != b.size or a.size < 2 or b.mean() <= 0:
         return None
-    idx = np.random.default_rng(seed).integers(0, a.size, size=(n, a.size))
-    r = a[idx].mean(1) / np.maximum(b[idx].mean(1), 1e-12)
+    if groups is not None and len(set(np.asarray(groups).tolist())) < 2:
+        return None
+    if groups is None:
+        idx = np.random.default_rng(seed).integers(0, a.size, size=(n, a.size))
+        r = a[idx].mean(1) / np.maximum(b[idx].mean(1), 1e-12)
+    else:
+        w = _resample(a.size, n, seed, groups)
+        r = (w @ a) / np.maximum(w @ b, 1e-12)
     return {"ratio": float(a.mean() / b.mean()), "ci95": [float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))]}
+
+
+def _subject_intervals(data: PreparedDataset, test: np.ndarray, rows: list, per_item: dict) -> dict | None:
+    """The paired ratios to mean interpolation with their intervals over held-out *subjects* (a
+    cluster bootstrap: a subject's animations are not independent draws, and subjects differ far
+    more than animations do) and per subject; None without mean interpolation or with < 2 subjects."""
+    if "mean" not in per_item:
+        return None
+    groups = [data.subjects[int(data.subject[a])] for a in test]
+    names = list(dict.fromkeys(groups))
+    if len(names) < 2:
+        return None
+    ref = np.asarray(per_item["mean"]["specificity"], float)
+    g = np.asarray(groups)
+    out = {"subjects": names, "mean_interpolation_mm": {s: float(ref[g == s].mean()) for s in names}, "rows": {}}
+    for r in rows[1:]:
+        key = r["key"]
+        if key not in per_item or key == "mean":
+            continue
+        spec = np.asarray(per_item[key]["specificity"], float)
+        smean = np.asarray(per_item[key]["sample_mean"], float)
+        out["rows"][key] = {
+            "name": r["name"],
+            "specificity_over_mean_interpolation": paired_ratio(spec, ref, groups=groups),
+            "sample_mean_over_mean_interpolation": paired_ratio(smean, ref, groups=groups),
+            "per_subject": {s: float(spec[g == s].mean() / max(ref[g == s].mean(), 1e-12)) for s in names}}
+    return out
 
 
 def training_mean_signal(data: PreparedDataset) -> tuple[np.ndarray, np.ndarray]:
@@ -231,6 +286,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
             if r["key"] in per_item and r["key"] != "mean":
                 r["specificity_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["specificity"], ref)
                 r["sample_mean_over_mean_interpolation"] = paired_ratio(per_item[r["key"]]["sample_mean"], ref)
+    by_subject = _subject_intervals(data, test, rows, per_item)
 
     fd_floor = None
     if train_feat is not None and test.size >= 2:
@@ -247,6 +303,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
         "gt_spread_mm": {"mean": float(np.mean(gt_spread)), "ci95": bootstrap_ci(gt_spread),
                          "what": "the held-out animations' distance to their class's training mean (mm)"},
         "per_item_specificity_mm": {key: v["specificity"] for key, v in per_item.items()},
+        "over_subjects": by_subject,
         "rows": rows,
         "skipped": [],
         "paper_coma": {k_: {"accuracy": v[0], "specificity_mm": v[1]} for k_, v in PAPER_COMA.items()},

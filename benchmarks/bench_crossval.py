@@ -1,0 +1,169 @@
+"""Benchmark: subject-level cross-validation of issue #13's generalisation numbers.
+
+One held-out split has three subjects, and subjects differ far more than animations do: on the
+default data the most restrained subject performs at about half its class means and the most
+expressive one at nearly twice them. So which three subjects are held out moves every ratio to
+mean interpolation. A calm held-out draw rewards a calm model (and the shrunk class mean), an
+expressive one punishes it. Intervals over the 36 animations of one split do not show this,
+since the animations of one subject are not independent draws.
+
+This script pools ``bench_generalisation.py --json`` outputs of models trained on folds that
+hold out disjoint subjects (e.g. 4 folds of 3 subjects: every subject held out once). It prints
+the pooled rows with two bootstrap 95% intervals, over animations and over subjects (a cluster
+bootstrap), then every fold's and every subject's ratios, and issue #13's targets against the
+subject-level intervals:
+
+    for f in A B C D; do
+        animateme data prepare data/synth --out fold$f.npz --test-subjects ...   # 3 subjects each
+        animateme train --data fold$f.npz --out runs/fold$f --steps 8000 --threads 1
+        python benchmarks/bench_generalisation.py --data fold$f.npz --ckpt runs/fold$f/checkpoint.pt \\
+            --json cv_$f.json
+    done
+    python benchmarks/bench_crossval.py cv_A.json cv_B.json cv_C.json cv_D.json [--json pooled.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_generalisation import LABELS, RATIOS, summarise  # noqa: E402
+
+HELD, TRAIN = "held-out subjects", "training subjects"
+
+
+class CrossValError(Exception):
+    pass
+
+
+def load_folds(paths) -> list[dict]:
+    folds = []
+    for p in paths:
+        try:
+            d = json.loads(Path(p).read_text())
+        except (OSError, ValueError) as e:
+            raise CrossValError(f"{p}: expected a bench_generalisation.py --json output ({e})") from None
+        for split in (HELD, TRAIN):
+            if split not in d or "subjects" not in d[split] or "rows" not in d[split]:
+                raise CrossValError(f"{p}: expected a bench_generalisation.py --json output with per-animation "
+                                    f"rows and subjects under {split!r} (rerun it with this version)")
+        d["path"] = str(p)
+        folds.append(d)
+    if len(folds) < 2:
+        raise CrossValError("expected at least two fold JSONs")
+    seen: dict[str, str] = {}
+    for d in folds:
+        for s in sorted(set(d[HELD]["subjects"])):
+            if s in seen:
+                raise CrossValError(f"{d['path']}: subject {s} is also held out in {seen[s]} (folds must hold out "
+                                    "disjoint subjects)")
+            seen[s] = d["path"]
+    settings = {(d.get("samples"), d.get("sampler"), d.get("anchor")) for d in folds}
+    if len(settings) > 1:
+        raise CrossValError(f"folds were scored with different settings (samples, sampler, anchor): {sorted(map(str, settings))}")
+    return folds
+
+
+def pool(folds: list[dict], split: str) -> tuple[dict, list[str]]:
+    keys = [k for k in folds[0][split]["rows"] if all(k in d[split]["rows"] for d in folds)]
+    rows = {k: [v for d in folds for v in d[split]["rows"][k]] for k in keys}
+    subjects = [s for d in folds for s in d[split]["subjects"]]
+    return rows, subjects
+
+
+def _fmt(r) -> str:
+    return f"×{r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]" if r else "–"
+
+
+def crossval(folds: list[dict]) -> dict:
+    rows, subjects = pool(folds, HELD)
+    s = summarise(rows, subjects)
+    trows, tsubj = pool(folds, TRAIN)
+    t = summarise(trows, tsubj)
+    per_subject = {}
+    for name in dict.fromkeys(subjects):
+        idx = [i for i, x in enumerate(subjects) if x == name]
+        sub = {k: [rows[k][i] for i in idx] for k in rows}
+        per_subject[name] = {"n": len(idx), "mean_interp_mm": float(np.mean(sub["mean"])),
+                             **{f"{k}/mean": float(np.mean(sub[k]) / np.mean(sub[ref])) for k, ref in RATIOS.items()
+                                if k in sub}}
+    per_fold = []
+    for d in folds:
+        fs = d[HELD]["summary"]
+        per_fold.append({"path": d["path"], "subjects": sorted(set(d[HELD]["subjects"])),
+                         "mean_interp_mm": fs["mean"][0],
+                         **{f"{k}/mean": fs[f"{k}/mean"][0] for k in ("shrunk", "tm_t1", "tm_mean", "tm_t0")},
+                         "gap_t0": fs["tm_t0"][0] / d[TRAIN]["summary"]["tm_t0"][0]})
+    gap = {"ours_t0": s["tm_t0"][0] / t["tm_t0"][0], "ours_t1": s["tm_t1"][0] / t["tm_t1"][0],
+           "ours_mean": s["tm_mean"][0] / t["tm_mean"][0], "mean_interp": s["mean"][0] / t["mean"][0]}
+    return {"folds": [d["path"] for d in folds], "settings": {k: folds[0].get(k) for k in ("samples", "sampler", "anchor")},
+            "held-out": s, "training": t, "per_fold": per_fold, "per_subject": per_subject, "gap": gap}
+
+
+def report(res: dict) -> str:
+    s, out = res["held-out"], []
+    st = res["settings"]
+    out.append(f"{len(res['folds'])} folds, {s['n']} held-out animations of {s['n_subjects']} subjects "
+               f"({st['samples']} takes, {st['sampler']}, anchor {st['anchor']})")
+    out.append("pooled held-out rows: mm [over animations]; ratio to mean interpolation, paired: "
+               "[over animations] [over subjects]")
+    for k, label in LABELS.items():
+        if k not in s:
+            continue
+        m, lo, hi = s[k]
+        r, rs = s.get(f"{k}/mean"), s.get(f"{k}/mean@subjects")
+        tail = f"   {_fmt(r)}  subjects [{rs[1]:.3f}, {rs[2]:.3f}]" if r else ""
+        out.append(f"  {label:52s} {m:.3f} [{lo:.3f}, {hi:.3f}]{tail}")
+    for key, label in (("div", "diversity / ground-truth spread"), ("ts_div", "… of the sampled-signal takes")):
+        if f"{key}/gt_spread" in s:
+            d, ds = s[f"{key}/gt_spread"], s.get(f"{key}/gt_spread@subjects")
+            out.append(f"  {label:52s} {_fmt(d)[1:]}  subjects [{ds[1]:.3f}, {ds[2]:.3f}]")
+    out.append("\nper fold (held-out): mean interp mm | shrunk | τ = 1 | mean of takes | τ = 0 | held-out/training τ = 0")
+    for f in res["per_fold"]:
+        out.append(f"  {','.join(f['subjects'])}: {f['mean_interp_mm']:.3f} | ×{f['shrunk/mean']:.3f} | "
+                   f"×{f['tm_t1/mean']:.3f} | ×{f['tm_mean/mean']:.3f} | ×{f['tm_t0/mean']:.3f} | {f['gap_t0']:.3f}")
+    out.append("\nper held-out subject: mean interp mm | shrunk | median | τ = 1 | mean of takes | τ = 0")
+    for name, p in res["per_subject"].items():
+        out.append(f"  {name}: {p['mean_interp_mm']:.3f} | ×{p['shrunk/mean']:.3f} | ×{p['median/mean']:.3f} | "
+                   f"×{p['tm_t1/mean']:.3f} | ×{p['tm_mean/mean']:.3f} | ×{p['tm_t0/mean']:.3f}")
+    g = res["gap"]
+    out.append(f"\nheld-out / training subjects (pooled): Ours τ = 0 {g['ours_t0']:.3f}, τ = 1 {g['ours_t1']:.3f}, "
+               f"mean of takes {g['ours_mean']:.3f}; mean interpolation {g['mean_interp']:.3f}")
+    tm, t1, dv = s["tm_mean/mean@subjects"], s["tm_t1/mean@subjects"], s["div/gt_spread@subjects"]
+    verdict = lambda ok, unsure: "met" if ok else ("not established" if unsure else "not met")  # noqa: E731
+    out.append("\nissue #13's targets, against the intervals over subjects:")
+    out.append(f"  sample mean <= 0.90 x mean interpolation: ×{tm[0]:.3f} [{tm[1]:.3f}, {tm[2]:.3f}] -> "
+               f"{verdict(tm[2] <= 0.90, tm[1] <= 0.90)}")
+    out.append(f"  τ = 1 <= 1.2 x mean interpolation: ×{t1[0]:.3f} [{t1[1]:.3f}, {t1[2]:.3f}] -> "
+               f"{verdict(t1[2] <= 1.2, t1[1] <= 1.2)}")
+    out.append(f"  held-out / training <= 1.15 (τ = 0): {g['ours_t0']:.3f} -> {'met' if g['ours_t0'] <= 1.15 else 'not met'}")
+    out.append(f"  diversity >= 0.5 x the spread: ×{dv[0]:.3f} [{dv[1]:.3f}, {dv[2]:.3f}] -> "
+               f"{verdict(dv[1] >= 0.5, dv[2] >= 0.5)}")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("folds", nargs="+", help="bench_generalisation.py --json outputs, one per fold")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    try:
+        res = crossval(load_folds(a.folds))
+    except CrossValError as e:
+        print(f"bench_crossval: {e}", file=sys.stderr)
+        return 2
+    print(report(res))
+    if a.json:
+        from animateme.utils import write_json_atomic
+
+        write_json_atomic(a.json, res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""benchmarks/bench_crossval.py: pooling per-fold bench_generalisation JSONs, intervals over subjects."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import bench_crossval as cv  # noqa: E402
+import bench_generalisation as bg  # noqa: E402
+
+KEYS = ("mean", "shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div", "gt_spread", "apex_t0",
+        "apex_t1", "median", "mean_rms", "median_rms", "tm_mean_rms", "tm_t0_rms")
+
+
+def fold(subjects, scale, n_per=6, seed=0, t0=0.8):
+    """A fake bench_generalisation JSON: mean interpolation scores ``scale`` mm on every animation of a
+    subject; Ours' mean of takes 0.8x, its τ = 0 take ``t0``x, everything else 1x."""
+    rng = np.random.default_rng(seed)
+    out = {"samples": 4, "sampler": "ddim-25, t_s = T", "anchor": True}
+    for split, subj in (("held-out subjects", subjects), ("training subjects", [f"T{s}" for s in subjects])):
+        names = [s for s in subj for _ in range(n_per)]
+        base = np.array([scale[s] for s in subj for _ in range(n_per)]) * (1 + 0.01 * rng.standard_normal(len(names)))
+        rows = {k: list(base) for k in KEYS}
+        rows["tm_mean"] = list(0.8 * base)
+        rows["tm_t0"] = list(t0 * base if split.startswith("held") else 0.8 * base)
+        rows["div"] = list(0.6 * base)
+        out[split] = {"rows": rows, "subjects": names, "summary": bg.summarise(rows, names)}
+    return out
+
+
+def test_crossval_pools_folds_with_intervals_over_subjects(tmp_path, capsys):
+    scale = {"a": 0.4, "b": 0.6, "c": 0.8, "d": 1.2}
+    paths = []
+    for i, subj in enumerate((["a", "b"], ["c", "d"])):
+        p = tmp_path / f"cv_{i}.json"
+        p.write_text(json.dumps(fold(subj, {**scale, **{f"T{k}": v for k, v in scale.items()}}, seed=i,
+                                     t0=0.8 if i == 0 else 1.2)))
+        paths.append(str(p))
+    out_json = tmp_path / "pooled.json"
+    assert cv.main(paths + ["--json", str(out_json)]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(out_json.read_text())
+    s = res["held-out"]
+    assert s["n"] == 24 and s["n_subjects"] == 4
+    assert s["tm_mean/mean"][0] == pytest.approx(0.8, abs=1e-9)           # 0.8x on every animation
+    assert s["tm_mean/mean@subjects"][1:] == pytest.approx([0.8, 0.8], abs=1e-9)
+    assert s["div/gt_spread"][0] == pytest.approx(0.6, abs=1e-9)
+    # τ = 0 is 0.8x on fold 0's subjects and 1.2x on fold 1's: pooled in between, and the interval
+    # over 4 subjects is far wider than the one over 24 animations
+    r, rs = s["tm_t0/mean"], s["tm_t0/mean@subjects"]
+    assert 0.9 < r[0] < 1.15 and (rs[2] - rs[1]) > 2 * (r[2] - r[1])
+    assert res["per_subject"]["a"]["tm_t0/mean"] == pytest.approx(0.8, abs=1e-9)
+    assert res["per_subject"]["d"]["tm_t0/mean"] == pytest.approx(1.2, abs=1e-9)
+    assert [f["tm_t0/mean"] for f in res["per_fold"]] == pytest.approx([0.8, 1.2], abs=1e-9)
+    assert res["gap"]["mean_interp"] == pytest.approx(1.0, abs=0.02)
+    assert "sample mean <= 0.90 x mean interpolation: ×0.800 [0.800, 0.800] -> met" in text
+    assert "diversity >= 0.5 x the spread: ×0.600" in text and "-> met" in text
+
+
+def test_crossval_rejects_overlapping_or_old_folds(tmp_path, capsys):
+    scale = {"a": 0.5, "b": 0.7, "Ta": 0.5, "Tb": 0.7}
+    p1, p2, p3 = tmp_path / "1.json", tmp_path / "2.json", tmp_path / "3.json"
+    p1.write_text(json.dumps(fold(["a", "b"], scale)))
+    p2.write_text(json.dumps(fold(["b"], scale)))
+    old = fold(["a"], scale)
+    del old["held-out subjects"]["subjects"]
+    p3.write_text(json.dumps(old))
+    assert cv.main([str(p1), str(p2)]) == 2
+    err = capsys.readouterr().err
+    assert "subject b is also held out" in err and err.count("\n") == 1
+    assert cv.main([str(p1), str(p3)]) == 2
+    assert "rerun it with this version" in capsys.readouterr().err
+    assert cv.main([str(p1)]) == 2
+    assert "at least two" in capsys.readouterr().err
