@@ -71,9 +71,9 @@ def bootstrap(values) -> tuple[float, float, float]:
     return float(np.mean(values)), lo, hi
 
 
-def ratio_ci(num, den) -> tuple[float, float, float]:
-    """Paired ratio of means and its interval, as the report's."""
-    r = paired_ratio(num, den)
+def ratio_ci(num, den, groups=None) -> tuple[float, float, float]:
+    """Paired ratio of means and its interval, as the report's (over ``groups`` when given)."""
+    r = paired_ratio(num, den, groups=groups)
     return r["ratio"], r["ci95"][0], r["ci95"][1]
 
 
@@ -106,8 +106,8 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
     return np.asarray([a for a in tr if int(ds.subject[a]) in subj], dtype=np.int64)
 
 
-def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, scaling, sampler="ddim",
-                   anchor=True, medians=None, sampled_signal=False) -> dict:
+def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, seed, scaling, sampler="ddim",
+                   anchor=True, sampled_signal=False) -> dict:
     """Every row for ``items``; on a training animation the class mean leaves that animation out
     (leave-one-out), so mean interpolation is not scored on its own input."""
     own = ds.expression_signal(scaling)
@@ -122,7 +122,7 @@ def evaluate_items(model, ds, items, means, tm_signal, samples, steps, seed, sca
         gt = ds.deformations[a]
         lab = int(ds.label[a])
         mean = means[lab]
-        median = medians[lab] if medians is not None else mean
+        median = medians[lab]
         if not ds.is_test[a]:
             others = tr[(ds.label[tr] == lab) & (tr != a)]
             mean = ds.deformations[others].mean(0)
@@ -182,11 +182,9 @@ def summarise(rows: dict, groups=None) -> dict:
         out[f"{d}/gt_spread"] = ratio_ci(rows[d], rows["gt_spread"])
     if groups is not None and len(set(groups)) >= 2:
         for k, ref in ratios.items():
-            r = paired_ratio(rows[k], rows[ref], groups=groups)
-            out[f"{k}/mean@subjects"] = (r["ratio"], r["ci95"][0], r["ci95"][1])
+            out[f"{k}/mean@subjects"] = ratio_ci(rows[k], rows[ref], groups)
         for d in divs:
-            r = paired_ratio(rows[d], rows["gt_spread"], groups=groups)
-            out[f"{d}/gt_spread@subjects"] = (r["ratio"], r["ci95"][0], r["ci95"][1])
+            out[f"{d}/gt_spread@subjects"] = ratio_ci(rows[d], rows["gt_spread"], groups)
     out["n"] = len(rows["mean"])
     out["n_subjects"] = len(set(groups)) if groups is not None else None
     return out
@@ -248,9 +246,8 @@ def main(argv=None) -> int:
         if args.max_items:
             step = max(1, len(items) // args.max_items)
             items = items[::step][: args.max_items]
-        rows = evaluate_items(model, ds, items, means, tm, args.samples, args.steps, args.seed, scaling,
-                              args.sampler, anchor=not args.no_anchor, medians=medians,
-                              sampled_signal=args.sampled_signal)
+        rows = evaluate_items(model, ds, items, means, medians, tm, args.samples, args.steps, args.seed, scaling,
+                              args.sampler, anchor=not args.no_anchor, sampled_signal=args.sampled_signal)
         subjects = [str(ds.subjects[int(ds.subject[a])]) for a in items]
         result[name] = {"summary": summarise(rows, subjects), "rows": rows, "items": [int(a) for a in items],
                         "subjects": subjects}

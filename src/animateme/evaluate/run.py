@@ -52,19 +52,24 @@ def heatmap_items(data: PreparedDataset, test: np.ndarray, count: int = 3) -> li
 BOOTSTRAP = 2000
 
 
-def _resample(size: int, n: int, seed: int, groups):
-    """``n`` cluster-bootstrap resamples as a weight matrix float64 [n, size]: whole groups (one
-    label per item) are drawn with replacement, and item i weighs as often as its group was drawn,
-    so items that are not independent (the animations of one subject) do not narrow the interval.
-    Singleton groups in item order draw exactly the item bootstrap's resamples."""
-    rng = np.random.default_rng(seed)
-    g = np.asarray(groups)
-    if g.shape != (size,):
-        raise ValueError(f"groups: expected one label per item ({size}), found shape {list(g.shape)}")
-    _, gid = np.unique(g, return_inverse=True)
-    ng = int(gid.max()) + 1
+def _resample(size: int, n: int, seed: int, groups=None) -> np.ndarray | None:
+    """``n`` bootstrap resamples as a weight matrix float64 [n, size] (item i weighs as often as
+    it was drawn), or None for fewer than 2 items or groups. With ``groups`` (one label per item)
+    whole groups are drawn with replacement (a cluster bootstrap: every item of a drawn group, as
+    often as the group was drawn), so items that are not independent (the animations of one
+    subject) do not narrow the interval; without, every item is its own group."""
+    if groups is None:
+        gid = np.arange(size)
+    else:
+        g = np.asarray(groups)
+        if g.shape != (size,):
+            raise ValueError(f"groups: expected one label per item ({size}), found shape {list(g.shape)}")
+        gid = np.unique(g, return_inverse=True)[1].reshape(-1)
+    ng = int(gid.max()) + 1 if size else 0
+    if size < 2 or ng < 2:
+        return None
     counts = np.zeros((n, ng))
-    np.add.at(counts, (np.arange(n)[:, None], rng.integers(0, ng, size=(n, ng))), 1.0)
+    np.add.at(counts, (np.arange(n)[:, None], np.random.default_rng(seed).integers(0, ng, size=(n, ng))), 1.0)
     return counts[:, gid]
 
 
@@ -72,13 +77,10 @@ def bootstrap_ci(values, n: int = BOOTSTRAP, seed: int = 0, groups=None) -> list
     """95% percentile interval of the mean of ``values`` over ``n`` resamples (None for < 2 items,
     or < 2 groups). ``groups``: resample whole groups (e.g. subjects) instead of items."""
     v = np.asarray(values, dtype=np.float64).reshape(-1)
-    if v.size < 2 or (groups is not None and len(set(np.asarray(groups).tolist())) < 2):
+    w = _resample(v.size, n, seed, groups)
+    if w is None:
         return None
-    if groups is None:
-        m = v[np.random.default_rng(seed).integers(0, v.size, size=(n, v.size))].mean(1)
-    else:
-        w = _resample(v.size, n, seed, groups)
-        m = (w @ v) / np.maximum(w.sum(1), 1e-12)
+    m = (w @ v) / w.sum(1)
     return [float(np.percentile(m, 2.5)), float(np.percentile(m, 97.5))]
 
 
@@ -88,14 +90,10 @@ def paired_ratio(num, den, n: int = BOOTSTRAP, seed: int = 0, groups=None) -> di
     a, b = np.asarray(num, float), np.asarray(den, float)
     if a.size != b.size or a.size < 2 or b.mean() <= 0:
         return None
-    if groups is not None and len(set(np.asarray(groups).tolist())) < 2:
+    w = _resample(a.size, n, seed, groups)
+    if w is None:
         return None
-    if groups is None:
-        idx = np.random.default_rng(seed).integers(0, a.size, size=(n, a.size))
-        r = a[idx].mean(1) / np.maximum(b[idx].mean(1), 1e-12)
-    else:
-        w = _resample(a.size, n, seed, groups)
-        r = (w @ a) / np.maximum(w @ b, 1e-12)
+    r = (w @ a) / np.maximum(w @ b, 1e-12)
     return {"ratio": float(a.mean() / b.mean()), "ci95": [float(np.percentile(r, 2.5)), float(np.percentile(r, 97.5))]}
 
 
