@@ -63,9 +63,9 @@ def load_folds(paths) -> list[dict]:
                 raise CrossValError(f"{d['path']}: subject {s} is also held out in {seen[s]} (folds must hold out "
                                     "disjoint subjects)")
             seen[s] = d["path"]
-    settings = {(d.get("samples"), d.get("sampler"), d.get("anchor")) for d in folds}
+    settings = {(d.get("samples"), d.get("sampler"), d.get("anchor"), d.get("vary")) for d in folds}
     if len(settings) > 1:
-        raise CrossValError(f"folds were scored with different settings (samples, sampler, anchor): {sorted(map(str, settings))}")
+        raise CrossValError(f"folds were scored with different settings (samples, sampler, anchor, vary): {sorted(map(str, settings))}")
     return folds
 
 
@@ -101,7 +101,7 @@ def crossval(folds: list[dict]) -> dict:
                          "gap_t0": fs["tm_t0"][0] / d[TRAIN]["summary"]["tm_t0"][0]})
     gap = {"ours_t0": s["tm_t0"][0] / t["tm_t0"][0], "ours_t1": s["tm_t1"][0] / t["tm_t1"][0],
            "ours_mean": s["tm_mean"][0] / t["tm_mean"][0], "mean_interp": s["mean"][0] / t["mean"][0]}
-    return {"folds": [d["path"] for d in folds], "settings": {k: folds[0].get(k) for k in ("samples", "sampler", "anchor")},
+    return {"folds": [d["path"] for d in folds], "settings": {k: folds[0].get(k) for k in ("samples", "sampler", "anchor", "vary")},
             "held-out": s, "training": t, "per_fold": per_fold, "per_subject": per_subject, "gap": gap}
 
 

@@ -7,9 +7,11 @@ compare a checkpoint with per-class mean interpolation, using only what a user h
   mean extremeness (nothing from the held-out animation), ``--samples`` takes at temperature 1,
   the specificity of their mean, and one take at temperature 0;
 - **Ours (own signal)**: the held-out animation's own progression and extremeness (Ours-Varying);
-- with ``--sampled-signal``, **Ours (sampled training signal)**: every take the progression and
-  extremeness of a random training animation of the class, so the takes vary in timing and
-  amplitude as real performances do (the training-mean signal pins both);
+- with ``--vary SPREAD``, **Ours (varied takes)**: every take its own signal as ``generate --vary``
+  draws it, the training-mean signal plus SPREAD x a random training performance's deviation from
+  it (``--sampled-signal`` = ``--vary 1``: that performance's own progression and extremeness), so
+  the takes vary in timing and amplitude as real performances do (the training-mean signal pins
+  both);
 - **mean interpolation**: the per-class mean training deformation curve;
 - **diversity** (mean pairwise distance between the takes) against the ground truth's spread
   around its class mean (the mean interpolation's error on the same animations);
@@ -49,7 +51,7 @@ import numpy as np
 import torch
 
 from animateme.data.prepare import PreparedDataset
-from animateme.expression import dataset_signal
+from animateme.expression import TrainingSignals, dataset_signal
 from animateme.evaluate.metrics import diversity, geometric_median
 from animateme.evaluate.run import bootstrap_ci, paired_ratio, training_mean_signal
 from animateme.generation import load_checkpoint, sample_deformations
@@ -107,14 +109,14 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
 
 
 def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, seed, scaling, sampler="ddim",
-                   anchor=True, sampled_signal=False) -> dict:
+                   anchor=True, vary=None) -> dict:
     """Every row for ``items``; on a training animation the class mean leaves that animation out
     (leave-one-out), so mean interpolation is not scored on its own input."""
     own = ds.expression_signal(scaling)
     rows = {k: [] for k in ("mean", "shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div",
                             "gt_spread", "apex_t0", "apex_t1", "median", "mean_rms", "median_rms",
                             "tm_mean_rms", "tm_t0_rms")}
-    if sampled_signal:
+    if vary is not None:
         rows.update({k: [] for k in ("ts_t1", "ts_mean", "ts_div")})
     tr = ds.train_indices
     for j, a in enumerate(items):
@@ -149,12 +151,15 @@ def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, 
         xo = sample_deformations(model, neu, own[a], samples=samples, **kw)
         rows["own_t1"].append(float(np.mean([spec_mm(s, gt) for s in xo])))
         rows["own_mean"].append(spec_mm(xo.mean(0), gt))
-        if sampled_signal:
-            # every take its own signal: a random training animation of the class (its progression
-            # and extremeness), so the takes vary in timing and amplitude as real performances do
-            pool = tr[(ds.label[tr] == lab) & (tr != a)]
-            picks = np.random.default_rng(seed + 7919 * a).choice(pool, samples, replace=pool.size < samples)
-            xt = sample_deformations(model, neu, own[picks], samples=samples, **kw)
+        if vary is not None:
+            # every take its own signal, as `generate --vary` draws it: the class's mean training
+            # performance plus `vary` x a random training performance's deviation from it (1: that
+            # performance's own progression and extremeness), so the takes vary in timing and
+            # amplitude as real performances do; a training item is left out of its own pool
+            bank = TrainingSignals.from_dataset(ds, tr[tr != a], scaling)
+            weights = np.eye(ds.num_classes, dtype=np.float32)[lab]
+            sig = bank.take_signals(weights, samples, seed + 7919 * a, vary)
+            xt = sample_deformations(model, neu, sig, samples=samples, **kw)
             rows["ts_t1"].append(float(np.mean([spec_mm(s, gt) for s in xt])))
             rows["ts_mean"].append(spec_mm(xt.mean(0), gt))
             rows["ts_div"].append(diversity(xt))
@@ -204,8 +209,8 @@ LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subje
           "mean_rms": "RMS: per-class mean interpolation", "median_rms": "RMS: median interpolation",
           "tm_mean_rms": "RMS: Ours (training-mean signal), mean of the takes",
           "tm_t0_rms": "RMS: Ours (training-mean signal), τ = 0",
-          "ts_t1": "Ours (sampled training signal), τ = 1", "ts_mean": "Ours (sampled training signal), mean of the takes",
-          "ts_div": "diversity of the sampled-signal takes"}
+          "ts_t1": "Ours (varied takes, --vary), τ = 1", "ts_mean": "Ours (varied takes), mean of the takes",
+          "ts_div": "diversity of the varied takes"}
 
 
 def main(argv=None) -> int:
@@ -220,12 +225,19 @@ def main(argv=None) -> int:
     ap.add_argument("--no-anchor", action="store_true",
                     help="the raw sampler output, without the neutral anchor (the sessions 4-9 numbers)")
     ap.add_argument("--max-items", type=int, default=None, help="at most this many animations per split")
-    ap.add_argument("--sampled-signal", action="store_true",
-                    help="also score takes that each get the signal of a random training animation of the class")
+    ap.add_argument("--vary", type=float, default=None, metavar="SPREAD",
+                    help="also score takes varied as `generate --vary SPREAD` varies them (the training-mean "
+                         "signal plus SPREAD x a random training performance's deviation from it; 1 = that "
+                         "performance's own progression and extremeness)")
+    ap.add_argument("--sampled-signal", action="store_true", help="the same as --vary 1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if args.sampled_signal:
+        args.vary = 1.0 if args.vary is None else args.vary
+    if args.vary is not None and not 0.0 <= args.vary <= 1.0:
+        ap.error(f"--vary: expected a spread in [0, 1], found {args.vary}")
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     ds = PreparedDataset.load(args.data)
@@ -241,13 +253,13 @@ def main(argv=None) -> int:
     n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
     splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj)}
     result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T",
-              "anchor": not args.no_anchor}
+              "anchor": not args.no_anchor, "vary": args.vary}
     for name, items in splits.items():
         if args.max_items:
             step = max(1, len(items) // args.max_items)
             items = items[::step][: args.max_items]
         rows = evaluate_items(model, ds, items, means, medians, tm, args.samples, args.steps, args.seed, scaling,
-                              args.sampler, anchor=not args.no_anchor, sampled_signal=args.sampled_signal)
+                              args.sampler, anchor=not args.no_anchor, vary=args.vary)
         subjects = [str(ds.subjects[int(ds.subject[a])]) for a in items]
         result[name] = {"summary": summarise(rows, subjects), "rows": rows, "items": [int(a) for a in items],
                         "subjects": subjects}
@@ -265,7 +277,7 @@ def main(argv=None) -> int:
             r2 = s.get(f"{k}/shrunk")
             rtxt += f"   vs shrunk ×{r2[0]:.3f} [{r2[1]:.3f}, {r2[2]:.3f}]" if r2 else ""
             print(f"  {label:52s} {m:.3f} [{lo:.3f}, {hi:.3f}]{rtxt}")
-        for d, label in (("div", "diversity / ground-truth spread"), ("ts_div", "… of the sampled-signal takes")):
+        for d, label in (("div", "diversity / ground-truth spread"), ("ts_div", "… of the varied takes")):
             if f"{d}/gt_spread" not in s:
                 continue
             r, r3 = s[f"{d}/gt_spread"], s.get(f"{d}/gt_spread@subjects")

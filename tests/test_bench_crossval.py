@@ -77,3 +77,9 @@ def test_crossval_rejects_overlapping_or_old_folds(tmp_path, capsys):
     assert "rerun it with this version" in capsys.readouterr().err
     assert cv.main([str(p1)]) == 2
     assert "at least two" in capsys.readouterr().err
+    varied = fold(["c"], {**scale, "c": 0.6, "Tc": 0.6})
+    varied["vary"] = 0.5       # its varied-takes rows were drawn with another spread
+    p4 = tmp_path / "4.json"
+    p4.write_text(json.dumps(varied))
+    assert cv.main([str(p1), str(p4)]) == 2
+    assert "different settings (samples, sampler, anchor, vary)" in capsys.readouterr().err

@@ -287,7 +287,7 @@ def test_ours_adapter_passes_the_protocol_inputs(data, clf, monkeypatch, tmp_pat
         assert e[0] == v[0] == data.classes[data.label[a]]
         assert e[1] == 1.0 and v[1] == pytest.approx(float(data.extremeness[a]))
         assert np.array_equal(e[2], data.progression[a]) and e[3] == 3 and e[4] == 5 + a
-        assert e[5] == "ddim" and e[6] == {"steps": 7, "temperature": 1.0, "anchor": True} and v[5] == "dpm++2m-sde"
+        assert e[5] == "ddim" and e[6] == {"steps": 7, "temperature": 1.0, "anchor": True, "vary": 0.0} and v[5] == "dpm++2m-sde"
     rows = {r["key"]: r for r in res["rows"]}
     assert rows["ours-varying"]["intensity"] == "varying" and rows["ours-extreme"]["sampler"] == "ddim (7 steps), t_s = T"
     assert rows["ours-extreme"]["animations"] == 3 * test.size

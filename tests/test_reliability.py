@@ -112,6 +112,11 @@ def test_generate_bad_inputs_table(env, tmp_path, capsys):
     d["ema"][k] = d["ema"][k].clone().fill_(float("nan"))
     save_torch_atomic(nan_ckpt, d)  # a valid digest: the weights themselves are NaN
     bogus_dev = "cuda:99" if torch.cuda.is_available() else "cuda"
+    old_ckpt = tmp_path / "before_signals.pt"   # a checkpoint written before they carried training signals
+    d = torch.load(env["ckpt"], weights_only=True)
+    for key in [key for key in d if key.startswith("signals/")] + ["digest"]:
+        d.pop(key)
+    save_torch_atomic(old_ckpt, d)
     out = tmp_path / "o"
     cases = [
         (gen_args(env, out, neutral=mm), [str(mm), "it looks like millimetres: pass --units mm"]),
@@ -136,6 +141,12 @@ def test_generate_bad_inputs_table(env, tmp_path, capsys):
         (gen_args(env, out, neutral=other_faces), ["triangles", "are not the template's"]),
         (["generate", env["ply"], "--ckpt", corrupt, "--out", out], [str(corrupt), "stored digest", "corrupted"]),
         (["generate", env["ply"], "--ckpt", nan_ckpt, "--out", out], [str(nan_ckpt), "finite weights"]),
+        (gen_args(env, out, "--intensity", "strong"), ["--intensity: expected a number in [0, 1] or 'training'",
+                                                       "'strong'"]),
+        (gen_args(env, out, "--vary", "2"), ["vary: expected a finite number in [0, 1], found 2"]),
+        (gen_args(env, out, "--vary", "nan"), ["vary: expected", "nan"]),
+        (["generate", env["ply"], "--ckpt", old_ckpt, "--vary", "0.5", "--out", out],
+         [str(old_ckpt), "vary: expected a model that carries its training signals"]),
     ]
     before = snapshot(a_file.parent)
     for argv, needles in cases:
@@ -143,7 +154,7 @@ def test_generate_bad_inputs_table(env, tmp_path, capsys):
         assert_one_line(code, err, *needles)
         assert not out.exists(), argv  # nothing written
     assert snapshot(a_file.parent) == before  # no temporaries or staging folders either
-    assert len(cases) == 21
+    assert len(cases) == 25
 
 
 def _flip_tensor_bytes(src: Path, dst: Path, n: int = 64) -> None:

@@ -42,7 +42,7 @@ import torch
 
 from .diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from .errors import AnimateMeError
-from .expression import class_signal
+from .expression import SIGNALS_PREFIX, TrainingSignals, class_signal
 from .nn.denoiser import Denoiser, DenoiserConfig, Hierarchy, build_denoiser
 from .utils import load_torch_safe, resolve_device, save_torch_atomic
 
@@ -251,6 +251,7 @@ class LoadedModel:
     step: int = 0
     train_config: dict = field(default_factory=dict)
     path: str = ""
+    training_signals: TrainingSignals | None = None   # None: a checkpoint written before session 13
 
     @torch.no_grad()
     def eps(self, x_t: torch.Tensor, t: torch.Tensor, signal: torch.Tensor,
@@ -322,6 +323,11 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
         norm = Normalisation.from_tensors(d)
         classes = json.loads(d["classes"])
         train_cfg = json.loads(d.get("train_config", "{}"))
+        signals = TrainingSignals.from_tensors(d)
+        if signals is not None and (signals.label.size and (signals.label.min() < 0
+                                                             or signals.label.max() >= len(classes))):
+            raise AnimateMeError(f"{path}: expected training signals of its {len(classes)} classes, found labels "
+                                 f"{int(signals.label.min())}..{int(signals.label.max())}")
     except AnimateMeError:
         raise
     except (KeyError, ValueError, TypeError, RuntimeError) as exc:
@@ -333,7 +339,7 @@ def load_model(path: str | os.PathLike, device=None, ema: bool = True) -> Loaded
         p.requires_grad_(False)
     cfg = model.config
     return LoadedModel(model, norm.to(dev), cfg, template, classes, schedule, dev,
-                       int(d.get("step", 0)), train_cfg, str(path))
+                       int(d.get("step", 0)), train_cfg, str(path), signals)
 
 
 def shipped_checkpoint() -> Path:
@@ -361,7 +367,7 @@ def export_model(ckpt: str | os.PathLike, path: str | os.PathLike) -> Path:
     d = read_checkpoint(ckpt)
     keep = {k: v for k, v in d.items()
             if k in ("step", "train_config", "model_config", "schedule_config", "classes", "data_info")
-            or k.startswith(("norm/", "graph/", "template/"))}
+            or k.startswith(("norm/", "graph/", "template/", SIGNALS_PREFIX))}
     keep["format"] = MODEL_FORMAT
     keep["version"] = FORMAT_VERSION
     keep["ema"] = {k: v.detach().clone().float() for k, v in d["ema" if "ema" in d else "model"].items()}

@@ -21,7 +21,7 @@ from .errors import AnimateMeError
 
 __all__ = ["PROGRESSIONS", "SCALINGS", "NEUTRAL", "parse_expression", "progression_curve", "parse_timeline",
            "timeline_signal", "animation_signal", "class_signal", "dataset_signal", "reorder_classes",
-           "ordered_classes"]
+           "ordered_classes", "TrainingSignals", "SIGNALS_PREFIX", "intensity_text"]
 
 PROGRESSIONS = ("linear", "ease-in-out")
 SCALINGS = ("global", "local")
@@ -262,3 +262,158 @@ def ordered_classes(present, order: Sequence[str] = ()) -> list[str]:
     present = set(present)
     out = [e for e in dict.fromkeys(order) if e in present]
     return out + sorted(present - set(out))
+
+
+def intensity_text(meta: Mapping) -> str:
+    """'intensity 0.8' / 'training intensity (high_smile 0.71)', plus ', takes varied 0.5' when
+    they were: how a generation's metadata names its intensity (strip titles, the viewer)."""
+    v = meta.get("intensity", 1.0)
+    if isinstance(v, str):
+        per = meta.get("training_intensity") or {}
+        txt = "training intensity" + (" (" + ", ".join(f"{c} {x:.2f}" for c, x in per.items()) + ")" if per else "")
+    else:
+        txt = f"intensity {float(v):g}"
+    if float(meta.get("vary", 0.0) or 0.0) > 0:
+        txt += f", takes varied {float(meta['vary']):g}"
+    return txt
+
+
+SIGNALS_PREFIX = "signals/"
+
+
+class TrainingSignals:
+    """The expression signals of a model's training animations (carried by its checkpoint):
+    per animation its class ``label`` int64 [A], ``progression`` float32 [A, K] and
+    ``extremeness`` float32 [A] (1 = the most extreme training animation of its class), and the
+    training run's ``scaling`` (``"global"``: the signal carries the extremeness; ``"local"``: every
+    animation reaches 1 at its apex).
+
+    What a user has of the data: a class's **mean training performance** (:meth:`mean_progression`,
+    :meth:`mean_intensity`), and **takes that vary as training performances do**
+    (:meth:`take_signals`: each take the timing and relative amplitude of a random training
+    performance of the class)."""
+
+    def __init__(self, label, progression, extremeness, scaling: str = "global"):
+        self.label = np.asarray(label, np.int64).reshape(-1)
+        self.progression = np.asarray(progression, np.float32)
+        self.extremeness = np.asarray(extremeness, np.float32).reshape(-1)
+        if scaling not in SCALINGS:
+            raise AnimateMeError(f"scaling: expected 'global' or 'local', found {scaling!r}")
+        self.scaling = scaling
+        a = self.label.shape[0]
+        if self.progression.ndim != 2 or self.progression.shape[0] != a or self.extremeness.shape[0] != a:
+            raise AnimateMeError(f"training signals: expected label [A], progression [A, K] and extremeness [A], "
+                                 f"found {self.label.shape}, {self.progression.shape}, {self.extremeness.shape}")
+
+    @classmethod
+    def from_dataset(cls, data, indices=None, scaling: str = "global") -> "TrainingSignals":
+        """From a PreparedDataset's animations ``indices`` (default: its training animations)."""
+        idx = np.asarray(data.train_indices if indices is None else indices, np.int64)
+        return cls(np.asarray(data.label)[idx], np.asarray(data.progression)[idx],
+                   np.asarray(data.extremeness)[idx], scaling)
+
+    def to_tensors(self) -> dict:
+        import torch
+
+        return {f"{SIGNALS_PREFIX}label": torch.from_numpy(self.label.copy()),
+                f"{SIGNALS_PREFIX}progression": torch.from_numpy(self.progression.copy()),
+                f"{SIGNALS_PREFIX}extremeness": torch.from_numpy(self.extremeness.copy()),
+                f"{SIGNALS_PREFIX}scaling": self.scaling}
+
+    @classmethod
+    def from_tensors(cls, d: Mapping) -> "TrainingSignals | None":
+        """From a checkpoint dict; None when it has none (checkpoints written before session 13)."""
+        keys = [f"{SIGNALS_PREFIX}{k}" for k in ("label", "progression", "extremeness")]
+        if not all(k in d for k in keys):
+            return None
+        lab, prog, ext = (np.asarray(d[k].cpu().numpy() if hasattr(d[k], "cpu") else d[k]) for k in keys)
+        return cls(lab, prog, ext, str(d.get(f"{SIGNALS_PREFIX}scaling", "global")))
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.progression.shape[1])
+
+    def _of(self, label: int, what: str) -> np.ndarray:
+        idx = np.flatnonzero(self.label == int(label))
+        if idx.size == 0:
+            raise AnimateMeError(f"{what}: the model has no training animation of class {int(label)}")
+        return idx
+
+    def _resample(self, curves: np.ndarray, frames: int) -> np.ndarray:
+        k = curves.shape[-1]
+        if k == frames:
+            return curves.astype(np.float32)
+        u, v = np.linspace(0.0, 1.0, frames), np.linspace(0.0, 1.0, k)
+        return np.stack([np.interp(u, v, c) for c in np.atleast_2d(curves)]).reshape(
+            curves.shape[:-1] + (frames,)).astype(np.float32)
+
+    def mean_progression(self, label: int, frames: int | None = None) -> np.ndarray:
+        """The class's mean training progression curve, float32 [frames] (resampled to ``frames``)."""
+        p = self.progression[self._of(label, "progression")].mean(0)
+        return self._resample(p, frames or self.num_frames)
+
+    def amplitudes(self, label: int) -> np.ndarray:
+        """The signal amplitude of each training animation of the class: its extremeness
+        (global scaling) or 1 (local)."""
+        idx = self._of(label, "intensity")
+        return self.extremeness[idx] if self.scaling == "global" else np.ones(idx.size, np.float32)
+
+    def mean_intensity(self, label: int) -> float:
+        """The class's mean training amplitude (the signal's intensity of a typical performance)."""
+        return float(self.amplitudes(label).mean())
+
+    def mean_signal(self, weights: np.ndarray, frames: int, progression: np.ndarray | None = None,
+                    intensity: float | None = None) -> np.ndarray:
+        """The mean training performance of an expression (class ``weights`` [M], a mix allowed),
+        float32 [frames, M]: per class ``progression`` [frames] (None: the class's mean training
+        curve) times ``intensity`` (None: the class's mean training intensity)."""
+        w = np.asarray(weights, np.float32)
+        sig = np.zeros((int(frames), w.shape[0]), np.float32)
+        for c in np.flatnonzero(w > 0):
+            amp = self.mean_intensity(c) if intensity is None else float(intensity)
+            p = self.mean_progression(c, frames) if progression is None else np.asarray(progression, np.float32)
+            sig[:, c] = w[c] * p * amp
+        return sig
+
+    def take_signals(self, weights: np.ndarray, samples: int, seed: int, spread: float = 1.0,
+                     progression: np.ndarray | None = None, intensity: float | None = None,
+                     frames: int | None = None) -> np.ndarray:
+        """One signal per take, float32 [samples, K, M], that vary as the training performances of
+        the class do. Per take and per class of ``weights`` a random training performance j of the
+        class adds its deviation from the class's mean performance, scaled by ``spread`` in [0, 1],
+        to the requested one:
+
+            p_take = clip(p + spread * (p_j - mean p), 0, 1)
+            a_take = clip(a * (1 + spread * (a_j / mean a - 1)), 0, max training amplitude)
+
+        where p is ``progression`` [K] (None: the class's mean training curve over ``frames``,
+        default the training K) and a is ``intensity`` (None: the class's mean training
+        intensity). With both None and spread 1 each take performs exactly training performance
+        j's timing and amplitude; spread 0 gives every take the requested signal.
+
+        The performances are drawn from ``seed`` and the class, as successive random permutations
+        of the class's performances (no repeats while there are enough): take s gets the same draw
+        whatever the number of takes, as its noise does."""
+        w = np.asarray(weights, np.float32)
+        spread = float(spread)
+        samples = int(samples)
+        if progression is not None:
+            K = int(np.asarray(progression).shape[0])
+        else:
+            K = self.num_frames if frames is None else int(frames)
+        out = np.zeros((samples, K, w.shape[0]), np.float32)
+        for c in np.flatnonzero(w > 0):
+            idx = self._of(c, "vary")
+            rng = np.random.default_rng([int(seed), 0x5EED, int(c)])
+            picks = np.concatenate([rng.permutation(idx.size) for _ in range(-(-samples // idx.size))])[:samples]
+            curves = self._resample(self.progression[idx], K)
+            mean_p = curves.mean(0)
+            amps = self.amplitudes(c)
+            mean_a = float(amps.mean())
+            base_p = mean_p if progression is None else np.asarray(progression, np.float32)
+            base_a = mean_a if intensity is None else float(intensity)
+            p = np.clip(base_p[None] + spread * (curves[picks] - mean_p[None]), 0.0, 1.0)
+            rel = amps[picks] / max(mean_a, 1e-12)
+            a = np.clip(base_a * (1.0 + spread * (rel - 1.0)), 0.0, max(float(amps.max()), 1.0))
+            out[:, :, c] = w[c] * p * a[:, None]
+        return out

@@ -24,6 +24,7 @@ from .errors import AnimateMeError
 from .expression import (NEUTRAL, PROGRESSIONS, animation_signal, parse_expression, parse_timeline,  # noqa: F401
                          progression_curve, timeline_signal)
 from .expression import animation_signal as expression_signal  # noqa: F401  (the old name)
+from .expression import intensity_text
 from .checkpoint import SHIPPED_MODEL, load_checkpoint, shipped_checkpoint  # noqa: F401  (also importable from here)
 from .pipelines import GeometryPipeline, as_pipeline  # noqa: F401  (GeometryPipeline: also importable from here)
 from .utils import dumps_json, staged_dir
@@ -50,7 +51,8 @@ class GenerationResult:
     animations:   float32 [S, K, N, 3] vertex positions, metres (neutral + deformation).
     deformations: float32 [S, K, N, 3] d_i = x_i - x_0, metres.
     neutral:      float32 [N, 3]; faces: int64 [F, 3].
-    signal:       float32 [K, M] the expression signal e_i given to every sample.
+    signal:       float32 [K, M] the expression signal e_i given to every sample, or [S, K, M] one per
+                  sample (``vary`` > 0).
     metadata:     every input and the sampler's work, JSON-serialisable (``metadata["texture"]``:
                   the texture sampling's, with ``texture=True``).
     files:        output paths by kind, when ``out`` was given (textured ones as
@@ -283,8 +285,9 @@ def check_fps(fps, flag: str = "fps") -> float:
     return f
 
 
-def generate(neutral=None, expression: str | Mapping[str, float] | None = None, intensity: float = 1.0, *,
+def generate(neutral=None, expression: str | Mapping[str, float] | None = None, intensity: float | str = 1.0, *,
              frames: int | None = None, progression="linear", timeline=None, samples: int = 1, seed: int = 0,
+             vary: float = 0.0,
              sampler: str = DEFAULT_SAMPLER, steps: int | None = None, branch_step: int | None = DEFAULT_BRANCH_STEP,
              eta: float = 0.0, temperature: float = 1.0, anchor: bool = True, checkpoint=None, subject: str | None = None,
              data=None, builtin_seed: int = 0, device: str | None = None, out: str | os.PathLike | None = None,
@@ -299,9 +302,18 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         neutral: PLY/OBJ path or float [N, 3] array of the model's topology; None = built-in face.
         expression: a class name or a weighted mix 'high_smile=0.8,eyebrow=0.4' (default: high_smile,
             or the model's first class if it has none of that name).
-        intensity: global scaling in [0, 1].
+        intensity: global scaling in [0, 1], or ``"training"``: per class the mean extremeness of the
+            model's training performances of it (a typical performance, not the most extreme one).
         frames: K, 2..1000 (default 40, or the timeline's length).
-        progression: 'linear', 'ease-in-out', a file of values or an array.
+        progression: 'linear', 'ease-in-out', 'training' (per class the mean progression curve of
+            the model's training performances of it), a file of values or an array.
+        vary: in [0, 1]: each take adds ``vary`` x a random training performance's deviation from its
+            class's mean performance, in timing (progression) and amplitude (intensity), so the
+            takes differ as real performances do (:meth:`TrainingSignals.take_signals`; 0 = every
+            take gets the same signal, 1 = the training performances' full spread). With
+            ``progression="training"`` and ``intensity="training"`` and ``vary=1`` each take
+            performs one training performance's own timing and amplitude. The training signals
+            are carried by checkpoints written since session 13 (the shipped model has them).
         timeline: instead of ``expression``/``progression``, key frames of one animation that
             rises, holds, changes expression and returns: ``"0:neutral, 15:high_smile=1,
             35:high_smile=1, 50:mouth_open=0.8, 70:neutral"``, a file of that (or of a JSON list),
@@ -351,7 +363,14 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     if frames is not None and (isinstance(frames, bool) or not isinstance(frames, (int, np.integer))
                                or not 2 <= frames <= 1000):
         raise AnimateMeError(f"frames: expected an integer in 2..1000, found {frames}")
-    intensity = check_number(intensity, "intensity", 0.0, 1.0)
+    if isinstance(intensity, str):
+        if intensity != "training":
+            raise AnimateMeError(f"intensity: expected a number in [0, 1] or 'training', found {intensity!r}")
+        intensity_value = None   # per class, the model's mean training intensity
+    else:
+        intensity_value = intensity = check_number(intensity, "intensity", 0.0, 1.0)
+    vary = check_number(vary, "vary", 0.0, 1.0)
+    training_progression = isinstance(progression, str) and progression == "training"
     samples = check_number(samples, "samples", 1, 10000, integer=True)
     seed = check_number(seed, "seed", 0, None, integer=True)
     settings = SamplingSettings(sampler, steps, branch_step, eta, temperature, anchor)  # every sampling check
@@ -364,12 +383,26 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         raise AnimateMeError("timeline: give an expression or a timeline, not both")
     if timeline is not None and not (isinstance(progression, str) and progression == "linear"):
         raise AnimateMeError("timeline: a timeline sets its own progression; drop --progression")
+    if timeline is not None and vary > 0:
+        raise AnimateMeError("vary: a timeline sets every take's signal; drop --vary")
+    if timeline is not None and intensity_value is None:
+        raise AnimateMeError("intensity: 'training' is per expression; a timeline takes a number in [0, 1]")
     if out is not None:  # before any long work
         check_output_dir(out, overwrite=overwrite)
     if not hasattr(checkpoint, "model"):
         resolve_device(device)
     model = load_checkpoint(checkpoint, device)
     geo = settings.for_schedule(model.schedule.num_steps)  # branch step None -> the model's T
+    bank = None
+    if vary > 0 or training_progression or intensity_value is None:
+        bank = getattr(model, "training_signals", None)
+        if bank is None:
+            what = "vary" if vary > 0 else ("progression" if training_progression else "intensity")
+            where = checkpoint if isinstance(checkpoint, (str, os.PathLike)) else (
+                SHIPPED_MODEL if checkpoint is None else getattr(checkpoint, "path", "") or "model")
+            raise AnimateMeError(f"{what}: expected a model that carries its training signals, found {where}, "
+                                 "written before they were saved (retrain it, or give --progression and "
+                                 "--intensity explicitly without --vary)")
     keys = None
     if timeline is not None:
         keys = parse_timeline(timeline, model.classes)
@@ -384,8 +417,14 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         if expression is None:
             expression = "high_smile" if "high_smile" in model.classes else model.classes[0]
         weights = parse_expression(expression, model.classes)
-        prog = progression_curve(progression, frames)
-        signal = animation_signal(weights, prog, intensity)
+        prog = None if training_progression else progression_curve(progression, frames)
+        if vary > 0:   # one signal per take [S, K, M]
+            signal = bank.take_signals(weights, samples, seed, vary,
+                                       progression=prog, intensity=intensity_value, frames=frames)
+        elif bank is not None:
+            signal = bank.mean_signal(weights, frames, prog, intensity_value)
+        else:
+            signal = animation_signal(weights, prog, intensity)
     neu, neutral_source = load_neutral(neutral, model.template, subject=subject, data=data,
                                        builtin_seed=builtin_seed, units=units)
     tex = _prepare_texture(texture_checkpoint, neutral_texture, neu, model, device) if texture else None
@@ -412,8 +451,11 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
     anims = (neu[None, None] + d).astype(np.float32)
     metadata = {
         "expression": {c: float(w) for c, w in zip(model.classes, weights) if w > 0},
-        "intensity": float(intensity), "frames": int(frames),
+        "intensity": "training" if intensity_value is None else float(intensity), "frames": int(frames),
+        **({"training_intensity": {c: round(bank.mean_intensity(i), 6) for i, c in enumerate(model.classes)
+                                   if weights[i] > 0}} if intensity_value is None else {}),
         "progression": "timeline" if keys is not None else (progression if isinstance(progression, str) else "array"),
+        "vary": float(vary),
         **({"timeline": [[int(k), {c: float(w) for c, w in zip(model.classes, v) if w > 0}] for k, v in keys]}
            if keys is not None else {}),
         "fps": fps, "formats": list(formats) if out is not None else [], "quantized_glb": bool(quantize),
@@ -637,7 +679,7 @@ def _strip_title(meta: dict) -> str:
         what = f"timeline {keys}"
     else:
         what = "+".join(f"{c}={w:g}" for c, w in (meta.get("expression") or {}).items()) or "neutral"
-    return (f"{what}   intensity {meta.get('intensity', 1):g}, {meta.get('frames')} frames at "
+    return (f"{what}   {intensity_text(meta)}, {meta.get('frames')} frames at "
             f"{meta.get('fps', DEFAULT_FPS):g} fps, {meta.get('sampler')} sampler, seed {meta.get('seed')}")
 
 

@@ -33,6 +33,7 @@ from .checkpoint import (CHECKPOINT_FORMAT, FORMAT_VERSION, Normalisation, check
                          read_checkpoint, save_checkpoint, schedule_config_json, template_payload)
 from .diffusion.schedule import DiffusionSchedule, ScheduleConfig
 from .errors import AnimateMeError
+from .expression import TrainingSignals
 from .nn.denoiser import DenoiserConfig, Hierarchy, build_denoiser, count_parameters
 from .optim import (EMA, SUBNORMAL_SWEEP_EVERY, flush_denormals, fused_adam,  # noqa: F401  (EMA: also
                     warmup_lr, zero_subnormals_)                            # importable from here)
@@ -664,6 +665,9 @@ class GeometryTrainer:
             "test_animations": int(len(test_idx)),
             "test_subjects": list(getattr(data, "test_subjects", []) or []),
         })
+        # the training animations' signals: what `generate --progression training`, `--intensity
+        # training` and `--vary` draw on (a user has no dataset at generation time)
+        static.update(TrainingSignals.from_dataset(data, train_idx, cfg.scaling).to_tensors())
         self.static = static
         # the metrics window (rows average the steps since the last row)
         self._win_loss = torch.zeros((), dtype=torch.float64)

@@ -106,6 +106,9 @@ def register(app: typer.Typer) -> None:
                                                   help="Branch step t_s of the Ours rows (default: T, as generate)."),
         anchor: bool = typer.Option(True, "--anchor/--no-anchor",
                                     help="The Ours rows' neutral anchor, as generate's (default on)."),
+        vary: float = typer.Option(1.0, "--vary",
+                                   help="Spread of the ours-varied row's takes in [0, 1], as generate --vary "
+                                        "(default 1: the training performances' own timing and amplitude)."),
         training_gap: bool = typer.Option(True, "--training-gap/--no-training-gap",
                                           help="Also score the Ours rows and mean interpolation on training subjects "
                                                "(the held-out / training gap)."),
@@ -153,6 +156,9 @@ def register(app: typer.Typer) -> None:
             raise AnimateMeError(f"--extra-temperatures: expected a comma list of numbers, found {extra_temperatures!r}") from None
         from ..diffusion.settings import check_temperature
 
+        from ..utils import check_number
+
+        check_number(vary, "--vary", 0.0, 1.0)
         for tau in [temperature, *taus]:  # before the (slow) classifier and generation
             check_temperature(tau, "--temperature" if tau == temperature else "--extra-temperatures")
         lm = _landmarks_arg(landmarks)
@@ -173,7 +179,7 @@ def register(app: typer.Typer) -> None:
                            texture_ckpt=texture_ckpt, texture_data=texture_data, texture_samples=texture_samples,
                            texture_sampler=texture_sampler, texture_steps=texture_steps,
                            temperature=temperature, extra_temperatures=taus, branch_step=branch_step, anchor=anchor,
-                           training_gap=training_gap, noise_floor_mm=noise_floor)
+                           vary=vary, training_gap=training_gap, noise_floor_mm=noise_floor)
         table = Table(title=f"{out}/report.md")
         for col in ("Method", "Accuracy (%)", "Specificity (mm)", "Diversity (mm)", "s / anim"):
             table.add_column(col)

@@ -27,10 +27,20 @@ def register(app: typer.Typer) -> None:
         expression: Optional[str] = typer.Option(None, "--expression", "-e",
                                                  help="Expression name or a weighted mix, e.g. "
                                                       "high_smile=0.8,eyebrow=0.4 (default high_smile)."),
-        intensity: float = typer.Option(1.0, "--intensity", "-i", help="Global intensity in [0, 1]."),
+        intensity: str = typer.Option("1.0", "--intensity", "-i",
+                                      help="Global intensity in [0, 1], or 'training': per expression the mean "
+                                           "extremeness of the model's training performances (a typical "
+                                           "performance; 1 = the most extreme one)."),
         frames: Optional[int] = typer.Option(None, "--frames", "-k",
                                              help="Number of frames K (2..1000; default 40, or the timeline's)."),
-        progression: str = typer.Option("linear", help="linear | ease-in-out | FILE of values in [0, 1]."),
+        progression: str = typer.Option("linear", help="linear | ease-in-out | training (per expression the mean "
+                                                       "timing of the model's training performances) | FILE of "
+                                                       "values in [0, 1]."),
+        vary: float = typer.Option(0.0, "--vary",
+                                   help="In [0, 1]: every take adds this much of a random training performance's "
+                                        "deviation from its expression's mean, in timing and amplitude, so takes "
+                                        "differ as real performances do (0: one signal for all takes; 1: the "
+                                        "training performances' full spread; see README)."),
         timeline: Optional[str] = typer.Option(None, "--timeline",
                                                help="Key frames instead of --expression, e.g. \"0:neutral, "
                                                     "15:high_smile=1, 35:high_smile=1, 50:mouth_open=0.8, "
@@ -103,6 +113,14 @@ def register(app: typer.Typer) -> None:
         set_threads(threads)
         from ..generation import check_formats
 
+        if intensity.strip() == "training":
+            intensity_arg = "training"
+        else:
+            try:
+                intensity_arg = float(intensity)
+            except ValueError:
+                raise AnimateMeError(f"--intensity: expected a number in [0, 1] or 'training', found {intensity!r}") from None
+
         if preset is not None:
             from ..diffusion.settings import sampling_preset
 
@@ -115,8 +133,9 @@ def register(app: typer.Typer) -> None:
         else:
             kinds = (mesh_format, "npz", "glb") + (() if no_video else ("mp4", "gif", "png"))
         with progress_reporter(quiet) as report:
-            res = generate(str(neutral) if neutral else None, expression, intensity, frames=frames,
-                           progression=progression, timeline=timeline, samples=samples, seed=seed, sampler=sampler,
+            res = generate(str(neutral) if neutral else None, expression, intensity_arg, frames=frames,
+                           progression=progression, timeline=timeline, samples=samples, seed=seed, vary=vary,
+                           sampler=sampler,
                            steps=steps, fps=fps, quantize=quantize, render_size=render_size,
                            branch_step=branch_step, eta=eta, temperature=temperature, anchor=anchor,
                            checkpoint=str(ckpt) if ckpt else None,

@@ -29,6 +29,7 @@ METHOD_NAMES = {
     "ours-local": "Ours-Local",
     "ours-varying": "Ours-Varying",
     "ours-mean-signal": "Ours (training-mean signal)",
+    "ours-varied": "Ours (varied takes)",
 }
 
 
@@ -75,12 +76,16 @@ def from_baseline(baseline, key: str | None = None) -> Method:
 
 def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = None, sampler: str = "dpm++2m-sde",
                 steps: int | None = None, branch_step: int | None = None, device=None,
-                temperature: float = 1.0, anchor: bool = True) -> Method:
+                temperature: float = 1.0, anchor: bool = True, vary: float = 1.0) -> Method:
     """"Ours" through :func:`animateme.generation.generate`, with the model loaded once.
 
     checkpoint: a path or an already loaded ``animateme.checkpoint.LoadedModel``.
     key: ours-extreme (intensity 1), ours-varying (intensity = the held-out animation's own
-    extremeness) or ours-local (a model trained with ``--scaling local``; intensity 1).
+    extremeness), ours-local (a model trained with ``--scaling local``; intensity 1),
+    ours-mean-signal (per class the training animations' mean progression and extremeness) or
+    ours-varied (that mean signal, every take varied by ``vary`` x a random training
+    performance's deviation from it, as ``generate --vary``; needs a checkpoint with its
+    training signals).
     The held-out animation's own progression curve [K] is passed as ``progression``; the S samples
     of one item are drawn in one batched call (noise keys 0..S-1 of the item's seed).
     temperature: the sampler's noise scale (1 = the learned distribution; the row's name gets
@@ -98,6 +103,13 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
     missing = [c for c in names if c not in model_classes]
     if missing:
         raise AnimateMeError(f"{checkpoint}: expected a model trained on the classes {names}, found {model_classes}")
+    base = key.split("@")[0]
+    if base == "ours-varied" and getattr(model, "training_signals", None) is None:
+        raise AnimateMeError(f"{checkpoint}: ours-varied expects a model that carries its training signals, found "
+                             "one written before they were saved (retrain it)")
+    from ..utils import check_number
+
+    vary = check_number(vary, "--vary", 0.0, 1.0) if base == "ours-varied" else 0.0
     extra = {"steps": steps} if steps is not None else {}
     if branch_step is not None:
         extra["branch_step"] = branch_step
@@ -106,16 +118,19 @@ def ours_method(checkpoint, key: str = "ours-extreme", classes: list | None = No
         prog = np.asarray(progression, dtype=np.float32).reshape(-1)
         res = generate(np.asarray(neutral, np.float32), names[int(label)], float(min(max(intensity, 0.0), 1.0)),
                        frames=int(prog.shape[0]), progression=prog, samples=int(n_samples), seed=int(seed),
-                       sampler=sampler, temperature=temperature, anchor=anchor, checkpoint=model, **extra)
+                       sampler=sampler, temperature=temperature, anchor=anchor, checkpoint=model, vary=vary,
+                       **extra)
         return np.asarray(res.deformations, dtype=np.float32)
 
-    base = key.split("@")[0]
-    intensity = {"ours-varying": "varying", "ours-mean-signal": "training-mean"}.get(base, "extreme")
+    intensity = {"ours-varying": "varying", "ours-mean-signal": "training-mean",
+                 "ours-varied": "training-mean"}.get(base, "extreme")
     notes = {"ours-extreme": "intensity 1", "ours-varying": "intensity = the held-out animation's own extremeness",
              "ours-local": "model trained with --scaling local; intensity 1",
              "ours-mean-signal": "per class the training animations' mean progression and mean extremeness "
-                                 "(nothing from the held-out animation)"}.get(base, "")
-    if base != "ours-mean-signal":
+                                 "(nothing from the held-out animation)",
+             "ours-varied": f"the training-mean signal, every take varied by {vary:g} x a random training "
+                            "performance's deviation from it in timing and amplitude (generate --vary)"}.get(base, "")
+    if base not in ("ours-mean-signal", "ours-varied"):
         notes += "; progression = the held-out animation's own curve"
     notes += f"; checkpoint {getattr(model, 'path', '') or checkpoint}"
     samp = (sampler + (f" ({steps} steps)" if steps else "") + f", t_s = {branch_step if branch_step is not None else 'T'}"

@@ -110,6 +110,7 @@ class EvalSettings:
     anchor: bool = True
     training_gap: bool = True
     noise_floor_mm: float | None = None
+    vary: float = 1.0
 
 
 _SETTING_NAMES = tuple(f.name for f in fields(EvalSettings))
@@ -134,6 +135,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     every "ours" row; extra_temperatures: more Ours-Varying rows at these temperatures (the
     specificity / diversity trade-off); branch_step: t_s of the Ours rows (default None = T);
     anchor: the Ours rows' neutral anchor (:class:`animateme.pipelines.GeometryPipeline`).
+    vary: the spread of the ``ours-varied`` row's takes (``generate --vary``; default 1).
     training_gap: also score every Ours row and mean interpolation on as many *training* subjects
     as there are held-out ones (the report's "training subjects vs held-out" table; a model that
     memorises its training faces shows a larger gap than the average). noise_floor_mm: printed
@@ -152,7 +154,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     texture_ckpt, texture_data, texture_samples = st.texture_ckpt, st.texture_data, st.texture_samples
     texture_sampler, texture_steps, texture_max_items = st.texture_sampler, st.texture_steps, st.texture_max_items
     extra_temperatures, branch_step, training_gap = st.extra_temperatures, st.branch_step, st.training_gap
-    noise_floor_mm, anchor = st.noise_floor_mm, st.anchor
+    noise_floor_mm, anchor, vary = st.noise_floor_mm, st.anchor, st.vary
     t_start = time.perf_counter()
     from ..utils import check_output_location, resolve_device
 
@@ -212,7 +214,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
                 skipped.append({"key": key, "name": name, "reason": why})
                 continue
             ms = [ours_method(path, key, data.classes, sampler=sampler, steps=steps, device=device,
-                              temperature=temperature, branch_step=branch_step, anchor=anchor)]
+                              temperature=temperature, branch_step=branch_step, anchor=anchor, vary=vary)]
             if key == "ours-varying":
                 ms.extend(ours_method(path, f"ours-varying@{tau:g}", data.classes, sampler=sampler, steps=steps,
                                       device=device, temperature=tau, branch_step=branch_step, anchor=anchor)
@@ -272,7 +274,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     results["classifier"] = clf_info
     results["config"] = {"ckpt": None if ckpt is None else str(ckpt), "local_ckpt": None if local_ckpt is None else str(local_ckpt),
                          "methods": keys, "baseline_ckpts": bck, "samples": samples, "sampler": sampler, "steps": steps,
-                         "temperature": float(temperature), "branch_step": branch_step, "anchor": bool(anchor), "extra_temperatures": [float(t) for t in extra_temperatures],
+                         "temperature": float(temperature), "branch_step": branch_step, "anchor": bool(anchor), "vary": float(vary), "extra_temperatures": [float(t) for t in extra_temperatures],
                          "seed": seed, "max_items": max_items}
     if tex_model is not None:
         from ..texture.evaluate import DEFAULT_SAMPLER, DEFAULT_STEPS, evaluate_texture

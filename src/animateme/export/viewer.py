@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AnimateMeError
+from ..expression import intensity_text
 from ..utils import write_text_atomic
 
 __all__ = ["load_output", "build_viewer", "view_folder", "VIEWER_NAME"]
@@ -99,7 +100,7 @@ def _describe(meta: dict, data: dict) -> str:
     a = data["animations"] if data["animations"] is not None else data["textured"]["frames"][None]
     S, K = a.shape[:2]
     fps = float(meta.get("fps", 24))
-    parts = [f"intensity {meta['intensity']:g}" if "intensity" in meta else None,
+    parts = [intensity_text(meta) if "intensity" in meta else None,
              f"{K} frames at {fps:g} fps", f"{S} sample{'s' if S > 1 else ''}",
              f"{meta.get('sampler')}" + (f"-{meta.get('steps')}" if meta.get("sampler") == "ddim" else "")
              if meta.get("sampler") else None,
