@@ -119,7 +119,7 @@ def report(res: dict) -> str:
         r, rs = s.get(f"{k}/mean"), s.get(f"{k}/mean@subjects")
         tail = f"   {_fmt(r)}  subjects [{rs[1]:.3f}, {rs[2]:.3f}]" if r else ""
         out.append(f"  {label:52s} {m:.3f} [{lo:.3f}, {hi:.3f}]{tail}")
-    for key, label in (("div", "diversity / ground-truth spread"), ("ts_div", "… of the sampled-signal takes")):
+    for key, label in (("div", "diversity / ground-truth spread"), ("ts_div", "… of the varied takes (--vary)")):
         if f"{key}/gt_spread" in s:
             d, ds = s[f"{key}/gt_spread"], s.get(f"{key}/gt_spread@subjects")
             out.append(f"  {label:52s} {_fmt(d)[1:]}  subjects [{ds[1]:.3f}, {ds[2]:.3f}]")

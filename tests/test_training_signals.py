@@ -242,3 +242,16 @@ def test_the_varied_takes_row_of_evaluate(varied, tmp_path):
     save_checkpoint(tmp_path / "old.pt", d)
     with pytest.raises(AnimateMeError, match="old.pt: ours-varied expects a model that carries its training"):
         ours_method(str(tmp_path / "old.pt"), "ours-varied", ds.classes)
+
+
+def test_titles_name_the_training_intensity_and_the_variation():
+    from animateme.export.viewer import _describe
+
+    a = np.zeros((2, 3, 4, 3), np.float32)
+    meta = {"expression": {"high_smile": 1.0}, "intensity": "training", "training_intensity": {"high_smile": 0.62},
+            "vary": 0.5, "fps": 24, "seed": 3}
+    assert intensity_text(meta) == "training intensity (high_smile 0.62), takes varied 0.5"
+    assert intensity_text({"intensity": 0.8, "vary": 0.0}) == "intensity 0.8"
+    assert intensity_text({"intensity": 1}) == "intensity 1"        # older metadata: no "vary"
+    text = _describe(meta, {"animations": a, "textured": None})
+    assert "training intensity (high_smile 0.62), takes varied 0.5, 3 frames at 24 fps, 2 samples" in text
