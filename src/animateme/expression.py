@@ -21,7 +21,7 @@ from .errors import AnimateMeError
 
 __all__ = ["PROGRESSIONS", "SCALINGS", "NEUTRAL", "parse_expression", "progression_curve", "parse_timeline",
            "timeline_signal", "animation_signal", "class_signal", "dataset_signal", "reorder_classes",
-           "ordered_classes", "TrainingSignals", "SIGNALS_PREFIX", "intensity_text"]
+           "ordered_classes", "resample_curves", "TrainingSignals", "SIGNALS_PREFIX", "intensity_text"]
 
 PROGRESSIONS = ("linear", "ease-in-out")
 SCALINGS = ("global", "local")
@@ -96,9 +96,18 @@ def progression_curve(spec: str | os.PathLike | Sequence[float] | np.ndarray, fr
         raise AnimateMeError(f"{source}: expected at least 2 finite progression values, found {values.size}")
     if values.min() < 0 or values.max() > 1:
         raise AnimateMeError(f"{source}: progression values must be in [0, 1], found [{values.min():.3g}, {values.max():.3g}]")
-    if values.size != frames:
-        values = np.interp(np.linspace(0, 1, frames), np.linspace(0, 1, values.size), values)
-    return values.astype(np.float32)
+    return resample_curves(values, frames)
+
+
+def resample_curves(curves: np.ndarray, frames: int) -> np.ndarray:
+    """Curves [..., K] resampled linearly to [..., frames] over the same time span, float32."""
+    c = np.asarray(curves)
+    k = c.shape[-1]
+    if k == frames:
+        return c.astype(np.float32)
+    u, v = np.linspace(0.0, 1.0, frames), np.linspace(0.0, 1.0, k)
+    flat = c.reshape(-1, k)
+    return np.stack([np.interp(u, v, row) for row in flat]).reshape(c.shape[:-1] + (frames,)).astype(np.float32)
 
 
 def _timeline_items(spec) -> tuple[list, str]:
@@ -339,18 +348,10 @@ class TrainingSignals:
             raise AnimateMeError(f"{what}: the model has no training animation of class {int(label)}")
         return idx
 
-    def _resample(self, curves: np.ndarray, frames: int) -> np.ndarray:
-        k = curves.shape[-1]
-        if k == frames:
-            return curves.astype(np.float32)
-        u, v = np.linspace(0.0, 1.0, frames), np.linspace(0.0, 1.0, k)
-        return np.stack([np.interp(u, v, c) for c in np.atleast_2d(curves)]).reshape(
-            curves.shape[:-1] + (frames,)).astype(np.float32)
-
     def mean_progression(self, label: int, frames: int | None = None) -> np.ndarray:
         """The class's mean training progression curve, float32 [frames] (resampled to ``frames``)."""
         p = self.progression[self._of(label, "progression")].mean(0)
-        return self._resample(p, frames or self.num_frames)
+        return resample_curves(p, frames or self.num_frames)
 
     def amplitudes(self, label: int) -> np.ndarray:
         """The signal amplitude of each training animation of the class: its extremeness
@@ -406,7 +407,7 @@ class TrainingSignals:
             idx = self._of(c, "vary")
             rng = np.random.default_rng([int(seed), 0x5EED, int(c)])
             picks = np.concatenate([rng.permutation(idx.size) for _ in range(-(-samples // idx.size))])[:samples]
-            curves = self._resample(self.progression[idx], K)
+            curves = resample_curves(self.progression[idx], K)
             mean_p = curves.mean(0)
             amps = self.amplitudes(c)
             mean_a = float(amps.mean())

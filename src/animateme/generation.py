@@ -23,8 +23,8 @@ from .errors import AnimateMeError
 # the expression signal lives in animateme.expression; these names stay importable from here
 from .expression import (NEUTRAL, PROGRESSIONS, animation_signal, parse_expression, parse_timeline,  # noqa: F401
                          progression_curve, timeline_signal)
-from .expression import animation_signal as expression_signal  # noqa: F401  (the old name)
 from .expression import intensity_text
+from .expression import animation_signal as expression_signal  # noqa: F401  (the old name)
 from .checkpoint import SHIPPED_MODEL, load_checkpoint, shipped_checkpoint  # noqa: F401  (also importable from here)
 from .pipelines import GeometryPipeline, as_pipeline  # noqa: F401  (GeometryPipeline: also importable from here)
 from .utils import dumps_json, staged_dir
@@ -398,9 +398,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         bank = getattr(model, "training_signals", None)
         if bank is None:
             what = "vary" if vary > 0 else ("progression" if training_progression else "intensity")
-            where = checkpoint if isinstance(checkpoint, (str, os.PathLike)) else (
-                SHIPPED_MODEL if checkpoint is None else getattr(checkpoint, "path", "") or "model")
-            raise AnimateMeError(f"{what}: expected a model that carries its training signals, found {where}, "
+            raise AnimateMeError(f"{what}: expected a model that carries its training signals, found "
+                                 f"{_checkpoint_name(checkpoint)}, "
                                  "written before they were saved (retrain it, or give --progression and "
                                  "--intensity explicitly without --vary)")
     keys = None
@@ -442,9 +441,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
                            progress=_stage(progress, "sampling"))
     elapsed = time.perf_counter() - t0
     if not np.all(np.isfinite(d)):
-        where = checkpoint if isinstance(checkpoint, (str, os.PathLike)) else (
-            SHIPPED_MODEL if checkpoint is None else getattr(checkpoint, "path", "") or "model")
-        raise AnimateMeError(f"{where}: expected a model that samples finite deformations, found NaN or infinity "
+        raise AnimateMeError(f"{_checkpoint_name(checkpoint)}: expected a model that samples finite deformations, found NaN or infinity "
                              f"in its output (are its weights NaN? retrain or use another checkpoint)")
     if aligned:  # back into the given neutral's orientation: d_user = d_model R
         d = (d.astype(np.float64) @ R).astype(np.float32)
@@ -501,6 +498,14 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         if progress:
             progress("writing outputs", 1, 1)
     return res
+
+
+def _checkpoint_name(checkpoint) -> str:
+    """How an error names ``generate``'s checkpoint: its path, the shipped model's name, or a
+    loaded model's path."""
+    if isinstance(checkpoint, (str, os.PathLike)):
+        return str(checkpoint)
+    return SHIPPED_MODEL if checkpoint is None else getattr(checkpoint, "path", "") or "model"
 
 
 def _stage(progress, stage: str):

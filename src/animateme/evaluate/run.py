@@ -28,6 +28,7 @@ import numpy as np
 from ..errors import AnimateMeError
 from . import metrics as M
 from ..data.prepare import PreparedDataset, as_dataset
+from ..expression import TrainingSignals
 from .methods import Method
 
 __all__ = ["run_evaluation", "heatmap_items"]
@@ -126,15 +127,13 @@ def _subject_intervals(data: PreparedDataset, test: np.ndarray, rows: list, per_
 
 def training_mean_signal(data: PreparedDataset) -> tuple[np.ndarray, np.ndarray]:
     """Per class the training animations' mean progression float32 [C,K] and mean extremeness [C]."""
-    tr = data.train_indices
+    bank = TrainingSignals.from_dataset(data)
     c, k = data.num_classes, data.num_frames
-    prog = np.tile(np.linspace(0.0, 1.0, k, dtype=np.float32), (c, 1))
+    prog = np.tile(np.linspace(0.0, 1.0, k, dtype=np.float32), (c, 1))   # classes without training animations
     ext = np.ones(c, np.float32)
-    for i in range(c):
-        idx = tr[data.label[tr] == i]
-        if idx.size:
-            prog[i] = data.progression[idx].mean(0)
-            ext[i] = float(data.extremeness[idx].mean())
+    for i in np.unique(bank.label):
+        prog[i] = bank.mean_progression(i)
+        ext[i] = bank.mean_intensity(i)
     return prog, ext
 
 
