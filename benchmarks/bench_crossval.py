@@ -101,6 +101,8 @@ def crossval(folds: list[dict]) -> dict:
                          "gap_t0": fs["tm_t0"][0] / d[TRAIN]["summary"]["tm_t0"][0]})
     gap = {"ours_t0": s["tm_t0"][0] / t["tm_t0"][0], "ours_t1": s["tm_t1"][0] / t["tm_t1"][0],
            "ours_mean": s["tm_mean"][0] / t["tm_mean"][0], "mean_interp": s["mean"][0] / t["mean"][0]}
+    if "mean_in" in s and "mean_in" in t:   # folds scored since session 14
+        gap["mean_interp_in_sample"] = s["mean_in"][0] / t["mean_in"][0]
     return {"folds": [d["path"] for d in folds], "settings": {k: folds[0].get(k) for k in ("samples", "sampler", "anchor", "vary")},
             "held-out": s, "training": t, "per_fold": per_fold, "per_subject": per_subject, "gap": gap}
 
@@ -133,7 +135,9 @@ def report(res: dict) -> str:
                    f"×{p['tm_t1/mean']:.3f} | ×{p['tm_mean/mean']:.3f} | ×{p['tm_t0/mean']:.3f}")
     g = res["gap"]
     out.append(f"\nheld-out / training subjects (pooled): Ours τ = 0 {g['ours_t0']:.3f}, τ = 1 {g['ours_t1']:.3f}, "
-               f"mean of takes {g['ours_mean']:.3f}; mean interpolation {g['mean_interp']:.3f}")
+               f"mean of takes {g['ours_mean']:.3f}; mean interpolation {g['mean_interp']:.3f} (leave-one-out)"
+               + (f", {g['mean_interp_in_sample']:.3f} (in-sample, as a face-blind model fits its training set)"
+                  if "mean_interp_in_sample" in g else ""))
     tm, t1, dv = s["tm_mean/mean@subjects"], s["tm_t1/mean@subjects"], s["div/gt_spread@subjects"]
     verdict = lambda ok, unsure: "met" if ok else ("not established" if unsure else "not met")  # noqa: E731
     out.append("\nissue #13's targets, against the intervals over subjects:")

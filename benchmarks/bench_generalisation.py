@@ -108,12 +108,42 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
     return np.asarray([a for a in tr if int(ds.subject[a]) in subj], dtype=np.int64)
 
 
+def class_means(ds) -> tuple[np.ndarray, np.ndarray]:
+    """Per class the mean and the per-point geometric median of the training animations [C,K,N,3]."""
+    tr = ds.train_indices
+    means = np.stack([ds.deformations[tr[ds.label[tr] == c]].mean(0) for c in range(ds.num_classes)])
+    medians = np.stack([geometric_median(ds.deformations[tr[ds.label[tr] == c]]) for c in range(ds.num_classes)])
+    return means, medians
+
+
+def class_mean_rows(ds, a: int, means, medians) -> dict:
+    """The face-blind rows of animation ``a`` (mm): mean interpolation (leave-one-out on a training
+    animation), its in-sample twin ``mean_in`` (the class mean of every training animation), the
+    shrunk and median rows, their RMS errors and the ground truth's spread around its class mean.
+
+    ``mean_in`` is the in-sample fit that a face-blind model (the default, which sees no identity)
+    also makes of its training set. On a training animation its error is exactly (n - 1) / n times
+    the leave-one-out one (n training animations of the class: x - mean_in = (n - 1) / n (x -
+    mean_loo) at every point), so its held-out / training gap is the leave-one-out gap x n / (n - 1)."""
+    gt = ds.deformations[a]
+    lab = int(ds.label[a])
+    mean, median = means[lab], medians[lab]
+    if not ds.is_test[a]:
+        tr = ds.train_indices
+        others = tr[(ds.label[tr] == lab) & (tr != a)]
+        mean = ds.deformations[others].mean(0)
+        median = geometric_median(ds.deformations[others])
+    return {"mean": spec_mm(mean, gt), "mean_in": spec_mm(means[lab], gt), "median": spec_mm(median, gt),
+            "mean_rms": rms_mm(mean, gt), "median_rms": rms_mm(median, gt), "shrunk": spec_mm(ALPHA[0] * mean, gt),
+            "gt_spread": spec_mm(mean, gt)}
+
+
 def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, seed, scaling, sampler="ddim",
                    anchor=True, vary=None) -> dict:
     """Every row for ``items``; on a training animation the class mean leaves that animation out
-    (leave-one-out), so mean interpolation is not scored on its own input."""
+    (leave-one-out), so mean interpolation is not scored on its own input (``class_mean_rows``)."""
     own = ds.expression_signal(scaling)
-    rows = {k: [] for k in ("mean", "shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div",
+    rows = {k: [] for k in ("mean", "mean_in", "shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div",
                             "gt_spread", "apex_t0", "apex_t1", "median", "mean_rms", "median_rms",
                             "tm_mean_rms", "tm_t0_rms")}
     if vary is not None:
@@ -123,18 +153,8 @@ def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, 
         a = int(a)
         gt = ds.deformations[a]
         lab = int(ds.label[a])
-        mean = means[lab]
-        median = medians[lab]
-        if not ds.is_test[a]:
-            others = tr[(ds.label[tr] == lab) & (tr != a)]
-            mean = ds.deformations[others].mean(0)
-            median = geometric_median(ds.deformations[others])
-        rows["mean"].append(spec_mm(mean, gt))
-        rows["median"].append(spec_mm(median, gt))
-        rows["mean_rms"].append(rms_mm(mean, gt))
-        rows["median_rms"].append(rms_mm(median, gt))
-        rows["shrunk"].append(spec_mm(ALPHA[0] * mean, gt))
-        rows["gt_spread"].append(spec_mm(mean, gt))
+        for k, v in class_mean_rows(ds, a, means, medians).items():
+            rows[k].append(v)
         gt_apex = float(np.linalg.norm(gt[-1], axis=-1).mean())
         neu = ds.neutral[a]
         kw = dict(sampler=sampler, steps=steps, seed=seed + a, branch_step=None, anchor=anchor)
@@ -198,6 +218,7 @@ def summarise(rows: dict, groups=None) -> dict:
 ALPHA = [1.0]   # the shrinkage of the "shrunk" row, fitted in main()
 
 LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subjects)",
+          "mean_in": "per-class mean interpolation, in-sample (the training mean)",
           "shrunk": "shrunk mean interpolation (alpha fitted on training subjects)",
           "median": "median interpolation (per-point geometric median of the training animations)", "tm_t1": "Ours (training-mean signal), τ = 1",
           "tm_mean": "Ours (training-mean signal), mean of the takes", "tm_t0": "Ours (training-mean signal), τ = 0",
@@ -244,9 +265,7 @@ def main(argv=None) -> int:
     model = load_checkpoint(args.ckpt)
     scaling = getattr(model, "train_config", {}).get("scaling", "global") if isinstance(
         getattr(model, "train_config", None), dict) else "global"
-    tr = ds.train_indices
-    means = np.stack([ds.deformations[tr[ds.label[tr] == c]].mean(0) for c in range(ds.num_classes)])
-    medians = np.stack([geometric_median(ds.deformations[tr[ds.label[tr] == c]]) for c in range(ds.num_classes)])
+    means, medians = class_means(ds)
     tm = training_mean_signals(ds, scaling)
     ALPHA[0] = fit_shrinkage(ds)
     print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
@@ -286,8 +305,11 @@ def main(argv=None) -> int:
     h, t = result["held-out subjects"]["summary"], result["training subjects"]["summary"]
     gap = h["tm_t0"][0] / t["tm_t0"][0]
     gap_mean = h["mean"][0] / t["mean"][0]
-    result["gap"] = {"ours_t0": gap, "mean_interp": gap_mean}
-    print(f"\nheld-out / training-subject specificity: Ours (training-mean, τ = 0) {gap:.3f}; mean interpolation {gap_mean:.3f}")
+    gap_in = h["mean_in"][0] / t["mean_in"][0]
+    result["gap"] = {"ours_t0": gap, "mean_interp": gap_mean, "mean_interp_in_sample": gap_in}
+    print(f"\nheld-out / training-subject specificity: Ours (training-mean, τ = 0) {gap:.3f}; mean interpolation "
+          f"{gap_mean:.3f} (leave-one-out on training subjects), {gap_in:.3f} (in-sample, as a face-blind model "
+          "fits its training set)")
     print(f"time {time.perf_counter() - t0:.0f} s")
     if args.json:
         from animateme.utils import write_json_atomic

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_crossval as cv  # noqa: E402
 import bench_generalisation as bg  # noqa: E402
@@ -83,3 +85,35 @@ def test_crossval_rejects_overlapping_or_old_folds(tmp_path, capsys):
     p4.write_text(json.dumps(varied))
     assert cv.main([str(p1), str(p4)]) == 2
     assert "different settings (samples, sampler, anchor, vary)" in capsys.readouterr().err
+
+
+def test_in_sample_class_mean_row_and_its_gap(tmp_path, capsys):
+    """``mean_in`` is the class mean of every training animation: on a training animation exactly
+    (n - 1) / n of the leave-one-out error, on a held-out one the same as mean interpolation; the
+    pooled gap is reported beside the leave-one-out one."""
+    from _nn_fixtures import tiny_dataset
+
+    ds = tiny_dataset(n=8, subjects=4, classes=2, frames=6, seed=3)   # 3 training animations a class
+    means, medians = bg.class_means(ds)
+    n = 3
+    for a in range(len(ds.label)):
+        r = bg.class_mean_rows(ds, a, means, medians)
+        if ds.is_test[a]:
+            assert r["mean_in"] == pytest.approx(r["mean"], rel=1e-6)
+        else:
+            assert r["mean"] > 0 and r["mean_in"] == pytest.approx((n - 1) / n * r["mean"], rel=1e-5)
+    scale = {"a": 0.5, "b": 0.7, "c": 0.9, "d": 1.1}
+    paths = []
+    for i, subj in enumerate((["a", "b"], ["c", "d"])):
+        f = fold(subj, {**scale, **{f"T{k}": v for k, v in scale.items()}}, seed=i)
+        for split, factor in (("held-out subjects", 1.0), ("training subjects", 0.8)):
+            rows = f[split]["rows"]
+            rows["mean_in"] = [factor * v for v in rows["mean"]]
+            f[split]["summary"] = bg.summarise(rows, f[split]["subjects"])
+        p = tmp_path / f"cv_{i}.json"
+        p.write_text(json.dumps(f))
+        paths.append(str(p))
+    assert cv.main(paths) == 0
+    text = capsys.readouterr().out
+    m = re.search(r"mean interpolation ([0-9.]+) \(leave-one-out\), ([0-9.]+) \(in-sample", text)
+    assert m and float(m.group(2)) == pytest.approx(float(m.group(1)) / 0.8, abs=2e-3)
