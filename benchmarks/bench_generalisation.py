@@ -36,6 +36,9 @@ be: subjects differ far more than animations (on the default data one performs a
 class means, another at 1.83x), so which three are held out moves every ratio. The JSON keeps
 every animation's numbers and subject; ``benchmarks/bench_crossval.py`` pools the JSONs of
 models trained with each subject held out once (subject-level cross-validation).
+``benchmarks/bench_real_takes.py`` scores the same animations with the training performances
+themselves as takes, brought to the same signal: what a sampler whose takes spread as much as
+real performances would score, the reference for the diversity and temperature-1 rows.
 
     python benchmarks/bench_generalisation.py --data data/prepared.npz --ckpt runs/x/checkpoint.pt \\
         [--samples 4] [--sampler ddim --steps 25 | --sampler dpm++2m-sde --steps 10] [--max-items 36] \\

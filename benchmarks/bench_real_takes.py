@@ -69,6 +69,8 @@ def real_takes(ds: PreparedDataset, label: int, vary: float = 0.0, smooth: bool 
     vary`` (0: the class's mean progression and extremeness), [J,K,N,3]."""
     tr = ds.train_indices
     idx = tr[ds.label[tr] == label]
+    if len(idx) == 0:
+        raise ValueError(f"class {ds.classes[label]!r} has no training animations")
     prog = ds.progression[idx].astype(np.float64)
     ext = ds.extremeness[idx].astype(np.float64)
     pbar, ebar = prog.mean(0), ext.mean()
@@ -93,16 +95,17 @@ def score(ds: PreparedDataset, items, vary: float = 0.0, smooth: bool = False) -
     for a in items:
         lab = int(ds.label[a])
         if lab not in cache:
+            takes = real_takes(ds, lab, vary, smooth)   # raises for a class without training animations
             tr = ds.train_indices
             cm = ds.deformations[tr[ds.label[tr] == lab]].mean(0)
-            cache[lab] = (smooth_frames(cm) if smooth else cm, real_takes(ds, lab, vary, smooth))
+            cache[lab] = (smooth_frames(cm) if smooth else cm, takes)
         cm, takes = cache[lab]
         gt = smooth_frames(ds.deformations[a]) if smooth else ds.deformations[a]
         rows["mean"].append(spec_mm(cm, gt))
         rows["take"].append(float(np.mean([spec_mm(x, gt) for x in takes])))
         rows["take_mean"].append(spec_mm(takes.mean(0), gt))
-        rows["div"].append(float(np.mean([spec_mm(takes[i], takes[j])
-                                          for i, j in itertools.combinations(range(len(takes)), 2)])))
+        pairs = list(itertools.combinations(range(len(takes)), 2))
+        rows["div"].append(float(np.mean([spec_mm(takes[i], takes[j]) for i, j in pairs])) if pairs else 0.0)
     return rows
 
 
@@ -147,7 +150,11 @@ def main(argv=None) -> int:
         if set(names) & set(subjects):
             ap.error(f"--data: {path} holds out {sorted(set(names) & set(subjects))[0]}, held out by an earlier "
                      "fold too (each subject once)")
-        for k, v in score(ds, items, args.vary, args.smooth).items():
+        try:
+            scored = score(ds, items, args.vary, args.smooth)
+        except ValueError as e:
+            ap.error(f"--data: {path}: expected training animations of every held-out class, but {e}")
+        for k, v in scored.items():
             rows.setdefault(k, []).extend(v)
         subjects += names
         items_of[path] = [int(a) for a in items]

@@ -81,6 +81,13 @@ def test_cli_pools_folds_and_refuses_a_subject_held_out_twice(tmp_path, capsys):
     with pytest.raises(SystemExit):
         rt.main(["--data", str(p1), "--data", str(p1)])
     assert "held out by an earlier fold" in capsys.readouterr().err
+    ds3 = timed_dataset(seed=3)
+    ds3.is_test = (ds3.subject == 4) | (ds3.label == 1)                   # class 1: no training animation
+    p3 = tmp_path / "c.npz"
+    ds3.save(p3)
+    with pytest.raises(SystemExit):
+        rt.main(["--data", str(p3)])
+    assert "expected training animations of every held-out class, but class 'cheeks_in'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         rt.main(["--data", str(p1), "--vary", "2"])
     assert "--vary: expected a spread in [0, 1], found 2.0" in capsys.readouterr().err
