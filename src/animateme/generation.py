@@ -309,7 +309,7 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             the model's training performances of it), a file of values or an array.
         vary: in [0, 1]: each take adds ``vary`` x a random training performance's deviation from its
             class's mean performance, in timing (progression) and amplitude (intensity), so the
-            takes differ as real performances do (:meth:`TrainingSignals.take_signals`; 0 = every
+            takes also differ in those as real performances do (:meth:`TrainingSignals.take_signals`; 0 = every
             take gets the same signal, 1 = the training performances' full spread). With
             ``progression="training"`` and ``intensity="training"`` and ``vary=1`` each take
             performs one training performance's own timing and amplitude. The training signals

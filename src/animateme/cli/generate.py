@@ -39,8 +39,8 @@ def register(app: typer.Typer) -> None:
         vary: float = typer.Option(0.0, "--vary",
                                    help="In [0, 1]: every take adds this much of a random training performance's "
                                         "deviation from its expression's mean, in timing and amplitude, so takes "
-                                        "differ as real performances do (0: one signal for all takes; 1: the "
-                                        "training performances' full spread; see README)."),
+                                        "also differ in those as real performances do (0: one signal for all "
+                                        "takes; 1: the training performances' full spread; see README)."),
         timeline: Optional[str] = typer.Option(None, "--timeline",
                                                help="Key frames instead of --expression, e.g. \"0:neutral, "
                                                     "15:high_smile=1, 35:high_smile=1, 50:mouth_open=0.8, "
