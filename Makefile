@@ -21,8 +21,9 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/animateme demo --out demo_out --overwrite
 
-# one single-threaded pytest worker per core (pytest-xdist): 45 s instead of 64-70 s on the 2-core
-# machine, whose torch ops gain little from a second thread at the suite's tiny sizes
+# one single-threaded pytest worker per core (pytest-xdist; ~70 s on the 2-core machine in session 15,
+# when xdist first came in 45 s against 64-70 s serially): torch ops gain little from a second
+# thread at the suite's tiny sizes
 test: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest tests -n auto
 

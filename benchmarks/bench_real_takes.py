@@ -39,11 +39,7 @@ import numpy as np
 
 from animateme.data.prepare import PreparedDataset
 from animateme.evaluate.run import bootstrap_ci, paired_ratio
-
-
-def spec_mm(gen: np.ndarray, gt: np.ndarray) -> float:
-    """Mean vertex distance (mm) of [K,N,3] to ``gt`` [K,N,3] (bench_generalisation's)."""
-    return float(np.linalg.norm(gen - gt, axis=-1).mean() * 1e3)
+from bench_generalisation import spec_mm   # the same specificity as the model's rows
 
 
 def smooth_frames(d: np.ndarray) -> np.ndarray:
