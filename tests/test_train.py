@@ -249,11 +249,12 @@ def test_cli_train_with_toml_and_overrides(dataset_path, tmp_path, capsys):
     with pytest.raises(SystemExit) as ok:
         main(["train", "--data", str(dataset_path), "--out", str(out), "--config", str(toml), "--steps", "4",
               "--quiet", "--time-embedding", "luo", "--export", str(tmp_path / "m.pt"),
-              "--identity-dropout", "0.25"])
+              "--identity-dropout", "0.25", "--intensity-augment", "0.2"])
     assert ok.value.code in (0, None)
     d = read_checkpoint(out / "checkpoint.pt")
     assert d["step"] == 4
-    assert json.loads((out / "config.json").read_text())["identity_dropout"] == 0.25
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["identity_dropout"] == 0.25 and saved["intensity_augment"] == 0.2
     lm = load_model(tmp_path / "m.pt")
     assert lm.config.time_embedding == "luo" and lm.config.channels == (4, 8, 8)
     # --resume without --config reuses the run's own config.json (model [4, 8, 8]); --steps extends
@@ -266,6 +267,11 @@ def test_cli_train_with_toml_and_overrides(dataset_path, tmp_path, capsys):
         main(["train", "--data", str(tmp_path / "nope.npz"), "--out", str(out)])
     assert e.value.code == 2
     assert "error:" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:   # a bad value: one line naming it, before any training
+        main(["train", "--data", str(dataset_path), "--out", str(tmp_path / "bad"), "--intensity-augment", "-1"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "intensity_augment" in err and not (tmp_path / "bad" / "checkpoint.pt").exists()
 
 
 def _free_port() -> int:
@@ -386,6 +392,68 @@ def test_identity_dropout_conditions_a_share_of_frames_on_the_mean_face(dataset,
     assert 0.38 < fractions[1] < 0.62, fractions
     with pytest.raises(AnimateMeError, match="identity_dropout"):
         TrainConfig(identity_dropout=-0.1).validate()
+
+
+def test_intensity_factors():
+    from animateme.train import intensity_factors
+
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    assert intensity_factors(16, 0.0, g) is None
+    assert torch.equal(g.get_state(), state)            # sigma = 0 consumes no randomness
+    r = intensity_factors(20000, 0.5, g)
+    assert r.shape == (20000,) and (r > 0).all()
+    assert abs(r.log().mean().item()) < 0.02 and abs(r.log().std().item() - 0.5) < 0.03
+    assert r.max().item() <= np.exp(1.0) + 1e-6 and r.min().item() >= np.exp(-1.0) - 1e-6  # clamped at 2 sigma
+
+
+def test_intensity_augment_scales_each_frame_and_its_signal_together(dataset, tmp_path, monkeypatch):
+    """With intensity_augment every training frame reaches the network as r * its deformation
+    (normalised) with r * its expression signal, one r per frame and not all equal; with 0 as it is."""
+    import animateme.train as T
+    from animateme.checkpoint import Normalisation
+
+    drawn, seen = [], []
+    real_draw, real_factors, real_step = T.FrameSampler.draw, T.intensity_factors, T.optimisation_step
+
+    def spy_draw(self, b, gen):
+        a, k = real_draw(self, b, gen)
+        drawn.append((a.clone(), k.clone()))
+        return a, k
+
+    def spy_factors(b, sigma, gen):
+        r = real_factors(b, sigma, gen)
+        drawn[-1] = drawn[-1] + (None if r is None else r.clone(),)
+        return r
+
+    def spy_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw):
+        seen.append((x0.detach().clone(), signal.detach().clone()))
+        return real_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw)
+
+    monkeypatch.setattr(T.FrameSampler, "draw", spy_draw)
+    monkeypatch.setattr(T, "intensity_factors", spy_factors)
+    monkeypatch.setattr(T, "optimisation_step", spy_step)
+    defs = torch.from_numpy(np.asarray(dataset.deformations, dtype=np.float32))
+    sig_all = torch.from_numpy(np.asarray(dataset.expression_signal("global"), dtype=np.float32))
+    norm = Normalisation.fit(np.asarray(dataset.deformations, dtype=np.float32), np.asarray(dataset.neutral),
+                             "global", indices=np.asarray(dataset.train_indices))
+    for sigma in (0.0, 0.4):
+        drawn.clear()
+        seen.clear()
+        train(dataset, tmp_path / f"s{sigma}", _cfg(steps=6, batch_size=8, checkpoint_every=0,
+                                                      intensity_augment=sigma), progress=False)
+        assert len(drawn) == len(seen) == 6
+        for (a, k, r), (x0, sig) in zip(drawn, seen):
+            scale = torch.ones(len(a)) if r is None else r
+            assert (r is None) == (sigma == 0.0)
+            assert torch.allclose(sig, sig_all[a, k] * scale[:, None], atol=1e-6)
+            assert torch.allclose(x0, norm.normalise(defs[a, k] * scale[:, None, None]), atol=1e-5)
+            if r is not None:
+                assert r.std() > 0.05                    # one factor per frame
+    with pytest.raises(AnimateMeError, match="intensity_augment"):
+        TrainConfig(intensity_augment=-0.1).validate()
+    with pytest.raises(AnimateMeError, match="intensity_augment.*local"):
+        TrainConfig(intensity_augment=0.3, scaling="local").validate()
 
 
 def test_training_sweeps_subnormal_weights_ema_and_adam_moments(dataset, tmp_path, monkeypatch):

@@ -58,7 +58,13 @@ class TrainConfig:
     conditioned on the mean face (a zero normalised neutral) instead of its own, so a model with
     identity inputs (``model.identity_encoder`` / ``neutral_input``) must also denoise without
     them and cannot rely on the face alone (no effect without identity inputs: the network never
-    reads the neutral then); scaling: expression-signal scaling
+    reads the neutral then); intensity_augment: sigma of a log-normal factor r (clamped to
+    exp(+-2 sigma)) by which a training frame's deformation *and* its signal are scaled together, so
+    every performance's style is also seen at other intensities (0 = off). With the paper's global
+    scaling the signal's extremeness comes from the apex magnitude, so a performance's frames reach a
+    signal level only up to its own extremeness: at the training-mean extremeness fewer than half
+    of a class's performances contribute to the apex frames, which narrows the takes (docs/NOTES.md,
+    session 16); scaling: expression-signal scaling
     ("global" = onehot*progression*extremeness, "local" = without extremeness);
     normalisation: the deformation scale, saved with the model: "global" (one scalar RMS: unit
     variance) | "per_vertex" | "face" (the neutral face's RMS size, the paper's scale);
@@ -90,6 +96,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     identity_swap: float = 0.0
     identity_dropout: float = 0.0
+    intensity_augment: float = 0.0
     scaling: str = "global"
     normalisation: str = "global"
     frame_sampling: str = "progression"
@@ -133,6 +140,11 @@ class TrainConfig:
             bad("identity_dropout", "a probability in [0, 1]", self.identity_dropout)
         if self.scaling not in ("global", "local"):
             bad("scaling", "global|local", self.scaling)
+        if not 0.0 <= float(self.intensity_augment) <= 2.0:
+            bad("intensity_augment", "a log-normal sigma in [0, 2]", self.intensity_augment)
+        if self.intensity_augment > 0 and self.scaling != "global":
+            bad("intensity_augment", "0 with scaling 'local' (its signal carries no intensity to scale with "
+                "the deformation)", self.intensity_augment)
         if self.normalisation not in ("global", "per_vertex", "face"):
             bad("normalisation", "global|per_vertex|face", self.normalisation)
         if self.model.architecture not in ("unet", "scn"):
@@ -330,6 +342,15 @@ def identity_keep(batch: int, p: float, gen: torch.Generator) -> torch.Tensor | 
     if p <= 0:
         return None
     return (torch.rand(batch, generator=gen) >= p).float().view(batch, 1, 1)
+
+
+def intensity_factors(batch: int, sigma: float, gen: torch.Generator) -> torch.Tensor | None:
+    """Intensity augmentation: [batch] factors r = exp(sigma * z), z ~ N(0, 1) clamped to [-2, 2],
+    by which a frame's deformation and its expression signal are scaled together; None for
+    sigma = 0, which draws nothing from ``gen`` (runs without it stay bit-identical)."""
+    if sigma <= 0:
+        return None
+    return torch.exp(sigma * torch.randn(batch, generator=gen).clamp_(-2.0, 2.0))
 
 
 @dataclass
@@ -718,15 +739,16 @@ class GeometryTrainer:
     # ---- step ------------------------------------------------------------------------------
     def draw(self) -> tuple[torch.Tensor, ...]:
         """One local batch from the run's generator: (animation [B], frame [B], t [B], noise
-        [B,N,3], whose neutral [B], identity-dropout keep mask [B,1,1] or None), in this order of
-        draws (resume depends on it)."""
+        [B,N,3], whose neutral [B], identity-dropout keep mask [B,1,1] or None, intensity factor
+        [B] or None), in this order of draws (resume depends on it)."""
         b, n_vert = self.local_batch, self.deformations.shape[2]
         a, k = self.sampler.draw(b, self.gen)
         t = torch.randint(0, self.schedule.num_steps, (b,), generator=self.gen)
         noise = torch.randn(b, n_vert, 3, generator=self.gen)
         a_neu = swap_identities(a, self.train_idx_t, self.cfg.identity_swap, self.gen)
         keep = identity_keep(b, float(self.cfg.identity_dropout), self.gen)
-        return a, k, t, noise, a_neu, keep
+        r = intensity_factors(b, float(self.cfg.intensity_augment), self.gen)
+        return a, k, t, noise, a_neu, keep, r
 
     def _state_tensors(self):
         """The run's float state: weights, their EMA, Adam's moments."""
@@ -742,13 +764,17 @@ class GeometryTrainer:
         self.lr = lr = learning_rate(cfg, self.step_count)
         for gparam in self.opt.param_groups:
             gparam["lr"] = lr
-        a, k, t, noise, a_neu, keep = self.draw()
+        a, k, t, noise, a_neu, keep, r = self.draw()
         a_d, k_d, t_d = a.to(dev), k.to(dev), t.to(dev)
-        x0 = self.norm_dev.normalise(self.deformations[a_d, k_d])
+        d, sig = self.deformations[a_d, k_d], self.signal[a_d, k_d]
+        if r is not None:  # the deformation and its signal scaled together (intensity_augment)
+            r = r.to(dev)
+            d, sig = d * r.view(-1, 1, 1), sig * r.view(-1, 1)
+        x0 = self.norm_dev.normalise(d)
         neutral = self.neutral_n[a_neu.to(dev)]
         if keep is not None:
             neutral = neutral * keep.to(dev)
-        args = (self.model, self.opt, self.ema, self.step_count, x0, t_d, noise.to(dev), self.signal[a_d, k_d],
+        args = (self.model, self.opt, self.ema, self.step_count, x0, t_d, noise.to(dev), sig,
                 neutral, self.alpha_bar, cfg.grad_clip)
         kw = {"schedule": self.schedule}
         if self.compiled is not None:

@@ -49,6 +49,10 @@ def register(app: typer.Typer) -> None:
         identity_dropout: Optional[float] = typer.Option(
             None, "--identity-dropout", help="Probability of conditioning a training frame on the mean face "
                                              "instead of its own (with --identity-encoder)."),
+        intensity_augment: Optional[float] = typer.Option(
+            None, "--intensity-augment", help="Sigma of a log-normal factor scaling a training frame's deformation "
+                                              "and its signal together, so every performance is also seen at "
+                                              "other intensities (0 = off, the default)."),
         weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Decoupled (AdamW) weight decay."),
         compile_: Optional[str] = typer.Option(
             None, "--compile", help="auto (the default: eager, measured faster) | on | off: train "
@@ -67,7 +71,7 @@ def register(app: typer.Typer) -> None:
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
                     threads=threads, identity_swap=identity_swap,
-                    identity_dropout=identity_dropout, weight_decay=weight_decay, compile=compile_)
+                    identity_dropout=identity_dropout, intensity_augment=intensity_augment, weight_decay=weight_decay, compile=compile_)
         model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder,
                                        architecture=architecture).items()
                  if v is not None}
