@@ -325,6 +325,16 @@ def test_thread_tuner_picks_the_faster_count():
         assert seq[:3] == [1, 1, 2] and tuner.best == fast and seq[3:11] == [fast] * 8
 
 
+def _off_draws_nothing(draw):
+    """Call ``draw(gen)`` (a per-frame augmentation switched off) and check that it consumed no
+    randomness from ``gen``, so runs without the augmentation stay bit-identical; its result."""
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    out = draw(g)
+    assert torch.equal(g.get_state(), state)
+    return out
+
+
 def test_identity_swap_draws_other_training_neutrals():
     import torch
 
@@ -332,10 +342,7 @@ def test_identity_swap_draws_other_training_neutrals():
 
     train_idx = torch.arange(10, 20)
     anim = train_idx[torch.randint(0, 10, (4000,), generator=torch.Generator().manual_seed(1))]
-    g = torch.Generator().manual_seed(0)
-    state = g.get_state()
-    assert swap_identities(anim, train_idx, 0.0, g) is anim
-    assert torch.equal(g.get_state(), state)            # p = 0 consumes no randomness
+    assert _off_draws_nothing(lambda g: swap_identities(anim, train_idx, 0.0, g)) is anim
     for p in (0.5, 1.0):
         out = swap_identities(anim, train_idx, p, torch.Generator().manual_seed(0))
         assert ((out >= 10) & (out < 20)).all()         # only training animations
@@ -356,10 +363,8 @@ def test_identity_swap_is_validated():
 def test_identity_keep_mask():
     from animateme.train import identity_keep
 
+    assert _off_draws_nothing(lambda g: identity_keep(16, 0.0, g)) is None
     g = torch.Generator().manual_seed(0)
-    state = g.get_state()
-    assert identity_keep(16, 0.0, g) is None
-    assert torch.equal(g.get_state(), state)            # p = 0 consumes no randomness
     keep = identity_keep(4000, 0.3, g)
     assert keep.shape == (4000, 1, 1) and set(keep.unique().tolist()) == {0.0, 1.0}
     assert abs(keep.mean().item() - 0.7) < 0.03
@@ -397,10 +402,8 @@ def test_identity_dropout_conditions_a_share_of_frames_on_the_mean_face(dataset,
 def test_intensity_factors():
     from animateme.train import intensity_factors
 
+    assert _off_draws_nothing(lambda g: intensity_factors(16, 0.0, g)) is None
     g = torch.Generator().manual_seed(0)
-    state = g.get_state()
-    assert intensity_factors(16, 0.0, g) is None
-    assert torch.equal(g.get_state(), state)            # sigma = 0 consumes no randomness
     r = intensity_factors(20000, 0.5, g)
     assert r.shape == (20000,) and (r > 0).all()
     assert abs(r.log().mean().item()) < 0.02 and abs(r.log().std().item() - 0.5) < 0.03
