@@ -249,12 +249,14 @@ def test_cli_train_with_toml_and_overrides(dataset_path, tmp_path, capsys):
     with pytest.raises(SystemExit) as ok:
         main(["train", "--data", str(dataset_path), "--out", str(out), "--config", str(toml), "--steps", "4",
               "--quiet", "--time-embedding", "luo", "--export", str(tmp_path / "m.pt"),
-              "--identity-dropout", "0.25", "--intensity-augment", "0.2"])
+              "--identity-dropout", "0.25", "--intensity-augment", "0.2", "--style-mix", "0.3",
+              "--signal-jitter", "0.1"])
     assert ok.value.code in (0, None)
     d = read_checkpoint(out / "checkpoint.pt")
     assert d["step"] == 4
     saved = json.loads((out / "config.json").read_text())
-    assert saved["identity_dropout"] == 0.25 and saved["intensity_augment"] == 0.2
+    assert saved["identity_dropout"] == 0.25 and saved["intensity_augment"] == 0.2 and saved["style_mix"] == 0.3
+    assert saved["signal_jitter"] == 0.1
     lm = load_model(tmp_path / "m.pt")
     assert lm.config.time_embedding == "luo" and lm.config.channels == (4, 8, 8)
     # --resume without --config reuses the run's own config.json (model [4, 8, 8]); --steps extends
@@ -426,7 +428,8 @@ def test_intensity_augment_scales_each_frame_and_its_signal_together(dataset, tm
 
     def spy_factors(b, sigma, gen):
         r = real_factors(b, sigma, gen)
-        drawn[-1] = drawn[-1] + (None if r is None else r.clone(),)
+        if len(drawn[-1]) == 2:  # the step's first factors: intensity_augment's (then signal_jitter's)
+            drawn[-1] = drawn[-1] + (None if r is None else r.clone(),)
         return r
 
     def spy_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw):
@@ -569,3 +572,150 @@ def test_compiled_training_steps_and_a_failed_compile_give_the_eager_run(dataset
     b = read_checkpoint(tmp_path / "comp" / "checkpoint.pt")["model"]
     # the same steps (thread counts may change float summation order on a machine with more cores)
     assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], rtol=1e-5, atol=1e-7) for k in a)
+
+
+def test_style_mixer_blends_two_performances_of_a_class():
+    """StyleMixer pairs a frame with another training animation of its class at the nearest
+    progression, cuts the face smoothly in two, and rescales the extremeness by the blended apex."""
+    from animateme.train import StyleMixer
+
+    rng = np.random.default_rng(0)
+    n, k = 60, 6
+    verts = rng.standard_normal((n, 3)).astype(np.float32)
+    label = np.array([0, 0, 0, 1, 1, 2, 0])  # animation 6: a test animation of class 0
+    train_idx = np.arange(6)                  # class 2 has one training animation
+    prog = np.sort(rng.uniform(0, 1, (7, k)), axis=1).astype(np.float32)
+    prog[:, 0], prog[:, -1] = 0, 1
+    apex = rng.standard_normal((7, n, 3)).astype(np.float32)
+    off = StyleMixer(train_idx, label, prog, apex, verts, 0.0)
+    assert _off_draws_nothing(lambda g: off.draw(torch.zeros(4, dtype=torch.long),
+                                                 torch.zeros(4, dtype=torch.long), g)) is None
+    mixer = StyleMixer(train_idx, label, prog, apex, verts, 0.5)
+    g = torch.Generator().manual_seed(1)
+    a = torch.as_tensor(rng.integers(0, 6, 4000))
+    kk = torch.as_tensor(rng.integers(0, k, 4000))
+    mixed, b, j, w, ratio = mixer.draw(a, kk, g)
+    lone = a == 5
+    assert not mixed[lone].any()                                 # no partner of its class
+    frac = mixed[~lone].float().mean().item()
+    assert abs(frac - 0.5) < 0.03, frac
+    m = mixed
+    assert (torch.as_tensor(label)[b[m]] == torch.as_tensor(label)[a[m]]).all()
+    assert (b[m] != a[m]).all() and (b[m] < 6).all()             # another training animation
+    assert set(b[m & (a == 0)].tolist()) == {1, 2}               # either partner of animation 0
+    pt = torch.as_tensor(prog)
+    best = (pt[b] - pt[a, kk][:, None]).abs().min(dim=1).values
+    assert torch.allclose((pt[b, j] - pt[a, kk]).abs(), best)   # the partner's nearest frame
+    assert torch.equal(w[~m], torch.ones_like(w[~m])) and torch.equal(ratio[~m], torch.ones_like(ratio[~m]))
+    assert (w >= 0).all() and (w <= 1).all()
+    share = w[m].mean(dim=1)
+    assert share.min() > 0.15 and share.max() < 0.85             # a cut at a quantile in [0.25, 0.75]
+    assert (w[m].amax(dim=1) > 0.95).all() and (w[m].amin(dim=1) < 0.05).all()   # each side one performance
+    at = torch.as_tensor(apex)
+    blend = w[m][..., None] * at[a[m]] + (1 - w[m][..., None]) * at[b[m]]
+    want = blend.norm(dim=-1).mean(-1) / at[a[m]].norm(dim=-1).mean(-1)
+    assert torch.allclose(ratio[m], want, atol=1e-5) and ratio[m].std() > 0.01
+
+
+def test_style_mix_trains_on_blended_frames(dataset, tmp_path, monkeypatch):
+    """With style_mix a mixed training frame reaches the network as w * its deformation + (1 - w)
+    * the partner's (normalised), with its signal scaled by the blend's extremeness ratio."""
+    import animateme.train as T
+    from animateme.checkpoint import Normalisation
+
+    drawn, seen = [], []
+    real_draw, real_mix, real_step = T.FrameSampler.draw, T.StyleMixer.draw, T.optimisation_step
+
+    def spy_draw(self, b, gen):
+        a, k = real_draw(self, b, gen)
+        drawn.append([a.clone(), k.clone(), None])
+        return a, k
+
+    def spy_mix(self, a, k, gen):
+        out = real_mix(self, a, k, gen)
+        drawn[-1][2] = out
+        return out
+
+    def spy_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw):
+        seen.append((x0.detach().clone(), signal.detach().clone()))
+        return real_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw)
+
+    monkeypatch.setattr(T.FrameSampler, "draw", spy_draw)
+    monkeypatch.setattr(T.StyleMixer, "draw", spy_mix)
+    monkeypatch.setattr(T, "optimisation_step", spy_step)
+    defs = torch.from_numpy(np.asarray(dataset.deformations, dtype=np.float32))
+    sig_all = torch.from_numpy(np.asarray(dataset.expression_signal("global"), dtype=np.float32))
+    norm = Normalisation.fit(np.asarray(dataset.deformations, dtype=np.float32), np.asarray(dataset.neutral),
+                             "global", indices=np.asarray(dataset.train_indices))
+    n_mixed = 0
+    for p in (0.0, 0.6):
+        drawn.clear()
+        seen.clear()
+        train(dataset, tmp_path / f"m{p}", _cfg(steps=5, batch_size=8, checkpoint_every=0, style_mix=p),
+              progress=False)
+        assert len(seen) == len(drawn) == 5
+        for (a, k, mix), (x0, sig) in zip(drawn, seen):
+            if p == 0:   # off: no mixer, the frames as they are
+                assert mix is None and torch.allclose(x0, norm.normalise(defs[a, k]), atol=1e-5)
+                continue
+            mixed, b, j, w, ratio = mix
+            want = w[..., None] * defs[a, k] + (1 - w[..., None]) * defs[b, j]
+            assert torch.allclose(x0, norm.normalise(want), atol=1e-5)
+            assert torch.allclose(sig, sig_all[a, k] * ratio[:, None], atol=1e-6)
+            n_mixed += int(mixed.sum())
+            # the tiny set's partner moves the same mode at its own amplitude: a real blend
+            if mixed.any():
+                assert not torch.allclose(want[mixed], defs[a, k][mixed], atol=1e-6)
+    assert 8 < n_mixed < 40, n_mixed
+    with pytest.raises(AnimateMeError, match="style_mix"):
+        TrainConfig(style_mix=1.5).validate()
+
+
+def test_signal_jitter_scales_the_signal_alone(dataset, tmp_path, monkeypatch):
+    """With signal_jitter a training frame reaches the network with its own deformation and
+    q * its expression signal, one q per frame drawn after the other augmentations; with 0 no
+    factor is drawn."""
+    import animateme.train as T
+    from animateme.checkpoint import Normalisation
+
+    drawn, seen = [], []
+    real_draw, real_factors, real_step = T.FrameSampler.draw, T.intensity_factors, T.optimisation_step
+
+    def spy_draw(self, b, gen):
+        a, k = real_draw(self, b, gen)
+        drawn.append([a.clone(), k.clone()])
+        return a, k
+
+    def spy_factors(b, sigma, gen):
+        q = real_factors(b, sigma, gen)
+        drawn[-1].append((sigma, None if q is None else q.clone()))
+        return q
+
+    def spy_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw):
+        seen.append((x0.detach().clone(), signal.detach().clone()))
+        return real_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw)
+
+    monkeypatch.setattr(T.FrameSampler, "draw", spy_draw)
+    monkeypatch.setattr(T, "intensity_factors", spy_factors)
+    monkeypatch.setattr(T, "optimisation_step", spy_step)
+    defs = torch.from_numpy(np.asarray(dataset.deformations, dtype=np.float32))
+    sig_all = torch.from_numpy(np.asarray(dataset.expression_signal("global"), dtype=np.float32))
+    norm = Normalisation.fit(np.asarray(dataset.deformations, dtype=np.float32), np.asarray(dataset.neutral),
+                             "global", indices=np.asarray(dataset.train_indices))
+    for sigma in (0.0, 0.5):
+        drawn.clear()
+        seen.clear()
+        train(dataset, tmp_path / f"j{sigma}", _cfg(steps=6, batch_size=8, checkpoint_every=0,
+                                                      signal_jitter=sigma), progress=False)
+        assert len(drawn) == len(seen) == 6
+        for (a, k, (s_int, r), (s_jit, q)), (x0, sig) in zip(drawn, seen):
+            assert s_int == 0.0 and r is None and s_jit == sigma and (q is None) == (sigma == 0.0)
+            scale = torch.ones(len(a)) if q is None else q
+            assert torch.allclose(x0, norm.normalise(defs[a, k]), atol=1e-5)   # the deformation as it is
+            assert torch.allclose(sig, sig_all[a, k] * scale[:, None], atol=1e-6)
+            if q is not None:
+                assert q.std() > 0.05 and q.max() <= np.exp(1.0) + 1e-6
+    with pytest.raises(AnimateMeError, match="signal_jitter"):
+        TrainConfig(signal_jitter=2.5).validate()
+    with pytest.raises(AnimateMeError, match="signal_jitter.*local"):
+        TrainConfig(signal_jitter=0.3, scaling="local").validate()

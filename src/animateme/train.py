@@ -64,7 +64,17 @@ class TrainConfig:
     scaling the signal's extremeness comes from the apex magnitude, so a performance's frames reach a
     signal level only up to its own extremeness: at the training-mean extremeness fewer than half
     of a class's performances contribute to the apex frames, which narrows the takes (docs/NOTES.md,
-    session 16); scaling: expression-signal scaling
+    session 16); style_mix: probability that a training frame is a region-wise blend of two
+    training performances of its class (:class:`StyleMixer`: a smooth random cut across the face
+    takes one side from each, the partner's frame at the same progression, the signal's
+    extremeness that of the blended apex), so the model sees new combinations of how each region
+    moves instead of only the few performances a class has (0 = off); signal_jitter: sigma of a
+    log-normal factor (clamped to exp(+-2 sigma)) by which a training frame's *signal* alone is
+    scaled, its deformation left as it is (0 = off). With global scaling a performance's
+    extremeness nearly identifies it within its class, so the training data hold one performance
+    per signal value and the model has little to be diverse about at a given signal; jittering
+    the signal lets neighbouring performances share it (conditioning augmentation), at the price
+    of looser intensity control; scaling: expression-signal scaling
     ("global" = onehot*progression*extremeness, "local" = without extremeness);
     normalisation: the deformation scale, saved with the model: "global" (one scalar RMS: unit
     variance) | "per_vertex" | "face" (the neutral face's RMS size, the paper's scale);
@@ -97,6 +107,8 @@ class TrainConfig:
     identity_swap: float = 0.0
     identity_dropout: float = 0.0
     intensity_augment: float = 0.0
+    style_mix: float = 0.0
+    signal_jitter: float = 0.0
     scaling: str = "global"
     normalisation: str = "global"
     frame_sampling: str = "progression"
@@ -145,6 +157,13 @@ class TrainConfig:
         if self.intensity_augment > 0 and self.scaling != "global":
             bad("intensity_augment", "0 with scaling 'local' (its signal carries no intensity to scale with "
                 "the deformation)", self.intensity_augment)
+        if not 0.0 <= float(self.signal_jitter) <= 2.0:
+            bad("signal_jitter", "a log-normal sigma in [0, 2]", self.signal_jitter)
+        if self.signal_jitter > 0 and self.scaling != "global":
+            bad("signal_jitter", "0 with scaling 'local' (its signal carries no intensity to jitter)",
+                self.signal_jitter)
+        if not 0.0 <= float(self.style_mix) <= 1.0:
+            bad("style_mix", "a probability in [0, 1]", self.style_mix)
         if self.normalisation not in ("global", "per_vertex", "face"):
             bad("normalisation", "global|per_vertex|face", self.normalisation)
         if self.model.architecture not in ("unet", "scn"):
@@ -351,6 +370,75 @@ def intensity_factors(batch: int, sigma: float, gen: torch.Generator) -> torch.T
     if sigma <= 0:
         return None
     return torch.exp(sigma * torch.randn(batch, generator=gen).clamp_(-2.0, 2.0))
+
+
+class StyleMixer:
+    """Style mixing: region-wise blends of two training performances of the same class.
+
+    A performance style is *where and how much* each region moves; a class has only as many of
+    them as training subjects. With probability ``p`` a drawn frame (a, k) is replaced by
+    w * d[a, k] + (1 - w) * d[b, j]: b another training animation of a's class, j its frame
+    whose progression is nearest a's at k, and w [N] a smooth random cut across the face (a
+    sigmoid across a random plane through the template, at a random quantile in [0.25, 0.75] of
+    the vertices, soft over ``width`` of their spread), so each side moves as one of the two
+    performances does. The frame keeps a's progression, and its signal's extremeness is a's
+    scaled by the blended apex's mean displacement over a's (extremeness is the class-normalised
+    apex displacement). Classes with one training animation are never mixed.
+
+    train_idx [A_tr]; label [A]; progression [A,K]; apex [A,N,3] (each animation's last,
+    apex frame); vertices [N,3] (the template's positions).
+    """
+
+    def __init__(self, train_idx, label, progression, apex, vertices, p: float, width: float = 0.1):
+        self.p = float(p)
+        self.width = float(width)
+        train_idx = np.asarray(train_idx, dtype=np.int64)
+        label = np.asarray(label, dtype=np.int64)
+        a_count = len(label)
+        # per animation: the other training animations of its class, padded ([A, M]); count [A]
+        members = {c: train_idx[label[train_idx] == c] for c in np.unique(label[train_idx])}
+        width_m = max(1, max(len(m) for m in members.values()))
+        others = np.zeros((a_count, width_m), dtype=np.int64)
+        count = np.zeros(a_count, dtype=np.int64)
+        for i in train_idx:
+            o = members[label[i]]
+            o = o[o != i]
+            others[i, :len(o)] = o
+            count[i] = len(o)
+        self.others, self.count = torch.from_numpy(others), torch.from_numpy(count)
+        self.progression = torch.as_tensor(np.asarray(progression, dtype=np.float32))
+        v = torch.as_tensor(np.asarray(vertices, dtype=np.float32))
+        v = v - v.mean(0)
+        self.vertices = v / v.pow(2).sum(1).mean().sqrt().clamp_min(1e-12)
+        apex = torch.as_tensor(np.asarray(apex, dtype=np.float32))
+        self.apex = apex
+        self.apex_mag = apex.norm(dim=-1).mean(-1).clamp_min(1e-12)  # [A]
+
+    def draw(self, a: torch.Tensor, k: torch.Tensor, gen: torch.Generator):
+        """For frames (a [B], k [B]): (mixed [B] bool, partner b [B], its frame j [B], weights
+        w [B, N] on a's side, extremeness ratio [B]); None for p = 0, which draws nothing from
+        ``gen`` (runs without it stay bit-identical). Unmixed rows have w = 1 and ratio 1."""
+        if self.p <= 0:
+            return None
+        bsz, n = a.shape[0], self.vertices.shape[0]
+        cnt = self.count[a]
+        mixed = (torch.rand(bsz, generator=gen) < self.p) & (cnt > 0)
+        pick = (torch.rand(bsz, generator=gen) * cnt.clamp_min(1)).long().clamp_max(cnt.clamp_min(1) - 1)
+        b = torch.where(mixed, self.others[a, pick], a)
+        j = (self.progression[b] - self.progression[a, k][:, None]).abs().argmin(dim=1)
+        u = torch.randn(bsz, 3, generator=gen)
+        u = u / u.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        q = 0.25 + 0.5 * torch.rand(bsz, generator=gen)
+        proj = u @ self.vertices.T  # [B, N]
+        srt = proj.sort(dim=1).values
+        cut = srt.gather(1, (q * (n - 1)).round().long()[:, None])
+        spread = proj.std(dim=1, keepdim=True).clamp_min(1e-12)
+        w = torch.sigmoid((proj - cut) / (self.width * spread))
+        w = torch.where(mixed[:, None], w, torch.ones_like(w))
+        blend = w[..., None] * self.apex[a] + (1 - w[..., None]) * self.apex[b]
+        ratio = blend.norm(dim=-1).mean(-1) / self.apex_mag[a]
+        ratio = torch.where(mixed, ratio, torch.ones_like(ratio))
+        return mixed, b, j, w, ratio
 
 
 @dataclass
@@ -653,6 +741,13 @@ class GeometryTrainer:
         self.neutral_n = self.norm_dev.normalise_neutral(
             torch.from_numpy(np.asarray(data.neutral, dtype=np.float32)).to(device))
         self.sampler = FrameSampler(train_idx, np.asarray(data.progression), cfg.frame_sampling, cfg.progression_floor)
+        self.mixer = None
+        if cfg.style_mix > 0:
+            tpl_v = getattr(data.template, "vertices", None)
+            if tpl_v is None:
+                tpl_v = np.asarray(data.neutral)[train_idx].mean(0)
+            self.mixer = StyleMixer(train_idx, np.asarray(data.label), np.asarray(data.progression),
+                                    defs_np[:, -1], tpl_v, cfg.style_mix)
         self.train_idx_t = torch.from_numpy(train_idx)
         self.schedule = DiffusionSchedule.from_config(cfg.schedule)
         self.alpha_bar = self.schedule.alpha_bar.to(device=device, dtype=torch.float32)
@@ -740,7 +835,8 @@ class GeometryTrainer:
     def draw(self) -> tuple[torch.Tensor, ...]:
         """One local batch from the run's generator: (animation [B], frame [B], t [B], noise
         [B,N,3], whose neutral [B], identity-dropout keep mask [B,1,1] or None, intensity factor
-        [B] or None), in this order of draws (resume depends on it)."""
+        [B] or None, style mix (:meth:`StyleMixer.draw`) or None, signal jitter factor [B] or
+        None), in this order of draws (resume depends on it)."""
         b, n_vert = self.local_batch, self.deformations.shape[2]
         a, k = self.sampler.draw(b, self.gen)
         t = torch.randint(0, self.schedule.num_steps, (b,), generator=self.gen)
@@ -748,7 +844,9 @@ class GeometryTrainer:
         a_neu = swap_identities(a, self.train_idx_t, self.cfg.identity_swap, self.gen)
         keep = identity_keep(b, float(self.cfg.identity_dropout), self.gen)
         r = intensity_factors(b, float(self.cfg.intensity_augment), self.gen)
-        return a, k, t, noise, a_neu, keep, r
+        mix = self.mixer.draw(a, k, self.gen) if self.mixer is not None else None
+        jit = intensity_factors(b, float(self.cfg.signal_jitter), self.gen)
+        return a, k, t, noise, a_neu, keep, r, mix, jit
 
     def _state_tensors(self):
         """The run's float state: weights, their EMA, Adam's moments."""
@@ -764,12 +862,19 @@ class GeometryTrainer:
         self.lr = lr = learning_rate(cfg, self.step_count)
         for gparam in self.opt.param_groups:
             gparam["lr"] = lr
-        a, k, t, noise, a_neu, keep, r = self.draw()
+        a, k, t, noise, a_neu, keep, r, mix, jit = self.draw()
         a_d, k_d, t_d = a.to(dev), k.to(dev), t.to(dev)
         d, sig = self.deformations[a_d, k_d], self.signal[a_d, k_d]
+        if mix is not None:  # region-wise blends of two performances of the class (style_mix)
+            _, pb, pj, w, ratio = (x.to(dev) for x in mix)
+            d = w[..., None] * d + (1 - w[..., None]) * self.deformations[pb, pj]
+            if cfg.scaling == "global":  # the blended apex's extremeness
+                sig = sig * ratio[:, None]
         if r is not None:  # the deformation and its signal scaled together (intensity_augment)
             r = r.to(dev)
             d, sig = d * r.view(-1, 1, 1), sig * r.view(-1, 1)
+        if jit is not None:  # the signal alone scaled (signal_jitter)
+            sig = sig * jit.to(dev).view(-1, 1)
         x0 = self.norm_dev.normalise(d)
         neutral = self.neutral_n[a_neu.to(dev)]
         if keep is not None:

@@ -53,6 +53,14 @@ def register(app: typer.Typer) -> None:
             None, "--intensity-augment", help="Sigma of a log-normal factor scaling a training frame's deformation "
                                               "and its signal together, so every performance is also seen at "
                                               "other intensities (0 = off, the default)."),
+        style_mix: Optional[float] = typer.Option(
+            None, "--style-mix", help="Probability that a training frame is a region-wise blend of two "
+                                      "performances of its class (a smooth random cut across the face; "
+                                      "0 = off, the default)."),
+        signal_jitter: Optional[float] = typer.Option(
+            None, "--signal-jitter", help="Sigma of a log-normal factor scaling a training frame's expression "
+                                          "signal alone (conditioning augmentation: wider takes, looser "
+                                          "intensity control; 0 = off, the default)."),
         weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Decoupled (AdamW) weight decay."),
         compile_: Optional[str] = typer.Option(
             None, "--compile", help="auto (the default: eager, measured faster) | on | off: train "
@@ -71,7 +79,8 @@ def register(app: typer.Typer) -> None:
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
                     threads=threads, identity_swap=identity_swap,
-                    identity_dropout=identity_dropout, intensity_augment=intensity_augment, weight_decay=weight_decay, compile=compile_)
+                    identity_dropout=identity_dropout, intensity_augment=intensity_augment, style_mix=style_mix, signal_jitter=signal_jitter,
+                    weight_decay=weight_decay, compile=compile_)
         model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder,
                                        architecture=architecture).items()
                  if v is not None}
