@@ -20,6 +20,14 @@ subject-level intervals:
             --json cv_$f.json
     done
     python benchmarks/bench_crossval.py cv_A.json cv_B.json cv_C.json cv_D.json [--json pooled.json]
+
+Two configurations scored on the same held-out animations (e.g. an option against the default,
+each retrained on every fold) are compared pair by pair with ``--against``: every model row of
+the folds given first divided by the same row of the ``--against`` folds, the paired ratio of
+means with its cluster-bootstrap interval over subjects, so "the option widens the takes by 14%
+[9%, 21%]" comes with its own interval rather than from two intervals that overlap:
+
+    python benchmarks/bench_crossval.py jit_A.json jit_B.json ... --against cv_A.json cv_B.json ...
 """
 from __future__ import annotations
 
@@ -32,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_generalisation import LABELS, RATIOS, summarise  # noqa: E402
+from bench_generalisation import LABELS, RATIOS, ratio_ci, summarise  # noqa: E402
 
 HELD, TRAIN = "held-out subjects", "training subjects"
 
@@ -107,6 +115,57 @@ def crossval(folds: list[dict]) -> dict:
             "held-out": s, "training": t, "per_fold": per_fold, "per_subject": per_subject, "gap": gap}
 
 
+COMPARED = {"tm_t1": "τ = 1", "tm_mean": "mean of the takes", "tm_t0": "τ = 0", "own_t1": "own signal, τ = 1",
+            "own_mean": "own signal, mean of the takes", "div": "diversity (mm)", "apex_t0": "apex, τ = 0",
+            "apex_t1": "apex, τ = 1", "tm_mean_rms": "RMS, mean of the takes", "tm_t0_rms": "RMS, τ = 0",
+            "ts_t1": "varied takes, τ = 1", "ts_mean": "varied takes, mean", "ts_div": "varied takes, diversity"}
+
+
+def _by_subjects(folds: list[dict]) -> dict:
+    return {tuple(sorted(set(d[HELD]["subjects"]))): d for d in folds}
+
+
+def compare(folds: list[dict], base: list[dict]) -> dict:
+    """Row by row, ``folds`` / ``base`` on the same held-out animations: the paired ratio of means
+    over all pooled animations with its interval over subjects (a cluster bootstrap)."""
+    fa, fb = _by_subjects(folds), _by_subjects(base)
+    if set(fa) != set(fb):
+        raise CrossValError("--against: the two sets of folds hold out different subjects "
+                            f"({sorted(map(','.join, fa))} against {sorted(map(','.join, fb))})")
+    order = sorted(fa)
+    for key in order:
+        a, b = fa[key][HELD], fb[key][HELD]
+        same = a["subjects"] == b["subjects"] and np.allclose(a["rows"]["mean"], b["rows"]["mean"], rtol=1e-6)
+        if "items" in a and "items" in b:
+            same = same and a["items"] == b["items"]
+        if not same:
+            raise CrossValError(f"--against: {fb[key]['path']} scored other held-out animations than "
+                                f"{fa[key]['path']} (rerun both with the same --max-items and data)")
+    rows, subjects = pool([fa[k] for k in order], HELD)
+    brows, _ = pool([fb[k] for k in order], HELD)
+    out = {}
+    for k in COMPARED:
+        if k in rows and k in brows and np.mean(brows[k]) > 0:
+            out[k] = ratio_ci(rows[k], brows[k], subjects)
+    if all(k in r for r in (rows, brows) for k in ("div", "gt_spread")):
+        out["div/gt_spread"] = (float(np.mean(rows["div"]) / np.mean(rows["gt_spread"])),
+                                float(np.mean(brows["div"]) / np.mean(brows["gt_spread"])))
+    return {"against": [fb[k]["path"] for k in order], "n": len(subjects), "n_subjects": len(set(subjects)),
+            "ratios": out}
+
+
+def compare_report(cmp: dict) -> str:
+    out = [f"\nagainst {', '.join(cmp['against'])}: these folds / those, paired on the same {cmp['n']} held-out "
+           f"animations, interval over {cmp['n_subjects']} subjects"]
+    for k, r in cmp["ratios"].items():
+        if k in COMPARED:
+            out.append(f"  {COMPARED[k]:32s} {_fmt(r)}")
+    if "div/gt_spread" in cmp["ratios"]:
+        a, b = cmp["ratios"]["div/gt_spread"]
+        out.append(f"  {'diversity / spread':32s} {a:.3f} against {b:.3f}")
+    return "\n".join(out)
+
+
 def report(res: dict) -> str:
     s, out = res["held-out"], []
     st = res["settings"]
@@ -154,14 +213,22 @@ def report(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("folds", nargs="+", help="bench_generalisation.py --json outputs, one per fold")
+    ap.add_argument("--against", nargs="+", default=None, metavar="FOLD_JSON",
+                    help="another configuration's fold JSONs on the same animations: paired ratios of every row")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     try:
-        res = crossval(load_folds(a.folds))
+        folds = load_folds(a.folds)
+        base = load_folds(a.against) if a.against else None
+        res = crossval(folds)
+        if base is not None:
+            res["compare"] = compare(folds, base)
     except CrossValError as e:
         print(f"bench_crossval: {e}", file=sys.stderr)
         return 2
     print(report(res))
+    if "compare" in res:
+        print(compare_report(res["compare"]))
     if a.json:
         from animateme.utils import write_json_atomic
 

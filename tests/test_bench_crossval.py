@@ -116,3 +116,54 @@ def test_in_sample_class_mean_row_and_its_gap(tmp_path, capsys):
     text = capsys.readouterr().out
     m = re.search(r"mean interpolation ([0-9.]+) \(leave-one-out\), ([0-9.]+) \(in-sample", text)
     assert m and float(m.group(2)) == pytest.approx(float(m.group(1)) / 0.8, abs=2e-3)
+
+
+def test_against_pairs_two_configurations_on_the_same_animations(tmp_path, capsys):
+    """``--against``: every model row of one configuration over the same row of another, paired on
+    the same held-out animations (folds matched by their held-out subjects, in any order), with an
+    interval over subjects; folds that scored other animations are refused in one line."""
+    scale = {"a": 0.4, "b": 0.6, "c": 0.8, "d": 1.2}
+    full = {**scale, **{f"T{k}": v for k, v in scale.items()}}
+    base, var = [], []
+    for i, subj in enumerate((["a", "b"], ["c", "d"])):
+        f = fold(subj, full, seed=i)
+        p = tmp_path / f"base_{i}.json"
+        p.write_text(json.dumps(f))
+        base.append(str(p))
+        g = json.loads(json.dumps(f))
+        rows = g["held-out subjects"]["rows"]
+        rows["div"] = [1.25 * v for v in rows["div"]]                      # 25% wider takes everywhere
+        # the variant's τ = 1 take: 10% worse on fold 0's subjects, 10% better on fold 1's
+        rows["tm_t1"] = [(1.1 if i == 0 else 0.9) * v for v in rows["tm_t1"]]
+        g["held-out subjects"]["summary"] = bg.summarise(rows, g["held-out subjects"]["subjects"])
+        p = tmp_path / f"var_{i}.json"
+        p.write_text(json.dumps(g))
+        var.append(str(p))
+    out_json = tmp_path / "cmp.json"
+    assert cv.main(var + ["--against", base[1], base[0], "--json", str(out_json)]) == 0
+    text = capsys.readouterr().out
+    r = json.loads(out_json.read_text())["compare"]["ratios"]
+    assert r["div"] == pytest.approx([1.25, 1.25, 1.25], abs=1e-9)
+    assert r["tm_mean"] == pytest.approx([1.0, 1.0, 1.0], abs=1e-9)
+    lo, hi = r["tm_t1"][1:]
+    assert lo < 0.95 and hi > 1.05 and 0.9 < r["tm_t1"][0] < 1.1     # a tie over subjects, not a gain
+    assert r["div/gt_spread"] == pytest.approx([0.75, 0.6], abs=1e-9)
+    assert "diversity (mm)                   ×1.250 [1.250, 1.250]" in text
+    assert "diversity / spread               0.750 against 0.600" in text
+    other = json.loads(Path(base[0]).read_text())
+    other["held-out subjects"]["rows"]["mean"] = [1.5 * v for v in other["held-out subjects"]["rows"]["mean"]]
+    p = tmp_path / "other.json"
+    p.write_text(json.dumps(other))
+    assert cv.main(var + ["--against", str(p), base[1]]) == 2
+    err = capsys.readouterr().err
+    assert "scored other held-out animations" in err and err.count("\n") == 1
+    assert cv.main(var + ["--against", base[0], str(tmp_path / "3.json")]) == 2
+    assert "expected a bench_generalisation.py --json output" in capsys.readouterr().err
+    lone = fold(["a", "c"], full)
+    q = tmp_path / "lone.json"
+    q.write_text(json.dumps(lone))
+    r2 = fold(["b", "d"], full, seed=1)
+    q2 = tmp_path / "lone2.json"
+    q2.write_text(json.dumps(r2))
+    assert cv.main(var + ["--against", str(q), str(q2)]) == 2
+    assert "hold out different subjects" in capsys.readouterr().err
