@@ -28,6 +28,24 @@ REGEN = os.environ.get("ANIMATEME_REGEN_GOLDEN") == "1"
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
+def _zero_gradient_numel(imgs: np.ndarray, cfg) -> np.ndarray:
+    """Per autoencoder parameter, its size if its gradient is zero by construction, else 0.
+
+    A conv bias that feeds a GroupNorm of one channel per group, or an attention key bias under
+    the softmax, cannot change the output, so its gradient is float noise (~1e-9 here, against
+    >= 1e-4 for every other bias). Adam normalises that noise into a full +-lr step, and its sign
+    depends on the CPU's convolution kernels (AVX-512 and AVX2 machines differ), so the golden
+    sum of such a parameter is compared within Adam's bound, every other one to float precision."""
+    from animateme.texture.autoencoder import TextureAutoencoder, images_to_tensor
+
+    torch.manual_seed(0)
+    model = TextureAutoencoder(cfg)
+    x = images_to_tensor(imgs[:2])
+    (model.decode(model.posterior(x).mean) - x).abs().mean().backward()
+    g = np.array([float(p.grad.abs().max()) for p in model.vae.parameters()])
+    return np.array([p.numel() if gi < 1e-6 * g.max() else 0 for p, gi in zip(model.vae.parameters(), g)], np.int64)
+
+
 def _geometry(tmp: Path) -> dict:
     from animateme.checkpoint import load_model
     from animateme.diffusion.schedule import ScheduleConfig
@@ -90,6 +108,7 @@ def _texture(tmp: Path, tpl, layout) -> dict:
     ae_cfg = AEConfig(size=16, block_out_channels=(8, 8), norm_num_groups=8, steps=4, batch_size=2, warmup=2)
     ae, ae_log = train_autoencoder(imgs, ae_cfg, seed=0, log_every=1)
     out["ae_weights"] = np.array([float(p.detach().double().abs().sum()) for p in ae.parameters()])
+    out["ae_free_numel"] = _zero_gradient_numel(imgs, ae_cfg)
     out["ae_loss"] = np.array([[row.get("step", 0), row.get("l1", 0.0)] for row in ae_log], np.float64)
     from animateme.diffusion.schedule import DiffusionSchedule
 
@@ -193,6 +212,13 @@ def test_golden_values(outputs, prefix):
             assert d.max() <= 1 and (d > 0).mean() <= 1e-3, (k, d.max(), (d > 0).mean())
         elif g.dtype.kind in "iuSU":
             assert np.array_equal(o, g), k
+        elif k == "ae_weights":
+            # see _zero_gradient_numel: Adam moves each element of a zero-gradient parameter by at most
+            # lr a step (the 4 steps' learning rates sum to < 4 lr), so its |sum| by < 2 x 4 lr x size
+            free = np.asarray(outputs["ae_free_numel"])
+            assert np.array_equal(free, gold["ae_free_numel"]) and 0 < (free > 0).sum() < free.size // 2
+            np.testing.assert_allclose(o[free == 0], g[free == 0], rtol=1e-5, err_msg=k)
+            assert (np.abs(o - g)[free > 0] <= 2 * 4 * 1e-3 * free[free > 0]).all(), (k, np.abs(o - g)[free > 0])
         else:
             scale = float(np.nanmax(np.abs(g))) if g.size and np.isfinite(g).any() else 1.0
             np.testing.assert_allclose(o, g, rtol=1e-5, atol=1e-6 * scale + 1e-12, equal_nan=True, err_msg=k)
