@@ -412,9 +412,10 @@ def test_intensity_factors():
     assert r.max().item() <= np.exp(1.0) + 1e-6 and r.min().item() >= np.exp(-1.0) - 1e-6  # clamped at 2 sigma
 
 
-def test_intensity_augment_scales_each_frame_and_its_signal_together(dataset, tmp_path, monkeypatch):
-    """With intensity_augment every training frame reaches the network as r * its deformation
-    (normalised) with r * its expression signal, one r per frame and not all equal; with 0 as it is."""
+def _spy_training(dataset, monkeypatch):
+    """Records, per training step, the frames drawn (animation, frame) with every log-normal factor
+    drawn after them as (sigma, factors), and what reached the network (x0, signal); also returns the
+    raw deformations, the global signals and the training normalisation to check them against."""
     import animateme.train as T
     from animateme.checkpoint import Normalisation
 
@@ -423,14 +424,13 @@ def test_intensity_augment_scales_each_frame_and_its_signal_together(dataset, tm
 
     def spy_draw(self, b, gen):
         a, k = real_draw(self, b, gen)
-        drawn.append((a.clone(), k.clone()))
+        drawn.append([a.clone(), k.clone()])
         return a, k
 
     def spy_factors(b, sigma, gen):
-        r = real_factors(b, sigma, gen)
-        if len(drawn[-1]) == 2:  # the step's first factors: intensity_augment's (then signal_jitter's)
-            drawn[-1] = drawn[-1] + (None if r is None else r.clone(),)
-        return r
+        q = real_factors(b, sigma, gen)
+        drawn[-1].append((sigma, None if q is None else q.clone()))
+        return q
 
     def spy_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw):
         seen.append((x0.detach().clone(), signal.detach().clone()))
@@ -443,15 +443,22 @@ def test_intensity_augment_scales_each_frame_and_its_signal_together(dataset, tm
     sig_all = torch.from_numpy(np.asarray(dataset.expression_signal("global"), dtype=np.float32))
     norm = Normalisation.fit(np.asarray(dataset.deformations, dtype=np.float32), np.asarray(dataset.neutral),
                              "global", indices=np.asarray(dataset.train_indices))
+    return drawn, seen, defs, sig_all, norm
+
+
+def test_intensity_augment_scales_each_frame_and_its_signal_together(dataset, tmp_path, monkeypatch):
+    """With intensity_augment every training frame reaches the network as r * its deformation
+    (normalised) with r * its expression signal, one r per frame and not all equal; with 0 as it is."""
+    drawn, seen, defs, sig_all, norm = _spy_training(dataset, monkeypatch)
     for sigma in (0.0, 0.4):
         drawn.clear()
         seen.clear()
         train(dataset, tmp_path / f"s{sigma}", _cfg(steps=6, batch_size=8, checkpoint_every=0,
                                                       intensity_augment=sigma), progress=False)
         assert len(drawn) == len(seen) == 6
-        for (a, k, r), (x0, sig) in zip(drawn, seen):
+        for (a, k, (s_int, r), *_), (x0, sig) in zip(drawn, seen):   # the step's first factors: intensity_augment's
             scale = torch.ones(len(a)) if r is None else r
-            assert (r is None) == (sigma == 0.0)
+            assert s_int == sigma and (r is None) == (sigma == 0.0)
             assert torch.allclose(sig, sig_all[a, k] * scale[:, None], atol=1e-6)
             assert torch.allclose(x0, norm.normalise(defs[a, k] * scale[:, None, None]), atol=1e-5)
             if r is not None:
@@ -675,33 +682,7 @@ def test_signal_jitter_scales_the_signal_alone(dataset, tmp_path, monkeypatch):
     """With signal_jitter a training frame reaches the network with its own deformation and
     q * its expression signal, one q per frame drawn after the other augmentations; with 0 no
     factor is drawn."""
-    import animateme.train as T
-    from animateme.checkpoint import Normalisation
-
-    drawn, seen = [], []
-    real_draw, real_factors, real_step = T.FrameSampler.draw, T.intensity_factors, T.optimisation_step
-
-    def spy_draw(self, b, gen):
-        a, k = real_draw(self, b, gen)
-        drawn.append([a.clone(), k.clone()])
-        return a, k
-
-    def spy_factors(b, sigma, gen):
-        q = real_factors(b, sigma, gen)
-        drawn[-1].append((sigma, None if q is None else q.clone()))
-        return q
-
-    def spy_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw):
-        seen.append((x0.detach().clone(), signal.detach().clone()))
-        return real_step(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw)
-
-    monkeypatch.setattr(T.FrameSampler, "draw", spy_draw)
-    monkeypatch.setattr(T, "intensity_factors", spy_factors)
-    monkeypatch.setattr(T, "optimisation_step", spy_step)
-    defs = torch.from_numpy(np.asarray(dataset.deformations, dtype=np.float32))
-    sig_all = torch.from_numpy(np.asarray(dataset.expression_signal("global"), dtype=np.float32))
-    norm = Normalisation.fit(np.asarray(dataset.deformations, dtype=np.float32), np.asarray(dataset.neutral),
-                             "global", indices=np.asarray(dataset.train_indices))
+    drawn, seen, defs, sig_all, norm = _spy_training(dataset, monkeypatch)
     for sigma in (0.0, 0.5):
         drawn.clear()
         seen.clear()
