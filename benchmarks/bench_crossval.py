@@ -111,8 +111,13 @@ def crossval(folds: list[dict]) -> dict:
            "ours_mean": s["tm_mean"][0] / t["tm_mean"][0], "mean_interp": s["mean"][0] / t["mean"][0]}
     if "mean_in" in s and "mean_in" in t:   # folds scored since session 14
         gap["mean_interp_in_sample"] = s["mean_in"][0] / t["mean_in"][0]
+    # which subjects the training rows pooled (bench_generalisation --training-subjects "first" scores the
+    # same few low-numbered subjects in every fold; "all" spreads them over every subject)
+    training_rows = {name: tsubj.count(name) for name in sorted(set(tsubj))}
     return {"folds": [d["path"] for d in folds], "settings": {k: folds[0].get(k) for k in ("samples", "sampler", "anchor", "vary")},
-            "held-out": s, "training": t, "per_fold": per_fold, "per_subject": per_subject, "gap": gap}
+            "held-out": s, "training": t, "per_fold": per_fold, "per_subject": per_subject, "gap": gap,
+            "training_rows": training_rows,
+            "training_subjects": sorted({str(d.get("training_subjects", "first")) for d in folds})}
 
 
 COMPARED = {"tm_t1": "τ = 1", "tm_mean": "mean of the takes", "tm_t0": "τ = 0", "own_t1": "own signal, τ = 1",
@@ -197,6 +202,9 @@ def report(res: dict) -> str:
                f"mean of takes {g['ours_mean']:.3f}; mean interpolation {g['mean_interp']:.3f} (leave-one-out)"
                + (f", {g['mean_interp_in_sample']:.3f} (in-sample, as a face-blind model fits its training set)"
                   if "mean_interp_in_sample" in g else ""))
+    tr = res["training_rows"]
+    out.append(f"  training rows: {sum(tr.values())} animations of {len(tr)} subjects, most {max(tr.values())} of one "
+               f"(--training-subjects {'/'.join(res['training_subjects'])}; 'all' spreads them over every subject)")
     tm, t1, dv = s["tm_mean/mean@subjects"], s["tm_t1/mean@subjects"], s["div/gt_spread@subjects"]
     verdict = lambda ok, unsure: "met" if ok else ("not established" if unsure else "not met")  # noqa: E731
     out.append("\nissue #13's targets, against the intervals over subjects:")

@@ -42,7 +42,7 @@ real performances would score, the reference for the diversity and temperature-1
 
     python benchmarks/bench_generalisation.py --data data/prepared.npz --ckpt runs/x/checkpoint.pt \\
         [--samples 4] [--sampler ddim --steps 25 | --sampler dpm++2m-sde --steps 10] [--max-items 36] \\
-        [--no-anchor] [--json out.json]
+        [--no-anchor] [--training-subjects first|all] [--json out.json]
 """
 from __future__ import annotations
 
@@ -105,8 +105,19 @@ def fit_shrinkage(ds: PreparedDataset, grid=np.round(np.arange(0.3, 1.001, 0.05)
     return float(grid[int(np.argmin(err))])
 
 
-def pick_training_items(ds: PreparedDataset, n_subjects: int) -> np.ndarray:
-    tr = ds.train_indices
+def pick_training_items(ds: PreparedDataset, n_subjects: int, which: str = "first") -> np.ndarray:
+    """The training animations scored beside the held-out ones: ``which`` = "first" takes every
+    animation of the first ``n_subjects`` training subjects (as many subjects as are held out: the
+    external evaluation's protocol); "all" takes every training animation, so ``--max-items``
+    strides over all training subjects. Pooled over cross-validation folds, "first" scores the same
+    few low-numbered subjects in every fold (4 of 12 on the 12-subject folds) while the held-out
+    rows cover every subject once, so the held-out / training gap then also compares *subjects*;
+    "all" spreads the training rows over every subject (docs/NOTES.md, session 19)."""
+    tr = np.asarray(ds.train_indices, dtype=np.int64)
+    if which == "all":
+        return tr
+    if which != "first":
+        raise ValueError(f"training subjects: expected 'first' or 'all', found {which!r}")
     subj = sorted({int(ds.subject[a]) for a in tr})[:n_subjects]
     return np.asarray([a for a in tr if int(ds.subject[a]) in subj], dtype=np.int64)
 
@@ -254,6 +265,10 @@ def main(argv=None) -> int:
                          "signal plus SPREAD x a random training performance's deviation from it; 1 = that "
                          "performance's own progression and extremeness)")
     ap.add_argument("--sampled-signal", action="store_true", help="the same as --vary 1")
+    ap.add_argument("--training-subjects", choices=("first", "all"), default="first",
+                    help="which training animations are scored: those of the first N training subjects (N = "
+                         "the number held out, the external evaluation's protocol; the default) or all, with "
+                         "--max-items striding over every training subject")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
@@ -273,9 +288,9 @@ def main(argv=None) -> int:
     ALPHA[0] = fit_shrinkage(ds)
     print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
     n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
-    splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj)}
+    splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj, args.training_subjects)}
     result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T",
-              "anchor": not args.no_anchor, "vary": args.vary}
+              "anchor": not args.no_anchor, "vary": args.vary, "training_subjects": args.training_subjects}
     for name, items in splits.items():
         if args.max_items:
             step = max(1, len(items) // args.max_items)

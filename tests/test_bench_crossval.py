@@ -59,6 +59,8 @@ def test_crossval_pools_folds_with_intervals_over_subjects(tmp_path, capsys):
     assert res["per_subject"]["d"]["tm_t0/mean"] == pytest.approx(1.2, abs=1e-9)
     assert [f["tm_t0/mean"] for f in res["per_fold"]] == pytest.approx([0.8, 1.2], abs=1e-9)
     assert res["gap"]["mean_interp"] == pytest.approx(1.0, abs=0.02)
+    assert res["training_rows"] == {"Ta": 6, "Tb": 6, "Tc": 6, "Td": 6}    # whose training rows were pooled
+    assert "training rows: 24 animations of 4 subjects, most 6 of one" in text
     assert "sample mean <= 0.90 x mean interpolation: ×0.800 [0.800, 0.800] -> met" in text
     assert "diversity >= 0.5 x the spread: ×0.600" in text and "-> met" in text
 
@@ -167,3 +169,23 @@ def test_against_pairs_two_configurations_on_the_same_animations(tmp_path, capsy
     q2.write_text(json.dumps(r2))
     assert cv.main(var + ["--against", str(q), str(q2)]) == 2
     assert "hold out different subjects" in capsys.readouterr().err
+
+
+def test_pick_training_items_first_or_all_subjects():
+    """"first": every animation of the first N training subjects (the external protocol); "all":
+    every training animation, so a --max-items stride reaches every training subject."""
+    from _nn_fixtures import tiny_dataset
+
+    ds = tiny_dataset(n=12, subjects=6, classes=2, frames=6)
+    tr = np.asarray(ds.train_indices)
+    train_subj = sorted({int(ds.subject[a]) for a in tr})
+    assert len(train_subj) >= 3
+    first = bg.pick_training_items(ds, 2)
+    assert sorted({int(ds.subject[a]) for a in first}) == train_subj[:2]
+    assert set(first) == {a for a in tr if int(ds.subject[a]) in train_subj[:2]}
+    everything = bg.pick_training_items(ds, 2, "all")
+    assert list(everything) == list(tr)
+    strided = everything[:: max(1, len(everything) // len(train_subj))][: len(train_subj)]
+    assert len({int(ds.subject[a]) for a in strided}) > 2       # more subjects than "first" holds
+    with pytest.raises(ValueError, match="first.*all"):
+        bg.pick_training_items(ds, 2, "some")

@@ -195,3 +195,51 @@ def test_the_texture_anchor_returns_the_neutral_texture_plus_each_frames_change(
     assert np.abs(b[0].astype(int) - want).max() <= 1
     np.testing.assert_array_equal(pipe(nt, sig, seed=2, settings=SamplingSettings("independent")),
                                   pipe(nt, sig, seed=2, settings=SamplingSettings("independent", anchor=False)))
+
+
+def test_style_codes_give_each_take_its_own_code(tmp_path_factory, one_thread):
+    """A model with learned style codes: each take draws one code (from the Gaussian fitted to the
+    codes, keyed by its sample id, so batching does not change it), the same for all its frames;
+    temperature 0 gives the codes' mean; a signal without a code is conditioned on that mean."""
+    from animateme.checkpoint import load_model
+    from animateme.train import TrainConfig, train
+
+    ds = tiny_dataset(n=12, subjects=3, classes=3, frames=5)
+    cfg = TrainConfig(steps=4, batch_size=8, log_every=2, checkpoint_every=0, warmup_steps=1, seed=0, threads=1,
+                      model=DenoiserConfig(channels=(8, 16, 16), time_dim=16, index_embedding_dim=4, style_dim=2),
+                      schedule=ScheduleConfig(num_steps=40))
+    ckpt = train(ds, tmp_path_factory.mktemp("style"), cfg, progress=False)
+    lm = load_model(ckpt)
+    net = lm.model
+    with torch.no_grad():      # spread the codes so that they matter at this size
+        net.style_codes.mul_(30.0)
+    mu, chol = net.style_distribution()
+    z = net.style_codes.detach()
+    assert torch.allclose(mu, z.mean(0), atol=1e-5)
+    assert torch.allclose(chol @ chol.T, torch.cov(z.T), atol=1e-4)
+    a = net.draw_styles([0, 1, 2, 3], seed=5)
+    assert torch.equal(net.draw_styles([2], seed=5)[0], a[2]) and not torch.equal(a[0], a[1])
+    assert not torch.equal(net.draw_styles([0], seed=6)[0], a[0])
+    assert torch.allclose(net.draw_styles([0, 1], seed=5, temperature=0.0), mu.expand(2, -1))
+    many = net.draw_styles(range(4000), seed=1)
+    assert torch.allclose(many.mean(0), mu, atol=0.1 * float(chol.diag().max()))
+    sig = torch.rand(2, 3)
+    assert torch.allclose(net.with_style(sig), torch.cat([sig, mu.expand(2, -1)], 1), atol=1e-6)
+    with pytest.raises(ValueError, match="columns"):
+        net.with_style(torch.rand(2, 4))
+    pipe = GeometryPipeline(net, lm.schedule, lm.normalisation, classes=lm.classes, template=lm.template)
+    neu = ds.neutral[int(ds.test_indices[0])]
+    signal = np.zeros((4, 3), np.float32)
+    signal[:, 1] = np.linspace(0, 1, 4)
+    st = SamplingSettings("ddim", steps=5)
+    d = pipe(neu, signal, samples=3, seed=2, settings=st)
+    one = pipe(neu, signal, samples=1, seed=2, settings=st, sample_ids=[2])
+    np.testing.assert_allclose(one[0], d[2], rtol=1e-4, atol=1e-7)        # take 2 keeps its code alone
+    # the codes change the takes: the same noise (ddim, temperature 1) under the codes' mean differs
+    with torch.no_grad():
+        saved = net.style_codes.clone()
+        net.style_codes.copy_(saved.mean(0, keepdim=True).expand_as(saved) + 1e-3 * torch.randn_like(saved))
+    flat = pipe(neu, signal, samples=3, seed=2, settings=st)
+    with torch.no_grad():
+        net.style_codes.copy_(saved)
+    assert np.abs(flat - d).max() > 1e-3 * np.abs(d).max()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -250,15 +251,15 @@ def test_cli_train_with_toml_and_overrides(dataset_path, tmp_path, capsys):
         main(["train", "--data", str(dataset_path), "--out", str(out), "--config", str(toml), "--steps", "4",
               "--quiet", "--time-embedding", "luo", "--export", str(tmp_path / "m.pt"),
               "--identity-dropout", "0.25", "--intensity-augment", "0.2", "--style-mix", "0.3",
-              "--signal-jitter", "0.1"])
+              "--signal-jitter", "0.1", "--min-snr", "5", "--prediction", "v"])
     assert ok.value.code in (0, None)
     d = read_checkpoint(out / "checkpoint.pt")
     assert d["step"] == 4
     saved = json.loads((out / "config.json").read_text())
     assert saved["identity_dropout"] == 0.25 and saved["intensity_augment"] == 0.2 and saved["style_mix"] == 0.3
-    assert saved["signal_jitter"] == 0.1
+    assert saved["signal_jitter"] == 0.1 and saved["min_snr"] == 5.0 and saved["model"]["prediction"] == "v"
     lm = load_model(tmp_path / "m.pt")
-    assert lm.config.time_embedding == "luo" and lm.config.channels == (4, 8, 8)
+    assert lm.config.time_embedding == "luo" and lm.config.channels == (4, 8, 8) and lm.config.prediction == "v"
     # --resume without --config reuses the run's own config.json (model [4, 8, 8]); --steps extends
     with pytest.raises(SystemExit) as ok:
         main(["train", "--data", str(dataset_path), "--out", str(out), "--resume", "--steps", "6", "--quiet"])
@@ -700,3 +701,147 @@ def test_signal_jitter_scales_the_signal_alone(dataset, tmp_path, monkeypatch):
         TrainConfig(signal_jitter=2.5).validate()
     with pytest.raises(AnimateMeError, match="signal_jitter.*local"):
         TrainConfig(signal_jitter=0.3, scaling="local").validate()
+
+
+def test_loss_weighting_v_prediction_and_min_snr(dataset, tmp_path, monkeypatch):
+    """The training loss is the eps MSE weighted per step by DiffusionSchedule.loss_weights: None
+    (the plain MSE, the default), 1 / alpha_bar for v prediction (the v MSE), min(SNR, gamma) / SNR
+    with Min-SNR; checked against a hand computation from what reached optimisation_step."""
+    import animateme.train as T
+    from animateme.diffusion.schedule import DiffusionSchedule
+
+    sch = DiffusionSchedule()
+    ab, snr = sch.alpha_bar, sch.alpha_bar / (1 - sch.alpha_bar)
+    assert sch.loss_weights("eps", 0.0) is None
+    assert torch.allclose(sch.loss_weights("v", 0.0), 1 / ab)
+    w = sch.loss_weights("eps", 5.0)
+    assert torch.allclose(w, torch.clamp(snr, max=5.0) / snr) and torch.equal(w, sch.loss_weights("v", 5.0))
+    assert w[0] < 0.01 and w[-1] == 1.0 and (w < 1).sum() > 50     # the nearly clean steps weigh less
+    with pytest.raises(ValueError, match="prediction"):
+        sch.loss_weights("x0")
+    calls = []
+    real = T.optimisation_step
+
+    def spy(net, model, opt, ema, step, x0, t, noise, signal, neutral, alpha_bar, grad_clip, **kw):
+        a = alpha_bar[t].view(-1, 1, 1)
+        with torch.no_grad():
+            eps = model.add_prior(model(a.sqrt() * x0 + (1 - a).sqrt() * noise, t, signal, neutral),
+                                  a.sqrt() * x0 + (1 - a).sqrt() * noise, t, kw["schedule"])
+            per = (eps - noise).square().mean(dim=(1, 2))
+        loss = real(net, model, opt, ema, step, x0, t, noise, signal, neutral, alpha_bar, grad_clip, **kw)
+        calls.append((t.clone(), per, float(loss.detach()), kw["loss_weight"]))
+        return loss
+
+    monkeypatch.setattr(T, "optimisation_step", spy)
+    for pred, gamma in (("eps", 0.0), ("v", 0.0), ("eps", 5.0)):
+        calls.clear()
+        train(dataset, tmp_path / f"{pred}{gamma}", _cfg(steps=3, checkpoint_every=0, min_snr=gamma,
+                                                         model=dataclasses.replace(SMALL, prediction=pred)),
+              progress=False)
+        ref = sch.loss_weights(pred, gamma)
+        for t, per, loss, lw in calls:
+            assert (lw is None) == (ref is None)
+            want = per.mean() if ref is None else (ref[t].float() * per).mean()
+            assert loss == pytest.approx(float(want), rel=1e-4), (pred, gamma)
+    with pytest.raises(AnimateMeError, match="min_snr"):
+        TrainConfig(min_snr=-1.0).validate()
+    with pytest.raises(AnimateMeError, match="prediction"):
+        TrainConfig(model=DenoiserConfig(prediction="x0")).validate()
+    with pytest.raises(AnimateMeError, match="prior_skip"):
+        TrainConfig(model=DenoiserConfig(prediction="v", prior_skip=False)).validate()
+
+
+def test_v_prediction_recovers_the_noise(dataset):
+    """With prediction "v" the model's eps is sqrt(1 - ab) x_t + sqrt(ab) * its output, so an output
+    equal to the true v = sqrt(ab) eps - sqrt(1 - ab) x0 gives back the true noise exactly, and a
+    trained eps model's output is not read that way."""
+    from animateme.diffusion.schedule import DiffusionSchedule
+    from animateme.nn.denoiser import build_denoiser
+
+    sch = DiffusionSchedule()
+    g = torch.Generator().manual_seed(0)
+    x0, eps = torch.randn(4, 10, 3, generator=g), torch.randn(4, 10, 3, generator=g)
+    t = torch.tensor([0, 300, 700, 999])
+    a = sch.alpha_bar[t].float().view(-1, 1, 1)
+    x_t = a.sqrt() * x0 + (1 - a).sqrt() * eps
+    v = a.sqrt() * eps - (1 - a).sqrt() * x0
+    assert torch.allclose(sch.v_to_eps(v, x_t, t), eps, atol=1e-5)
+    assert not torch.allclose(sch.prior_skip(v, x_t, t), eps, atol=1e-2)
+    tpl = dataset.template
+    cfgs = {p: dataclasses.replace(SMALL, prediction=p) for p in ("eps", "v")}
+    nets = {p: build_denoiser(tpl, c, sch) for p, c in cfgs.items()}
+    nets["v"].load_state_dict(nets["eps"].state_dict())
+    n = np.asarray(dataset.deformations).shape[2]
+    xt = torch.randn(4, n, 3, generator=g)
+    sig = torch.rand(4, SMALL.signal_dim, generator=g)
+    with torch.no_grad():
+        out = nets["eps"](xt, t, sig, None)
+        assert torch.allclose(nets["eps"].eps(xt, t, sig, schedule=sch), sch.prior_skip(out, xt, t))
+        assert torch.allclose(nets["v"].eps(xt, t, sig, schedule=sch), sch.v_to_eps(out, xt, t))
+    with pytest.raises(ValueError, match="prediction"):
+        build_denoiser(tpl, dataclasses.replace(SMALL, prediction="v", prior_skip=False), sch)
+
+
+def test_style_codes_one_per_training_animation(dataset, tmp_path, monkeypatch):
+    """With model.style_dim every training animation has its own learned code: each frame reaches
+    the network with its animation's row of model.style_codes appended to its signal, the loss adds
+    style_prior x their mean squared norm, the codes learn (and only the rows of trained animations
+    move), and they are saved, exported and resumed with the model."""
+    import animateme.train as T
+
+    calls = []
+    real = T.optimisation_step
+
+    def spy(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw):
+        calls.append((signal.detach().clone(), None if kw.get("style") is None else kw["style"].detach().clone(),
+                      kw.get("style_prior"), model.style_codes.detach().clone()))
+        return real(net, model, opt, ema, step, x0, t, noise, signal, *a, **kw)
+
+    drawn = []
+    real_draw = T.FrameSampler.draw
+
+    def spy_draw(self, b, gen):
+        a, k = real_draw(self, b, gen)
+        drawn.append(a.clone())
+        return a, k
+
+    monkeypatch.setattr(T, "optimisation_step", spy)
+    monkeypatch.setattr(T.FrameSampler, "draw", spy_draw)
+    tr = np.asarray(dataset.train_indices)
+    row = {int(a): i for i, a in enumerate(tr)}
+    cfg = _cfg(steps=8, checkpoint_every=4, lr=3e-3, model=dataclasses.replace(SMALL, style_dim=3), style_prior=0.5)
+    ck = train(dataset, tmp_path / "s", cfg, progress=False, export=tmp_path / "s.pt")
+    saved = json.loads((tmp_path / "s" / "config.json").read_text())
+    assert saved["model"]["style_dim"] == 3 and saved["model"]["style_codes"] == len(tr)
+    assert len(calls) == len(drawn) == 8
+    for (sig, style, prior, codes), a in zip(calls, drawn):
+        assert sig.shape[1] == len(dataset.classes) and prior == 0.5
+        assert torch.equal(style, codes[[row[int(x)] for x in a]])     # its own animation's code
+    first, last = calls[0][3], read_checkpoint(ck)["model"]["style_codes"]
+    seen = sorted({row[int(x)] for a in drawn for x in a})
+    moved = (last - first).abs().amax(1)
+    assert (moved[seen] > 1e-4).all()
+    unseen = [i for i in range(len(tr)) if i not in seen]
+    assert all(moved[i] < 1e-3 for i in unseen)                           # weight decay 0: only Adam's leftovers
+    lm = load_model(tmp_path / "s.pt")
+    assert lm.model.style_codes.shape == (len(tr), 3) and lm.config.style_dim == 3
+    # the prior term: the same step with and without it differs by exactly prior x mean |z|^2
+    net = lm.model.requires_grad_(True)
+    opt = torch.optim.SGD(net.parameters(), lr=0.0)
+    ema = T.EMA(net, 0.0)
+    from animateme.diffusion.schedule import DiffusionSchedule
+    sch = DiffusionSchedule.from_config(cfg.schedule)
+    g = torch.Generator().manual_seed(1)
+    n = np.asarray(dataset.deformations).shape[2]
+    args = (net, net, opt, ema, 0, torch.randn(2, n, 3, generator=g), torch.tensor([5, 600]),
+            torch.randn(2, n, 3, generator=g), torch.rand(2, len(dataset.classes), generator=g), None,
+            sch.alpha_bar.float(), 0.0)
+    z = net.style_codes[:2]
+    l0 = float(real(*args, schedule=sch, style=z, style_prior=0.0).detach())
+    l1 = float(real(*args, schedule=sch, style=z, style_prior=2.0).detach())
+    assert l1 - l0 == pytest.approx(2.0 * float(z.detach().square().sum(1).mean()), rel=1e-4)
+    # resume: the codes come back with the model and training goes on
+    train(dataset, tmp_path / "s", cfg.replace(steps=10), resume=True, progress=False)
+    assert read_checkpoint(ck)["step"] == 10
+    with pytest.raises(AnimateMeError, match="style_prior"):
+        TrainConfig(style_prior=-1.0).validate()

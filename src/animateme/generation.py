@@ -325,7 +325,9 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
         branch_step: t_s, the final steps over which frames 1..K-1 branch from frame 0 (default
             None = T: every frame starts from the shared initial noise; see ``DEFAULT_BRANCH_STEP``).
         temperature: scale of every noise draw (1 = the learned distribution; lower = less
-            diverse takes closer to the model's average animation; 0 = one deterministic take).
+            diverse takes closer to the model's average animation; 0 = one deterministic take);
+            with a model trained with style codes (``train --style-dim``) it also scales each
+            take's code's deviation from the codes' mean.
         anchor: subtract from every frame of a take its own output at the neutral signal, so the
             animation starts exactly at ``neutral`` (default; see
             :class:`animateme.pipelines.GeometryPipeline`). False gives the raw sampler output.

@@ -113,6 +113,10 @@ class GeometryPipeline:
         if sig.dim() == 2:
             sig = sig.expand(samples, *sig.shape)
         sig, extra = settings.anchor_signal(sig)
+        if getattr(self.model, "style_codes", None) is not None:  # each take its own style code, every frame
+            keys = range(sig.shape[0]) if sample_ids is None else sample_ids
+            z = self.model.draw_styles(list(keys), seed, settings.temperature).to(sig.device, sig.dtype)
+            sig = torch.cat([sig, z[:, None, :].expand(-1, sig.shape[1], -1)], dim=2)
         frame_shape = tuple(neu.shape[1:])
         with torch.inference_mode():
             eps_fn, cond = self.eps_fn(neu, sig.contiguous(), shared=np.asarray(neutral).ndim == 2)

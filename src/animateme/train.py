@@ -74,7 +74,15 @@ class TrainConfig:
     extremeness nearly identifies it within its class, so the training data hold one performance
     per signal value and the model has little to be diverse about at a given signal; jittering
     the signal lets neighbouring performances share it (conditioning augmentation), at the price
-    of looser intensity control; scaling: expression-signal scaling
+    of looser intensity control; min_snr: gamma of Min-SNR-gamma loss weighting (Hang et al.
+    2023; 0 = off, the default): each frame's eps MSE weighted by min(SNR_t, gamma) / SNR_t,
+    i.e. the clean-sample MSE capped at SNR gamma, so the nearly clean steps, where the eps
+    target is hardest and matters least, weigh less against the noisy ones where an animation's
+    style is decided (``DiffusionSchedule.loss_weights``; with ``model.prediction = "v"`` and
+    min_snr 0 the loss is the v MSE); style_prior: with ``model.style_dim`` > 0, the weight of
+    the mean squared norm of the batch's style codes added to the loss (the auto-decoder's
+    Gaussian prior, which keeps the codes near the origin; docs/NOTES.md, session 19);
+    scaling: expression-signal scaling
     ("global" = onehot*progression*extremeness, "local" = without extremeness);
     normalisation: the deformation scale, saved with the model: "global" (one scalar RMS: unit
     variance) | "per_vertex" | "face" (the neutral face's RMS size, the paper's scale);
@@ -109,6 +117,8 @@ class TrainConfig:
     intensity_augment: float = 0.0
     style_mix: float = 0.0
     signal_jitter: float = 0.0
+    min_snr: float = 0.0
+    style_prior: float = 1e-3
     scaling: str = "global"
     normalisation: str = "global"
     frame_sampling: str = "progression"
@@ -162,6 +172,15 @@ class TrainConfig:
         if self.signal_jitter > 0 and self.scaling != "global":
             bad("signal_jitter", "0 with scaling 'local' (its signal carries no intensity to jitter)",
                 self.signal_jitter)
+        if not 0.0 <= float(self.style_prior) or self.model.style_dim < 0:
+            bad("style_prior/model.style_dim", ">= 0 / >= 0", (self.style_prior, self.model.style_dim))
+        if not 0.0 <= float(self.min_snr) <= 1e4:
+            bad("min_snr", "a Min-SNR gamma in [0, 1e4] (0 = off)", self.min_snr)
+        if self.model.prediction not in ("eps", "v"):
+            bad("model.prediction", "eps|v", self.model.prediction)
+        if self.model.prediction == "v" and not self.model.prior_skip:
+            bad("model.prior_skip", "true with prediction 'v' (its eps is the prior skip plus the scaled "
+                "output)", self.model.prior_skip)
         if not 0.0 <= float(self.style_mix) <= 1.0:
             bad("style_mix", "a probability in [0, 1]", self.style_mix)
         if self.normalisation not in ("global", "per_vertex", "face"):
@@ -653,17 +672,29 @@ def train(data, out_dir: str | os.PathLike, config: TrainConfig | None = None, r
 def optimisation_step(net: torch.nn.Module, model: torch.nn.Module, opt: torch.optim.Optimizer, ema: EMA,
                       step: int, x0: torch.Tensor, t: torch.Tensor, noise: torch.Tensor, signal: torch.Tensor,
                       neutral: torch.Tensor, alpha_bar: torch.Tensor, grad_clip: float, *,
-                      schedule: DiffusionSchedule) -> torch.Tensor:
+                      schedule: DiffusionSchedule, loss_weight: torch.Tensor | None = None,
+                      style: torch.Tensor | None = None, style_prior: float = 0.0) -> torch.Tensor:
     """One DDPM training step: x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) noise, loss = MSE(net(x_t, t,
     signal, neutral), noise), backward, gradient clipping (``grad_clip`` > 0), optimiser step and
     EMA update of ``model`` (``net`` is ``model`` or its DDP wrapper; the prior skip, with
     ``prior_skip``, from ``schedule``). x0, noise [B,N,3] (normalised), t int64 [B], signal [B,M],
     neutral [B,N,3] (normalised), alpha_bar [T] (``schedule``'s, float32 on the device).
+    ``loss_weight`` [T] (float32 on the device, ``DiffusionSchedule.loss_weights``): each frame's
+    eps MSE weighted by its step's entry (v prediction, Min-SNR); None is the plain eps MSE.
+    ``style`` [B, D]: each frame's learned style code (rows of ``model.style_codes``, in the graph),
+    appended to its signal, with ``style_prior`` x their mean squared norm added to the loss.
     Returns the loss (a 0-d tensor). The benchmark (benchmarks/bench_train.py) times this."""
     ab = alpha_bar[t].view(-1, 1, 1)
     x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
+    if style is not None:
+        signal = torch.cat([signal, style.to(signal.dtype)], dim=1)
     eps = model.add_prior(net(x_t, t, signal, neutral), x_t, t, schedule)
-    loss = F.mse_loss(eps, noise)
+    if loss_weight is None:
+        loss = F.mse_loss(eps, noise)
+    else:
+        loss = (loss_weight[t] * (eps - noise).square().mean(dim=(1, 2))).mean()
+    if style is not None and style_prior > 0:
+        loss = loss + style_prior * style.square().sum(dim=1).mean()
     opt.zero_grad(set_to_none=True)
     loss.backward()
     if grad_clip > 0:
@@ -718,7 +749,12 @@ class GeometryTrainer:
         self.test_idx = test_idx = np.asarray(data.test_indices, dtype=np.int64)
         if len(data.classes) != int(cfg.model.signal_dim):
             cfg = cfg.replace(model={"signal_dim": len(data.classes)})
+        if cfg.model.style_dim > 0 and cfg.model.style_codes != len(train_idx):  # one code per training animation
+            cfg = cfg.replace(model={"style_codes": int(len(train_idx))})
         self.cfg = cfg
+        # animation -> its style code's row (-1: a test animation, which has none)
+        self.style_row = torch.full((int(np.asarray(data.deformations).shape[0]),), -1, dtype=torch.long)
+        self.style_row[torch.from_numpy(train_idx)] = torch.arange(len(train_idx))
 
         ck = None
         if resume and ckpt_path.is_file():
@@ -751,6 +787,8 @@ class GeometryTrainer:
         self.train_idx_t = torch.from_numpy(train_idx)
         self.schedule = DiffusionSchedule.from_config(cfg.schedule)
         self.alpha_bar = self.schedule.alpha_bar.to(device=device, dtype=torch.float32)
+        lw = self.schedule.loss_weights(cfg.model.prediction, float(cfg.min_snr))
+        self.loss_weight = None if lw is None else lw.to(device=device, dtype=torch.float32)
 
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed % (2 ** 32))
@@ -881,7 +919,9 @@ class GeometryTrainer:
             neutral = neutral * keep.to(dev)
         args = (self.model, self.opt, self.ema, self.step_count, x0, t_d, noise.to(dev), sig,
                 neutral, self.alpha_bar, cfg.grad_clip)
-        kw = {"schedule": self.schedule}
+        kw = {"schedule": self.schedule, "loss_weight": self.loss_weight}
+        if self.model.style_codes is not None:
+            kw.update(style=self.model.style_codes[self.style_row[a].to(dev)], style_prior=float(cfg.style_prior))
         if self.compiled is not None:
             try:
                 loss = optimisation_step(self.compiled, *args, **kw)

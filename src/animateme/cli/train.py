@@ -7,6 +7,11 @@ from typing import Optional
 import typer
 
 
+def _flag(flag: str, help: str):
+    """An optional flag whose absence leaves the run's config value (None: not given)."""
+    return typer.Option(None, flag, help=help)
+
+
 def register(app: typer.Typer) -> None:
     """Attach this module's commands to the main app."""
 
@@ -43,24 +48,35 @@ def register(app: typer.Typer) -> None:
                                               "re-measuring 1 vs all every 1,000 steps (the default)."),
         time_embedding: Optional[str] = typer.Option(None, "--time-embedding", help="luo|sinusoidal|learned."),
         identity_encoder: Optional[bool] = typer.Option(None, "--identity-encoder/--no-identity-encoder"),
-        identity_swap: Optional[float] = typer.Option(
-            None, "--identity-swap", help="Probability of pairing a training frame's deformation with another "
-                                          "training subject's neutral (decouples identity and motion)."),
-        identity_dropout: Optional[float] = typer.Option(
-            None, "--identity-dropout", help="Probability of conditioning a training frame on the mean face "
-                                             "instead of its own (with --identity-encoder)."),
-        intensity_augment: Optional[float] = typer.Option(
-            None, "--intensity-augment", help="Sigma of a log-normal factor scaling a training frame's deformation "
-                                              "and its signal together, so every performance is also seen at "
-                                              "other intensities (0 = off, the default)."),
-        style_mix: Optional[float] = typer.Option(
-            None, "--style-mix", help="Probability that a training frame is a region-wise blend of two "
-                                      "performances of its class (a smooth random cut across the face; "
-                                      "0 = off, the default)."),
-        signal_jitter: Optional[float] = typer.Option(
-            None, "--signal-jitter", help="Sigma of a log-normal factor scaling a training frame's expression "
-                                          "signal alone (conditioning augmentation: wider takes, looser "
-                                          "intensity control; 0 = off, the default)."),
+        identity_swap: Optional[float] = _flag(
+            "--identity-swap", "Probability of pairing a training frame's deformation with another "
+                               "training subject's neutral (decouples identity and motion)."),
+        identity_dropout: Optional[float] = _flag(
+            "--identity-dropout", "Probability of conditioning a training frame on the mean face "
+                                  "instead of its own (with --identity-encoder)."),
+        intensity_augment: Optional[float] = _flag(
+            "--intensity-augment", "Sigma of a log-normal factor scaling a training frame's deformation "
+                                   "and its signal together, so every performance is also seen at "
+                                   "other intensities (0 = off, the default)."),
+        style_mix: Optional[float] = _flag(
+            "--style-mix", "Probability that a training frame is a region-wise blend of two "
+                           "performances of its class (a smooth random cut across the face; "
+                           "0 = off, the default)."),
+        signal_jitter: Optional[float] = _flag(
+            "--signal-jitter", "Sigma of a log-normal factor scaling a training frame's expression "
+                               "signal alone (conditioning augmentation: wider takes, looser "
+                               "intensity control; 0 = off, the default)."),
+        min_snr: Optional[float] = _flag(
+            "--min-snr", "Min-SNR-gamma loss weighting: each frame's loss weighted by "
+                         "min(SNR, GAMMA) / SNR, so nearly clean steps weigh less (0 = off, the "
+                         "default; 5 is the paper's value)."),
+        prediction: Optional[str] = _flag(
+            "--prediction", "What the network predicts, saved with the model: eps (the noise, "
+                            "the default) | v (v-prediction, trained on the v MSE)."),
+        style_dim: Optional[int] = _flag(
+            "--style-dim", "Size of a learned style code per training performance (an auto-decoder "
+                           "latent beside the signal; each take draws one from the codes' Gaussian; "
+                           "0 = none, the default). Saved with the model."),
         weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Decoupled (AdamW) weight decay."),
         compile_: Optional[str] = typer.Option(
             None, "--compile", help="auto (the default: eager, measured faster) | on | off: train "
@@ -79,10 +95,11 @@ def register(app: typer.Typer) -> None:
                     scaling=scaling, normalisation=normalisation, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
                     threads=threads, identity_swap=identity_swap,
-                    identity_dropout=identity_dropout, intensity_augment=intensity_augment, style_mix=style_mix, signal_jitter=signal_jitter,
+                    identity_dropout=identity_dropout, intensity_augment=intensity_augment, style_mix=style_mix, signal_jitter=signal_jitter, min_snr=min_snr,
                     weight_decay=weight_decay, compile=compile_)
         model = {k: v for k, v in dict(time_embedding=time_embedding, identity_encoder=identity_encoder,
-                                       architecture=architecture).items()
+                                       architecture=architecture, prediction=prediction,
+                                       style_dim=style_dim).items()
                  if v is not None}
         if model:
             over["model"] = model

@@ -95,6 +95,48 @@ class DiffusionSchedule:
         coef = self.prior_coef(x_t.device)[t.to(x_t.device).long()]
         return out + coef.view(-1, *([1] * (x_t.dim() - 1))).to(out.dtype) * x_t
 
+    def v_coef(self, device=None) -> torch.Tensor:
+        """sqrt(alpha_bar_t) as float32 [T] on ``device`` (cached): the v parameterisation's
+        coefficient on the network's output (:meth:`v_to_eps`)."""
+        key = "v:" + str(torch.device(device) if device is not None else torch.device("cpu"))
+        if key not in self._prior_coef:
+            self._prior_coef[key] = self.alpha_bar.sqrt().float().to(device)
+        return self._prior_coef[key]
+
+    def v_to_eps(self, v: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """The noise from a prediction of v = sqrt(alpha_bar_t) eps - sqrt(1 - alpha_bar_t) x0
+        (Salimans & Ho 2022): eps = sqrt(1 - alpha_bar_t) x_t + sqrt(alpha_bar_t) v, i.e. the prior
+        skip plus the output scaled by sqrt(alpha_bar_t). x_t, v [B, ...], t [B]."""
+        shape = (-1, *([1] * (x_t.dim() - 1)))
+        ti = t.to(x_t.device).long()
+        a = self.v_coef(x_t.device)[ti].view(shape).to(v.dtype)
+        return self.prior_skip(a * v, x_t, t)
+
+    def snr(self) -> torch.Tensor:
+        """The signal-to-noise ratio alpha_bar_t / (1 - alpha_bar_t) [T], float64."""
+        return self.alpha_bar / (1.0 - self.alpha_bar)
+
+    def loss_weights(self, prediction: str = "eps", min_snr: float = 0.0) -> torch.Tensor | None:
+        """Per-step weights [T] (float64) on the eps MSE that give the training loss of a network
+        predicting ``prediction`` ("eps" or "v"), with Min-SNR-gamma weighting when ``min_snr`` > 0
+        (Hang et al. 2023); None for the plain eps MSE (eps prediction, no Min-SNR).
+
+        The eps error e relates to the clean-sample error by |x0 error|^2 = |e|^2 / SNR_t and to the
+        v error by |v error|^2 = |e|^2 / alpha_bar_t. So the v MSE is the eps MSE weighted by
+        1 / alpha_bar_t (= (SNR + 1) / SNR), and Min-SNR-gamma, which weights the clean-sample MSE by
+        min(SNR_t, gamma), is the eps MSE weighted by min(SNR_t, gamma) / SNR_t whatever the network
+        predicts (for v: the v MSE weighted by min(SNR_t, gamma) / (SNR_t + 1), as in the paper)."""
+        if prediction not in ("eps", "v"):
+            raise ValueError(f"prediction: expected 'eps' or 'v', found {prediction!r}")
+        if min_snr < 0:
+            raise ValueError(f"min_snr: expected >= 0, found {min_snr!r}")
+        snr = self.snr()
+        if min_snr > 0:
+            return torch.clamp(snr, max=float(min_snr)) / snr
+        if prediction == "v":
+            return 1.0 / self.alpha_bar
+        return None
+
     def _gather(self, values: torch.Tensor, t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         v = values.to(like.device)[t.to(like.device).long()].to(like.dtype)
         return v.view(-1, *([1] * (like.dim() - 1)))

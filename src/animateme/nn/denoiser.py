@@ -134,6 +134,21 @@ class DenoiserConfig:
         learns the residual. Without it the network must reproduce x_t through its narrow level-0
         path at high t, where any error is amplified by 1/sqrt(alpha_bar_t) into the clean estimate
         (boundary vertices diverged during sampling without it: docs/NOTES.md "Denoiser and training").
+    style_dim: size of a learned per-performance style code (0 = none, the default). With it,
+        every training animation has its own code (``style_codes`` rows, an auto-decoder's latent,
+        learned with the network), appended to the expression signal in the conditioning vector,
+        so a take need not get its style from the diffusion noise alone: at sampling each take
+        draws a code from the Gaussian fitted to the learned ones (:meth:`Denoiser.draw_styles`;
+        its deviation from their mean scaled by the temperature). A signal given without a code
+        (M columns) is conditioned on the codes' mean.
+    style_codes: number of learned codes (training animations); set by training.
+    prediction: what the network predicts: "eps" (the noise, the paper's and the default) or "v"
+        (v = sqrt(alpha_bar_t) eps - sqrt(1 - alpha_bar_t) x0, Salimans & Ho 2022): then
+        eps = sqrt(1 - alpha_bar_t) x_t + sqrt(alpha_bar_t) network(...), the prior skip's term
+        plus the output scaled down where the noise dominates, so the network's output keeps unit
+        scale at every step and its errors there count as errors on the clean sample
+        (``DiffusionSchedule.v_to_eps``; ``prior_skip`` must be on). Training then minimises the v
+        MSE (``DiffusionSchedule.loss_weights``).
     architecture: "unet" (the multi-resolution spiral U-Net above, the default) or "scn" (the
         paper's network: full resolution throughout, no down-sampling; ``scn_channels[i]`` filters
         and spirals of ``scn_lengths[i]`` vertices at layer i, both growing with depth; the first
@@ -170,6 +185,9 @@ class DenoiserConfig:
     scn_lengths: tuple = (9, 9, 12, 16)
     activation: str = "silu"
     prior_skip: bool = True
+    prediction: str = "eps"
+    style_dim: int = 0
+    style_codes: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -198,6 +216,9 @@ class DenoiserConfig:
             kw.setdefault("prior_skip", False)
             kw.setdefault("decoder_width", "same")
         return cls(**kw)
+
+
+STYLE_INIT_STD = 0.1  # the learned style codes' initial scale (an auto-decoder's small random start)
 
 
 def _per_level(values: Sequence[int], n: int) -> list[int]:
@@ -347,6 +368,9 @@ class Denoiser(nn.Module):
         :meth:`eps`, from the schedule its caller passes."""
         super().__init__()
         cfg = config or DenoiserConfig()
+        if cfg.prediction not in ("eps", "v") or (cfg.prediction == "v" and not cfg.prior_skip):
+            raise ValueError(f"model config prediction: expected 'eps', or 'v' with prior_skip on, found "
+                             f"{cfg.prediction!r} (prior_skip {cfg.prior_skip})")
         self.config = cfg
         hier = Hierarchy.from_template(template)
         hier.validate()
@@ -381,7 +405,11 @@ class Denoiser(nn.Module):
         self.time_embed = time_embedding or TimeEmbedding(cfg.time_embedding, cfg.time_dim)
         self.identity = (IdentityEncoder(hier, self.pooling, cfg.identity_level, cfg.identity_channels,
                                          cfg.identity_dim, act) if cfg.identity_encoder else None)
-        cond = self.time_embed.dim + cfg.signal_dim + (cfg.identity_dim if cfg.identity_encoder else 0)
+        if cfg.style_dim < 0 or (cfg.style_dim > 0 and cfg.style_codes < 2):
+            raise ValueError(f"model config style_dim/style_codes: expected style_dim 0, or > 0 with at least 2 "
+                             f"codes, found {cfg.style_dim}/{cfg.style_codes}")
+        cond = (self.time_embed.dim + cfg.signal_dim + cfg.style_dim
+                + (cfg.identity_dim if cfg.identity_encoder else 0))
         self.cond_dim = cond
 
         in0 = 3 + (3 if cfg.neutral_input else 0)
@@ -445,11 +473,46 @@ class Denoiser(nn.Module):
         with torch.no_grad():
             self.output_conv.weight.mul_(0.1)
             self.output_conv.bias.zero_()
+        # drawn last, so the network's own weights are those of a run without codes
+        self.style_codes = (nn.Parameter(torch.randn(cfg.style_codes, cfg.style_dim) * STYLE_INIT_STD)
+                            if cfg.style_dim > 0 else None)
+
+    # ----------------------------------------------------------------------------------------
+    def style_distribution(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Gaussian fitted to the learned style codes: (mean [D], lower Cholesky factor of the
+        covariance [D, D], with a 1e-6 ridge), float32 on the codes' device."""
+        z = self.style_codes.detach().double()
+        mu = z.mean(0)
+        cov = torch.cov(z.T).reshape(z.shape[1], z.shape[1]) + 1e-6 * torch.eye(z.shape[1], dtype=z.dtype,
+                                                                                    device=z.device)
+        return mu.float(), torch.linalg.cholesky(cov).float()
+
+    def draw_styles(self, keys, seed: int = 0, temperature: float = 1.0) -> torch.Tensor:
+        """One style code per take [S, D]: mean + temperature x L z, z ~ N(0, I) drawn from take
+        ``keys[s]`` of ``seed`` alone (the same take gets the same code however takes are batched)."""
+        mu, chol = self.style_distribution()
+        zs = []
+        for k in keys:
+            g = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(k) * 7_919 + 0x5EED) % (2 ** 63))
+            zs.append(torch.randn(mu.shape[0], generator=g, dtype=torch.float64))
+        z = torch.stack(zs).float().to(mu.device)
+        return mu + float(temperature) * z @ chol.T
+
+    def with_style(self, signal: torch.Tensor) -> torch.Tensor:
+        """``signal`` [..., M] or [..., M + D]: the conditioning's signal part, the codes' mean
+        appended when it carries no code."""
+        m = self.config.signal_dim
+        if self.style_codes is None or signal.shape[-1] == m + self.config.style_dim:
+            return signal
+        if signal.shape[-1] != m:
+            raise ValueError(f"signal: expected {m} or {m + self.config.style_dim} columns, found {signal.shape[-1]}")
+        mu = self.style_codes.detach().mean(0).to(signal.dtype)
+        return torch.cat([signal, mu.expand(*signal.shape[:-1], mu.shape[0])], dim=-1)
 
     # ----------------------------------------------------------------------------------------
     def condition(self, t: torch.Tensor, signal: torch.Tensor, neutral_vm: torch.Tensor | None,
                   identity: torch.Tensor | None = None) -> torch.Tensor:
-        parts = [self.time_embed(t), signal.to(self.input_gate.weight.dtype)]
+        parts = [self.time_embed(t), self.with_style(signal).to(self.input_gate.weight.dtype)]
         if identity is not None:
             parts.append(identity)
         elif self.identity is not None:
@@ -546,12 +609,15 @@ class Denoiser(nn.Module):
 
     def add_prior(self, out: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor, schedule) -> torch.Tensor:
         """The eps prediction from the network's output ``out`` = ``forward(x_t, t, ...)``: with
-        ``prior_skip``, ``schedule.prior_skip(out, x_t, t)`` (+ sqrt(1 - alpha_bar_t) x_t), else
-        ``out``. (Training calls ``forward`` through DDP, then this.)"""
+        ``prior_skip``, ``schedule.prior_skip(out, x_t, t)`` (+ sqrt(1 - alpha_bar_t) x_t), or
+        ``schedule.v_to_eps(out, x_t, t)`` when the network predicts v, else ``out``. (Training
+        calls ``forward`` through DDP, then this.)"""
         if not self.config.prior_skip:
             return out
         if t.dim() == 0:
             t = t.expand(x_t.shape[0])
+        if self.config.prediction == "v":
+            return schedule.v_to_eps(out, x_t, t)
         return schedule.prior_skip(out, x_t, t)
 
     def eps(self, x_t: torch.Tensor, t: torch.Tensor, signal: torch.Tensor, neutral: torch.Tensor | None = None,
