@@ -67,7 +67,7 @@ class DiffusionSchedule:
         self.alphas = 1.0 - self.betas
         self.alpha_bar = torch.cumprod(self.alphas, dim=0)
         self.sigma = self.betas.sqrt()
-        self._prior_coef: dict = {}
+        self._coefs: dict = {}  # (name, device) -> float32 [T], see _coef
 
     def to_dict(self) -> dict:
         return asdict(self.config)
@@ -80,12 +80,16 @@ class DiffusionSchedule:
     def from_config(cls, config: ScheduleConfig) -> "DiffusionSchedule":
         return cls(int(config.num_steps), float(config.beta_start), float(config.beta_end), config.kind)
 
+    def _coef(self, name: str, values, device=None) -> torch.Tensor:
+        """``values()`` [T] as float32 on ``device``, computed once and cached under ``name``."""
+        key = (name, str(torch.device(device) if device is not None else torch.device("cpu")))
+        if key not in self._coefs:
+            self._coefs[key] = values().float().to(device)
+        return self._coefs[key]
+
     def prior_coef(self, device=None) -> torch.Tensor:
         """sqrt(1 - alpha_bar_t) as float32 [T] on ``device`` (cached): the prior skip's coefficients."""
-        key = str(torch.device(device) if device is not None else torch.device("cpu"))
-        if key not in self._prior_coef:
-            self._prior_coef[key] = (1.0 - self.alpha_bar).sqrt().float().to(device)
-        return self._prior_coef[key]
+        return self._coef("prior", lambda: (1.0 - self.alpha_bar).sqrt(), device)
 
     def prior_skip(self, out: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``out + sqrt(1 - alpha_bar_t) * x_t`` for a network output ``out`` and its input x_t
@@ -98,10 +102,7 @@ class DiffusionSchedule:
     def v_coef(self, device=None) -> torch.Tensor:
         """sqrt(alpha_bar_t) as float32 [T] on ``device`` (cached): the v parameterisation's
         coefficient on the network's output (:meth:`v_to_eps`)."""
-        key = "v:" + str(torch.device(device) if device is not None else torch.device("cpu"))
-        if key not in self._prior_coef:
-            self._prior_coef[key] = self.alpha_bar.sqrt().float().to(device)
-        return self._prior_coef[key]
+        return self._coef("v", lambda: self.alpha_bar.sqrt(), device)
 
     def v_to_eps(self, v: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """The noise from a prediction of v = sqrt(alpha_bar_t) eps - sqrt(1 - alpha_bar_t) x0
