@@ -117,7 +117,18 @@ def crossval(folds: list[dict]) -> dict:
     return {"folds": [d["path"] for d in folds], "settings": {k: folds[0].get(k) for k in ("samples", "sampler", "anchor", "vary")},
             "held-out": s, "training": t, "per_fold": per_fold, "per_subject": per_subject, "gap": gap,
             "training_rows": training_rows,
-            "training_subjects": sorted({str(d.get("training_subjects", "first")) for d in folds})}
+            "training_subjects": sorted({str(d.get("training_subjects", "first")) for d in folds}),
+            "items": sorted({str(d.get("items", "stride")) for d in folds}),
+            "expressions": {split: _expressions(folds, split) for split in (HELD, TRAIN)}}
+
+
+def _expressions(folds: list[dict], split: str) -> dict | None:
+    """How often each expression was scored in ``split``, pooled (None for folds scored before
+    session 20, whose JSONs do not name them)."""
+    if not all("expressions" in d[split] for d in folds):
+        return None
+    names = [e for d in folds for e in d[split]["expressions"]]
+    return {e: names.count(e) for e in sorted(set(names))}
 
 
 COMPARED = {"tm_t1": "τ = 1", "tm_mean": "mean of the takes", "tm_t0": "τ = 0", "own_t1": "own signal, τ = 1",
@@ -202,6 +213,10 @@ def report(res: dict) -> str:
                f"mean of takes {g['ours_mean']:.3f}; mean interpolation {g['mean_interp']:.3f} (leave-one-out)"
                + (f", {g['mean_interp_in_sample']:.3f} (in-sample, as a face-blind model fits its training set)"
                   if "mean_interp_in_sample" in g else ""))
+    for split, ex in res["expressions"].items():
+        if ex:
+            out.append(f"  {split}: {len(ex)} expressions scored, {min(ex.values())}–{max(ex.values())} animations each "
+                       f"(--items {'/'.join(res['items'])})")
     tr = res["training_rows"]
     out.append(f"  training rows: {sum(tr.values())} animations of {len(tr)} subjects, most {max(tr.values())} of one "
                f"(--training-subjects {'/'.join(res['training_subjects'])}; 'all' spreads them over every subject)")

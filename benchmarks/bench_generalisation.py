@@ -42,7 +42,7 @@ real performances would score, the reference for the diversity and temperature-1
 
     python benchmarks/bench_generalisation.py --data data/prepared.npz --ckpt runs/x/checkpoint.pt \\
         [--samples 4] [--sampler ddim --steps 25 | --sampler dpm++2m-sde --steps 10] [--max-items 36] \\
-        [--no-anchor] [--training-subjects first|all] [--json out.json]
+        [--no-anchor] [--training-subjects first|all] [--items balanced|stride] [--json out.json]
 """
 from __future__ import annotations
 
@@ -56,7 +56,7 @@ import torch
 from animateme.data.prepare import PreparedDataset
 from animateme.expression import TrainingSignals, dataset_signal
 from animateme.evaluate.metrics import diversity, geometric_median
-from animateme.evaluate.run import bootstrap_ci, paired_ratio, training_mean_signal
+from animateme.evaluate.run import balanced_items, bootstrap_ci, paired_ratio, training_mean_signal
 from animateme.generation import load_checkpoint, sample_deformations
 
 
@@ -120,6 +120,25 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int, which: str = "firs
         raise ValueError(f"training subjects: expected 'first' or 'all', found {which!r}")
     subj = sorted({int(ds.subject[a]) for a in tr})[:n_subjects]
     return np.asarray([a for a in tr if int(ds.subject[a]) in subj], dtype=np.int64)
+
+
+def pick_items(ds: PreparedDataset, items, max_items: int | None, how: str = "balanced") -> np.ndarray:
+    """The animations scored of ``items``: all of them without ``max_items``; else ``max_items``
+    of them, "balanced" over expressions, then subjects (:func:`animateme.evaluate.run.balanced_items`),
+    or "stride": every k-th in index order, k = len(items) // max_items, as sessions <= 19 did.
+    Ordered subject by subject, expression by expression, the stride picks the same few
+    expressions from every subject whenever it divides their number: on 36 held-out animations
+    of 3 subjects x 12 expressions, ``--max-items 12`` scored bareteeth, high_smile, mouth_down and
+    mouth_open only (docs/NOTES.md, session 20)."""
+    items = np.asarray(items, dtype=np.int64)
+    if how not in ("balanced", "stride"):
+        raise ValueError(f"items: expected 'balanced' or 'stride', found {how!r}")
+    if not max_items:
+        return items
+    if how == "stride":
+        step = max(1, len(items) // max_items)
+        return items[::step][:max_items]
+    return balanced_items(items, ds.label, ds.subject, max_items)
 
 
 def class_means(ds) -> tuple[np.ndarray, np.ndarray]:
@@ -269,6 +288,10 @@ def main(argv=None) -> int:
                     help="which training animations are scored: those of the first N training subjects (N = "
                          "the number held out, the external evaluation's protocol; the default) or all, with "
                          "--max-items striding over every training subject")
+    ap.add_argument("--items", choices=("balanced", "stride"), default="balanced",
+                    help="how --max-items picks the animations of each split: spread over expressions, then "
+                         "subjects (the default since session 20), or every k-th in index order (sessions <= 19; "
+                         "on 3 subjects x 12 expressions every third is 4 expressions, the same for every subject)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
@@ -290,18 +313,18 @@ def main(argv=None) -> int:
     n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
     splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj, args.training_subjects)}
     result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T",
-              "anchor": not args.no_anchor, "vary": args.vary, "training_subjects": args.training_subjects}
+              "anchor": not args.no_anchor, "vary": args.vary, "training_subjects": args.training_subjects,
+              "items": args.items}
     for name, items in splits.items():
-        if args.max_items:
-            step = max(1, len(items) // args.max_items)
-            items = items[::step][: args.max_items]
+        items = pick_items(ds, items, args.max_items, args.items)
         rows = evaluate_items(model, ds, items, means, medians, tm, args.samples, args.steps, args.seed, scaling,
                               args.sampler, anchor=not args.no_anchor, vary=args.vary)
         subjects = [str(ds.subjects[int(ds.subject[a])]) for a in items]
         result[name] = {"summary": summarise(rows, subjects), "rows": rows, "items": [int(a) for a in items],
-                        "subjects": subjects}
+                        "subjects": subjects, "expressions": [str(ds.classes[int(ds.label[a])]) for a in items]}
         s = result[name]["summary"]
-        print(f"\n{name} ({s['n']} animations of {s['n_subjects']} subjects; mm, bootstrap 95% interval; ratio to "
+        print(f"\n{name} ({s['n']} animations of {s['n_subjects']} subjects and "
+              f"{len(set(result[name]['expressions']))} expressions; mm, bootstrap 95% interval; ratio to "
               "mean interpolation, paired, its interval over animations and (in brackets) over subjects)")
         for k, label in LABELS.items():
             if k not in s:

@@ -63,6 +63,19 @@ def test_crossval_pools_folds_with_intervals_over_subjects(tmp_path, capsys):
     assert "training rows: 24 animations of 4 subjects, most 6 of one" in text
     assert "sample mean <= 0.90 x mean interpolation: ×0.800 [0.800, 0.800] -> met" in text
     assert "diversity >= 0.5 x the spread: ×0.600" in text and "-> met" in text
+    # folds scored before session 20 do not name their expressions; newer ones are counted
+    assert res["expressions"] == {"held-out subjects": None, "training subjects": None} and res["items"] == ["stride"]
+    for i, p in enumerate(paths):
+        d = json.loads(Path(p).read_text())
+        d["items"] = "balanced"
+        for split in ("held-out subjects", "training subjects"):
+            d[split]["expressions"] = [("smile", "brows", "open")[(j + i) % 3] for j in range(12)]
+        Path(p).write_text(json.dumps(d))
+    assert cv.main(paths + ["--json", str(out_json)]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(out_json.read_text())
+    assert res["expressions"]["held-out subjects"] == {"brows": 8, "open": 8, "smile": 8} and res["items"] == ["balanced"]
+    assert "held-out subjects: 3 expressions scored, 8–8 animations each (--items balanced)" in text
 
 
 def test_crossval_rejects_overlapping_or_old_folds(tmp_path, capsys):
@@ -189,3 +202,25 @@ def test_pick_training_items_first_or_all_subjects():
     assert len({int(ds.subject[a]) for a in strided}) > 2       # more subjects than "first" holds
     with pytest.raises(ValueError, match="first.*all"):
         bg.pick_training_items(ds, 2, "some")
+
+
+def test_pick_items_balanced_or_the_old_stride():
+    """--items balanced (the default) scores every expression when --max-items allows; "stride"
+    reproduces sessions <= 19's every-k-th pick; without --max-items every item is scored."""
+    from _nn_fixtures import tiny_dataset
+
+    ds = tiny_dataset(n=12, subjects=6, classes=3, frames=6)
+    every = np.arange(len(ds.label))
+    order = every[np.lexsort((ds.label, ds.subject))]                  # subject by subject, as prepared
+    n_cls = len(set(ds.label.tolist()))
+    assert n_cls == 3 and len(order) == 18
+    k = n_cls
+    bal = bg.pick_items(ds, order, k, "balanced")
+    assert sorted(int(ds.label[a]) for a in bal) == list(range(n_cls))
+    assert len({int(ds.subject[a]) for a in bal}) == k
+    old = bg.pick_items(ds, order, k, "stride")
+    assert list(old) == list(order[:: max(1, len(order) // k)][:k])
+    assert len({int(ds.label[a]) for a in old}) == 1                    # every 6th of 6 x 3: one expression
+    assert list(bg.pick_items(ds, order, None)) == list(order)
+    with pytest.raises(ValueError, match="balanced.*stride"):
+        bg.pick_items(ds, order, k, "every")

@@ -425,7 +425,10 @@ def test_training_mean_signal_intervals_and_paired_ratios(data, clf, tmp_path):
     # through the pipeline: the held-out / training-subject gap of mean interpolation
     out = evaluate(data, tmp_path / "rep", methods="mean", classifier=clf, noise_floor_mm=0.2)
     g = out["training_subjects"]
-    assert g["animations"] > 0 and set(g["rows"]) == {"mean"}
+    assert g["animations"] == out["dataset"]["test_animations"] and set(g["rows"]) == {"mean"}
+    # as many training animations as held-out ones, spread over every training subject
+    train_names = sorted({data.subjects[data.subject[a]] for a in data.train_indices})
+    assert len(train_names) > len(names) and sorted(g["subjects"]) == train_names
     row = g["rows"]["mean"]
     assert row["ratio"] == pytest.approx(row["heldout_mm"] / row["train_mm"])
     assert not set(g["subjects"]) & set(out["dataset"]["test_subjects"])
@@ -446,7 +449,38 @@ def test_evaluate_takes_one_settings_object_or_its_keywords(data, clf, tmp_path)
     assert set(ra) == set(rb) == {"gt", "mean"}
     assert ra["mean"]["specificity_mm"] == rb["mean"]["specificity_mm"]
     assert a["dataset"]["test_animations"] == 3 and a["noise_floor_mm"] == 0.3 and "training_subjects" not in a
+    # --max-items spreads the quick run over the held-out subjects (the first 3 are one subject's)
+    assert len(a["dataset"]["test_subjects"]) == len({data.subject[i] for i in data.test_indices}) == 2
     c = evaluate(data, tmp_path / "c", settings=st, classifier=clf, max_items=2)
     assert c["dataset"]["test_animations"] == 2 and c["config"]["max_items"] == 2
     with pytest.raises(TypeError, match="sampels"):
         evaluate(data, tmp_path / "d", settings=st, classifier=clf, sampels=3)
+
+
+def test_balanced_items_spread_over_expressions_then_subjects():
+    """n of the items cover every expression as evenly as possible, then every subject; a stride
+    over items ordered subject by subject picks the same few expressions from every subject."""
+    from animateme.errors import AnimateMeError
+    from animateme.evaluate.run import balanced_items
+
+    subjects = np.repeat(np.arange(12), 12)            # 12 subjects x 12 expressions, subject-major
+    labels = np.tile(np.arange(12), 12)
+    held = np.arange(24, 36).tolist() + np.arange(84, 96).tolist() + np.arange(108, 120).tolist()
+    pick = balanced_items(held, labels, subjects, 12)
+    assert sorted(labels[pick]) == list(range(12))                     # every expression once
+    assert sorted(np.bincount(subjects[pick], minlength=12)[[2, 7, 9]]) == [4, 4, 4]
+    assert list(pick) == sorted(pick) and set(pick) <= set(held)
+    stride = np.asarray(held)[::3][:12]                                # what --max-items 12 did before
+    assert sorted(set(labels[stride])) == [0, 3, 6, 9]
+    train = [a for a in range(144) if a not in set(held)]              # 9 subjects x 12 expressions
+    p36 = balanced_items(train, labels, subjects, 36)
+    assert np.bincount(labels[p36]).tolist() == [3] * 12
+    assert sorted(np.bincount(subjects[p36])[np.bincount(subjects[p36]) > 0].tolist()) == [4] * 9
+    # a missing animation: still every expression, the subjects as even as it allows
+    gappy = [a for a in held if a != 24]
+    pg = balanced_items(gappy, labels, subjects, 12)
+    assert sorted(labels[pg]) == list(range(12)) and 24 not in pg
+    assert list(balanced_items(held, labels, subjects, None)) == held
+    assert list(balanced_items(held, labels, subjects, 99)) == held
+    with pytest.raises(AnimateMeError, match="expected >= 1"):
+        balanced_items(held, labels, subjects, 0)

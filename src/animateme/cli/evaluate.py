@@ -122,7 +122,7 @@ def register(app: typer.Typer) -> None:
         train_baselines: bool = typer.Option(False, "--train-baselines/--no-train-baselines",
                                              help="Train missing lstm/mo3dgan baselines into OUT/baselines."),
         baseline_steps: Optional[int] = typer.Option(None, "--baseline-steps", help="Steps per stage for --train-baselines."),
-        max_items: Optional[int] = typer.Option(None, "--max-items", help="Only the first N test animations (quick runs)."),
+        max_items: Optional[int] = typer.Option(None, "--max-items", help="Only N test animations, spread over expressions and subjects (quick runs)."),
         device: Optional[str] = typer.Option(None, "--device"),
         threads: Optional[int] = typer.Option(None, "--threads", help=THREADS_HELP),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars / lines."),

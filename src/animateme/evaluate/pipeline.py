@@ -13,7 +13,7 @@ from .classifier import ClassifierConfig, load_classifier, save_classifier, trai
 from ..data.prepare import as_dataset
 from .methods import METHOD_NAMES, Method, from_baseline, ours_method
 from .report import write_report
-from .run import run_evaluation
+from .run import balanced_items, run_evaluation
 
 __all__ = ["evaluate", "EvalSettings", "DEFAULT_METHODS", "parse_methods", "parse_baseline_ckpts"]
 
@@ -57,17 +57,21 @@ def _check_baseline(b, data, path) -> None:
                              f"found {b.frames} x {b.num_vertices}")
 
 
-def _training_gap(data, methods, clf, samples, seed, max_items, results) -> dict | None:
-    """Score the Ours rows and mean interpolation on training subjects (as many as held out)."""
+def _training_gap(data, methods, clf, samples, seed, results) -> dict | None:
+    """Score the Ours rows and mean interpolation on as many training animations as held-out ones
+    were scored, spread over every training subject and expression (:func:`balanced_items`).
+    (Until session 20 these were all the animations of the first few training subjects, as many
+    subjects as held out: which subjects those are moves the gap as much as the model does,
+    docs/NOTES.md, session 19.)"""
 
-    test_subj = sorted({int(data.subject[a]) for a in data.test_indices})
-    train_subj = sorted({int(data.subject[a]) for a in data.train_indices})[: len(test_subj)]
-    items = np.asarray([a for a in data.train_indices if int(data.subject[a]) in train_subj], dtype=np.int64)
+    n_held = int(results["dataset"]["test_animations"])
+    items = balanced_items(data.train_indices, data.label, data.subject, n_held)
+    train_subj = sorted({int(data.subject[a]) for a in items})
     keep = [m for m in methods if m.key.startswith("ours") or m.key == "mean"]
     if not keep or items.size == 0:
         return None
     view = data.view(test_indices=items)
-    res, _ = run_evaluation(view, keep, clf, samples=samples, seed=seed, max_items=max_items)
+    res, _ = run_evaluation(view, keep, clf, samples=samples, seed=seed)
     held = {r["key"]: r for r in results["rows"]}
     out = {"subjects": [data.subjects[s] for s in train_subj], "animations": int(res["dataset"]["test_animations"]),
            "rows": {}}
@@ -136,9 +140,10 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     specificity / diversity trade-off); branch_step: t_s of the Ours rows (default None = T);
     anchor: the Ours rows' neutral anchor (:class:`animateme.pipelines.GeometryPipeline`).
     vary: the spread of the ``ours-varied`` row's takes (``generate --vary``; default 1).
-    training_gap: also score every Ours row and mean interpolation on as many *training* subjects
-    as there are held-out ones (the report's "training subjects vs held-out" table; a model that
-    memorises its training faces shows a larger gap than the average). noise_floor_mm: printed
+    training_gap: also score every Ours row and mean interpolation on as many *training*
+    animations as held-out ones were scored, spread over every training subject and expression
+    (the report's "training subjects vs held-out" table; a model that memorises its training faces
+    shows a larger gap than the average). noise_floor_mm: printed
     beside the table (from ``benchmarks/bench_noise_floor.py``).
     settings: an :class:`EvalSettings`; ``options``: any of its fields as keywords (over
     ``settings``). Returns the results dict.
@@ -270,7 +275,7 @@ def evaluate(data, out, ckpt=None, local_ckpt=None, *, settings: EvalSettings | 
     if noise_floor_mm is not None:
         results["noise_floor_mm"] = float(noise_floor_mm)
     if training_gap:
-        results["training_subjects"] = _training_gap(data, built, clf, samples, seed, max_items, results)
+        results["training_subjects"] = _training_gap(data, built, clf, samples, seed, results)
     results["classifier"] = clf_info
     results["config"] = {"ckpt": None if ckpt is None else str(ckpt), "local_ckpt": None if local_ckpt is None else str(local_ckpt),
                          "methods": keys, "baseline_ckpts": bck, "samples": samples, "sampler": sampler, "steps": steps,

@@ -31,12 +31,43 @@ from ..data.prepare import PreparedDataset, as_dataset
 from ..expression import TrainingSignals
 from .methods import Method
 
-__all__ = ["run_evaluation", "heatmap_items"]
+__all__ = ["run_evaluation", "heatmap_items", "balanced_items"]
 
 PAPER_COMA = {  # Table 1 of the paper (CoMA): accuracy %, specificity mm
     "GT": (77.77, 0.0), "MO3DGAN": (67.22, 2.18), "LSTM": (45.12, 3.2), "Ours-Extreme": (75.94, 1.78),
     "Ours-Local": (72.88, 1.74), "Ours-Varying": (78.90, 1.61),
 }
+
+
+def balanced_items(items, labels, subjects, n: int | None) -> np.ndarray:
+    """``n`` of ``items`` (animation indices) spread as evenly as they allow over expressions
+    first, then subjects: each pick is the earliest remaining item whose expression, then whose
+    subject, has been picked least so far. Returned in their original order; all of them when
+    ``n`` is None or at least their number. ``labels`` / ``subjects``: per animation (indexed by
+    the items).
+
+    A plain stride over items ordered subject by subject, expression by expression picks the same
+    expressions from every subject whenever the stride divides the number of expressions: every
+    third of 3 subjects x 12 expressions is 4 expressions 4 times (docs/NOTES.md, session 20). Here
+    12 of them are all 12 expressions once, 4 per subject."""
+    items = np.asarray(items, dtype=np.int64)
+    if n is None or int(n) >= items.size:
+        return items
+    if int(n) < 1:
+        raise AnimateMeError(f"n: expected >= 1 items, found {n}")
+    lab = np.asarray(labels)[items]
+    sub = np.asarray(subjects)[items]
+    by_class: dict = {}
+    by_subject: dict = {}
+    free = np.ones(items.size, dtype=bool)
+    for _ in range(int(n)):
+        cand = np.flatnonzero(free)
+        key = [(by_class.get(lab[i], 0), by_subject.get(sub[i], 0), i) for i in cand]
+        i = min(key)[2]
+        free[i] = False
+        by_class[lab[i]] = by_class.get(lab[i], 0) + 1
+        by_subject[sub[i]] = by_subject.get(sub[i], 0) + 1
+    return items[~free]
 
 
 def heatmap_items(data: PreparedDataset, test: np.ndarray, count: int = 3) -> list[int]:
@@ -169,7 +200,8 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
     """Evaluate ``methods`` on the test animations of ``data``.
 
     classifier: an :class:`~animateme.evaluate.classifier.ExpressionClassifier` (``predict``).
-    max_items: evaluate only the first that many test animations (quick runs).
+    max_items: evaluate only that many test animations (quick runs), spread over expressions and
+        subjects (:func:`balanced_items`).
     Returns (results, arrays): ``results`` is JSON-ready (``rows`` in order GT, methods...);
     ``arrays`` holds figure data: per key ``final_vertex_mm`` [N] (mean over test items),
     ``examples_mm`` [E,N] for ``heatmap_items``, plus ``example_items`` and ``example_meshes`` [E,N,3].
@@ -177,7 +209,7 @@ def run_evaluation(data, methods: Sequence[Method], classifier, samples: int = 5
     data = as_dataset(data)
     test = data.test_indices
     if max_items is not None:
-        test = test[: int(max_items)]
+        test = balanced_items(test, data.label, data.subject, int(max_items))
     if test.size == 0:
         raise AnimateMeError("data.test_indices: expected held-out animations, found none")
     c = data.num_classes
