@@ -28,6 +28,20 @@ means with its cluster-bootstrap interval over subjects, so "the option widens t
 [9%, 21%]" comes with its own interval rather than from two intervals that overlap:
 
     python benchmarks/bench_crossval.py jit_A.json jit_B.json ... --against cv_A.json cv_B.json ...
+
+The held-out / training ratio compares two sets of animations, and with a few subjects a fold
+which (subject, expression) pairs each set draws moves it more than any model does: the class
+average's own leave-one-out ratio, which should be about 1 for a fit that sees no identity, came
+out at 1.25 on the session-20 folds. ``--plan-matched`` and ``--matched`` measure it on the same
+performances instead: every held-out animation of every fold is scored once more, as a training
+row, by another fold's model, which trained on it (docs/NOTES.md, session 21):
+
+    python benchmarks/bench_crossval.py cv_A.json ... cv_D.json --plan-matched plan.json
+    for f in A B C D; do
+        python benchmarks/bench_generalisation.py --data fold$f.npz --ckpt runs/fold$f/checkpoint.pt \
+            --training-pairs plan.json --splits training --json m_$f.json
+    done
+    python benchmarks/bench_crossval.py cv_A.json ... cv_D.json --matched m_A.json ... m_D.json
 """
 from __future__ import annotations
 
@@ -40,7 +54,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_generalisation import LABELS, RATIOS, ratio_ci, summarise  # noqa: E402
+from bench_generalisation import LABELS, RATIOS, fold_key, ratio_ci, summarise  # noqa: E402
 
 HELD, TRAIN = "held-out subjects", "training subjects"
 
@@ -75,6 +89,82 @@ def load_folds(paths) -> list[dict]:
     if len(settings) > 1:
         raise CrossValError(f"folds were scored with different settings (samples, sampler, anchor, vary): {sorted(map(str, settings))}")
     return folds
+
+
+def matched_plan(folds: list[dict]) -> dict:
+    """Which fold scores which held-out animation as a training row, for the matched gap: every
+    (subject, expression) pair that a fold held out goes to another fold (where that subject is a
+    training subject), its j-th pair to the (j mod (F - 1))-th of the other folds counted on from
+    it, so with equal folds each fold scores as many as it held out, a few of every other fold's
+    subjects. Pooled over the folds the training rows are then the
+    held-out rows' own performances, each seen by a model that trained on it: the ratio compares
+    a model on what it trained on with a model on what it never saw, and not one set of subjects
+    and expressions with another."""
+    if any("expressions" not in d[HELD] for d in folds):
+        raise CrossValError("--plan-matched: expected folds scored since session 20 (their JSONs name the "
+                            "expressions scored)")
+    keys = [fold_key(d[HELD]["subjects"]) for d in folds]
+    plan: dict[str, list] = {k: [] for k in keys}
+    for f, d in enumerate(folds):
+        for j, (s, e) in enumerate(zip(d[HELD]["subjects"], d[HELD]["expressions"])):
+            g = (f + 1 + j % (len(folds) - 1)) % len(folds)
+            plan[keys[g]].append([str(s), str(e)])
+    return {"folds": plan, "from": [d["path"] for d in folds]}
+
+
+def load_matched(paths, folds: list[dict]) -> list[dict]:
+    """The training-row JSONs of a matched plan (``bench_generalisation.py --training-pairs plan.json
+    --splits training``), one per fold, scored with the folds' settings."""
+    out, keys = [], {fold_key(d[HELD]["subjects"]) for d in folds}
+    ref = {k: folds[0].get(k) for k in ("samples", "sampler", "anchor")}
+    for p in paths:
+        try:
+            d = json.loads(Path(p).read_text())
+        except (OSError, ValueError) as e:
+            raise CrossValError(f"--matched {p}: expected a bench_generalisation.py --json output ({e})") from None
+        t = d.get(TRAIN)
+        if not isinstance(t, dict) or not all(k in t for k in ("rows", "subjects", "expressions")) \
+                or d.get("training_subjects") != "matched" or "held_out" not in d:
+            raise CrossValError(f"--matched {p}: expected the training rows of a matched plan "
+                                "(bench_generalisation.py --training-pairs PLAN --splits training)")
+        if fold_key(d["held_out"]) not in keys:
+            raise CrossValError(f"--matched {p}: its model held out {fold_key(d['held_out'])}, which is no "
+                                "fold's held-out set")
+        got = {k: d.get(k) for k in ref}
+        if got != ref or ("seed" in d and any("seed" in f and f["seed"] != d["seed"] for f in folds)):
+            raise CrossValError(f"--matched {p}: scored with other settings ({got}) than the folds ({ref})")
+        d["path"] = str(p)
+        out.append(d)
+    return out
+
+
+def matched_gap(folds: list[dict], matched: list[dict]) -> dict:
+    """Held-out / training on the same performances: every pooled held-out animation against the
+    same subject's same expression scored as a training row by another fold's model (which trained
+    on it), the paired ratio of means with its interval over subjects (a cluster bootstrap)."""
+    rows, subjects = pool(folds, HELD)
+    pairs = [(s, e) for d in folds for s, e in zip(d[HELD]["subjects"], d[HELD]["expressions"])]
+    seen: dict = {}
+    for m in matched:
+        held = set(m["held_out"])
+        t = m[TRAIN]
+        for i, pair in enumerate(zip(t["subjects"], t["expressions"])):
+            if pair[0] in held:
+                raise CrossValError(f"--matched {m['path']}: {pair[0]} was held out by its model")
+            if pair in seen:
+                raise CrossValError(f"--matched: {pair[0]} performing {pair[1]} is scored twice "
+                                    f"({seen[pair][0]['path']}, {m['path']})")
+            seen[pair] = (m, i)
+    missing = [p for p in pairs if p not in seen]
+    if missing:
+        raise CrossValError(f"--matched: {len(missing)} held-out animations have no training row, e.g. "
+                            f"{missing[0][0]} performing {missing[0][1]} (score every fold of the plan)")
+    out = {"n": len(pairs), "n_subjects": len(set(subjects))}
+    for k in ("tm_t0", "tm_t1", "tm_mean", "own_mean", "mean", "mean_in"):
+        if k in rows and all(k in m[TRAIN]["rows"] for m in matched):
+            train = [seen[p][0][TRAIN]["rows"][k][seen[p][1]] for p in pairs]
+            out[k] = ratio_ci(rows[k], train, subjects)
+    return out
 
 
 def pool(folds: list[dict], split: str) -> tuple[dict, list[str]]:
@@ -222,12 +312,28 @@ def report(res: dict) -> str:
                f"(--training-subjects {'/'.join(res['training_subjects'])}; 'all' spreads them over every subject)")
     tm, t1, dv = s["tm_mean/mean@subjects"], s["tm_t1/mean@subjects"], s["div/gt_spread@subjects"]
     verdict = lambda ok, unsure: "met" if ok else ("not established" if unsure else "not met")  # noqa: E731
+    mg = res.get("matched_gap")
+    if mg:
+        out.append(f"\nheld-out / training on the same {mg['n']} performances ({mg['n_subjects']} subjects; each "
+                   "training row scored by a fold that trained on it), paired, interval over subjects:")
+        names = {"tm_t0": "Ours, τ = 0", "tm_t1": "Ours, τ = 1", "tm_mean": "Ours, mean of takes",
+                 "own_mean": "Ours (own signal), mean of takes", "mean": "mean interpolation, leave-one-out",
+                 "mean_in": "mean interpolation, in-sample"}
+        for k, label in names.items():
+            if k in mg:
+                out.append(f"  {label:36s} {_fmt(mg[k])}")
     out.append("\nissue #13's targets, against the intervals over subjects:")
     out.append(f"  sample mean <= 0.90 x mean interpolation: ×{tm[0]:.3f} [{tm[1]:.3f}, {tm[2]:.3f}] -> "
                f"{verdict(tm[2] <= 0.90, tm[1] <= 0.90)}")
     out.append(f"  τ = 1 <= 1.2 x mean interpolation: ×{t1[0]:.3f} [{t1[1]:.3f}, {t1[2]:.3f}] -> "
                f"{verdict(t1[2] <= 1.2, t1[1] <= 1.2)}")
-    out.append(f"  held-out / training <= 1.15 (τ = 0): {g['ours_t0']:.3f} -> {'met' if g['ours_t0'] <= 1.15 else 'not met'}")
+    out.append(f"  held-out / training <= 1.15 (τ = 0): {g['ours_t0']:.3f} -> {'met' if g['ours_t0'] <= 1.15 else 'not met'}"
+               + (" (other subjects and expressions in each split)" if "matched_gap" in res else ""))
+    mg = res.get("matched_gap")
+    if mg and "tm_t0" in mg:
+        r = mg["tm_t0"]
+        out.append(f"  … on the same performances (matched, τ = 0): ×{r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}] -> "
+                   f"{verdict(r[2] <= 1.15, r[1] <= 1.15)}")
     out.append(f"  diversity >= 0.5 x the spread: ×{dv[0]:.3f} [{dv[1]:.3f}, {dv[2]:.3f}] -> "
                f"{verdict(dv[1] >= 0.5, dv[2] >= 0.5)}")
     return "\n".join(out)
@@ -238,14 +344,29 @@ def main(argv=None) -> int:
     ap.add_argument("folds", nargs="+", help="bench_generalisation.py --json outputs, one per fold")
     ap.add_argument("--against", nargs="+", default=None, metavar="FOLD_JSON",
                     help="another configuration's fold JSONs on the same animations: paired ratios of every row")
+    ap.add_argument("--plan-matched", default=None, metavar="PLAN_JSON",
+                    help="write which fold scores which held-out animation as a training row (for "
+                         "bench_generalisation.py --training-pairs) and stop")
+    ap.add_argument("--matched", nargs="+", default=None, metavar="TRAINING_JSON",
+                    help="the training rows scored on that plan, one JSON per fold: the held-out / training "
+                         "gap on the same performances, with its interval over subjects")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     try:
         folds = load_folds(a.folds)
+        if a.plan_matched:
+            from animateme.utils import write_json_atomic
+
+            plan = matched_plan(folds)
+            write_json_atomic(a.plan_matched, plan)
+            print(f"{a.plan_matched}: " + "; ".join(f"{k}: {len(v)} training rows" for k, v in plan["folds"].items()))
+            return 0
         base = load_folds(a.against) if a.against else None
         res = crossval(folds)
         if base is not None:
             res["compare"] = compare(folds, base)
+        if a.matched:
+            res["matched_gap"] = matched_gap(folds, load_matched(a.matched, folds))
     except CrossValError as e:
         print(f"bench_crossval: {e}", file=sys.stderr)
         return 2

@@ -43,10 +43,15 @@ real performances would score, the reference for the diversity and temperature-1
     python benchmarks/bench_generalisation.py --data data/prepared.npz --ckpt runs/x/checkpoint.pt \\
         [--samples 4] [--sampler ddim --steps 25 | --sampler dpm++2m-sde --steps 10] [--max-items 36] \\
         [--no-anchor] [--training-subjects first|all] [--items balanced|stride] [--json out.json]
+
+``--training-pairs PLAN --splits training`` scores only the training rows a matched plan assigns to
+this fold (``bench_crossval.py --plan-matched``): other folds' held-out animations, seen here in
+training, for the held-out / training gap on the same performances.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 
@@ -122,6 +127,41 @@ def pick_training_items(ds: PreparedDataset, n_subjects: int, which: str = "firs
     return np.asarray([a for a in tr if int(ds.subject[a]) in subj], dtype=np.int64)
 
 
+def fold_key(subjects) -> str:
+    """A fold's name in a matched plan: its held-out subjects, sorted, comma-joined."""
+    return ",".join(sorted(set(map(str, subjects))))
+
+
+def held_out_subjects(ds: PreparedDataset) -> list[str]:
+    return sorted({str(ds.subjects[int(ds.subject[a])]) for a in ds.test_indices})
+
+
+def matched_training_items(ds: PreparedDataset, plan: dict, source: str = "plan") -> np.ndarray:
+    """The training animations that a matched plan (``bench_crossval.py --plan-matched``) assigns
+    to this fold: (subject, expression) pairs that another fold held out, each scored here, where
+    that subject is a training subject, so that pooled over the folds the training rows are the
+    held-out rows' own performances, seen in training (docs/NOTES.md, session 21). Raises
+    ValueError naming ``source`` when the plan has no entry for this fold's held-out subjects, or
+    names a pair that is not one of its training animations."""
+    key = fold_key(held_out_subjects(ds))
+    folds = plan.get("folds") if isinstance(plan, dict) else None
+    if not isinstance(folds, dict) or key not in folds:
+        known = "; ".join(sorted(folds)) if isinstance(folds, dict) else "none"
+        raise ValueError(f"{source}: expected an entry for the held-out subjects {key} (the plan has: {known})")
+    tr = np.asarray(ds.train_indices, dtype=np.int64)
+    where = {(str(ds.subjects[int(ds.subject[a])]), str(ds.classes[int(ds.label[a])])): int(a) for a in tr}
+    out = []
+    for pair in folds[key]:
+        if not (isinstance(pair, (list, tuple)) and len(pair) == 2):
+            raise ValueError(f"{source}: expected [subject, expression] pairs, found {pair!r}")
+        s, e = map(str, pair)
+        if (s, e) not in where:
+            raise ValueError(f"{source}: {s} performing {e} is not a training animation of this data "
+                             f"(its held-out subjects are {key})")
+        out.append(where[(s, e)])
+    return np.asarray(out, dtype=np.int64)
+
+
 def pick_items(ds: PreparedDataset, items, max_items: int | None, how: str = "balanced") -> np.ndarray:
     """The animations scored of ``items``: all of them without ``max_items``; else ``max_items``
     of them, "balanced" over expressions, then subjects (:func:`animateme.evaluate.run.balanced_items`),
@@ -172,13 +212,15 @@ def class_mean_rows(ds, a: int, means, medians) -> dict:
 
 
 def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, seed, scaling, sampler="ddim",
-                   anchor=True, vary=None) -> dict:
+                   anchor=True, vary=None, varied_only=False) -> dict:
     """Every row for ``items``; on a training animation the class mean leaves that animation out
-    (leave-one-out), so mean interpolation is not scored on its own input (``class_mean_rows``)."""
+    (leave-one-out), so mean interpolation is not scored on its own input (``class_mean_rows``).
+    ``varied_only``: the face-blind rows and the varied takes' (``vary``) only, for ``--extend``."""
     own = ds.expression_signal(scaling)
-    rows = {k: [] for k in ("mean", "mean_in", "shrunk", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div",
-                            "gt_spread", "apex_t0", "apex_t1", "median", "mean_rms", "median_rms",
-                            "tm_mean_rms", "tm_t0_rms")}
+    model_rows = () if varied_only else ("tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div", "apex_t0",
+                                         "apex_t1", "tm_mean_rms", "tm_t0_rms")
+    rows = {k: [] for k in ("mean", "mean_in", "shrunk", "gt_spread", "median", "mean_rms", "median_rms",
+                            *model_rows)}
     if vary is not None:
         rows.update({k: [] for k in ("ts_t1", "ts_mean", "ts_div")})
     tr = ds.train_indices
@@ -191,19 +233,8 @@ def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, 
         gt_apex = float(np.linalg.norm(gt[-1], axis=-1).mean())
         neu = ds.neutral[a]
         kw = dict(sampler=sampler, steps=steps, seed=seed + a, branch_step=None, anchor=anchor)
-        x = sample_deformations(model, neu, tm_signal[lab], samples=samples, **kw)
-        rows["tm_t1"].append(float(np.mean([spec_mm(s, gt) for s in x])))
-        rows["tm_mean"].append(spec_mm(x.mean(0), gt))
-        rows["tm_mean_rms"].append(rms_mm(x.mean(0), gt))
-        rows["div"].append(diversity(x))
-        x0 = sample_deformations(model, neu, tm_signal[lab], samples=1, temperature=0.0, **kw)
-        rows["tm_t0"].append(spec_mm(x0[0], gt))
-        rows["tm_t0_rms"].append(rms_mm(x0[0], gt))
-        rows["apex_t0"].append(float(np.linalg.norm(x0[0, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
-        rows["apex_t1"].append(float(np.linalg.norm(x[:, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
-        xo = sample_deformations(model, neu, own[a], samples=samples, **kw)
-        rows["own_t1"].append(float(np.mean([spec_mm(s, gt) for s in xo])))
-        rows["own_mean"].append(spec_mm(xo.mean(0), gt))
+        if not varied_only:
+            _model_rows(rows, model, neu, gt, gt_apex, tm_signal[lab], own[a], samples, kw)
         if vary is not None:
             # every take its own signal, as `generate --vary` draws it: the class's mean training
             # performance plus `vary` x a random training performance's deviation from it (1: that
@@ -217,6 +248,23 @@ def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, 
             rows["ts_mean"].append(spec_mm(xt.mean(0), gt))
             rows["ts_div"].append(diversity(xt))
     return rows
+
+
+def _model_rows(rows, model, neu, gt, gt_apex, tm_signal, own_signal, samples, kw) -> None:
+    """The training-mean-signal and own-signal rows of one animation, appended to ``rows``."""
+    x = sample_deformations(model, neu, tm_signal, samples=samples, **kw)
+    rows["tm_t1"].append(float(np.mean([spec_mm(s, gt) for s in x])))
+    rows["tm_mean"].append(spec_mm(x.mean(0), gt))
+    rows["tm_mean_rms"].append(rms_mm(x.mean(0), gt))
+    rows["div"].append(diversity(x))
+    x0 = sample_deformations(model, neu, tm_signal, samples=1, temperature=0.0, **kw)
+    rows["tm_t0"].append(spec_mm(x0[0], gt))
+    rows["tm_t0_rms"].append(rms_mm(x0[0], gt))
+    rows["apex_t0"].append(float(np.linalg.norm(x0[0, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
+    rows["apex_t1"].append(float(np.linalg.norm(x[:, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
+    xo = sample_deformations(model, neu, own_signal, samples=samples, **kw)
+    rows["own_t1"].append(float(np.mean([spec_mm(s, gt) for s in xo])))
+    rows["own_mean"].append(spec_mm(xo.mean(0), gt))
 
 
 RATIOS = {**{k: "mean" for k in ("shrunk", "median", "tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "ts_t1",
@@ -235,7 +283,8 @@ def summarise(rows: dict, groups=None) -> dict:
     for k, ref in ratios.items():
         out[f"{k}/mean"] = ratio_ci(rows[k], rows[ref])
     for k in ("tm_t1", "tm_mean", "tm_t0"):
-        out[f"{k}/shrunk"] = ratio_ci(rows[k], rows["shrunk"])
+        if k in rows:
+            out[f"{k}/shrunk"] = ratio_ci(rows[k], rows["shrunk"])
     for d in divs:
         out[f"{d}/gt_spread"] = ratio_ci(rows[d], rows["gt_spread"])
     if groups is not None and len(set(groups)) >= 2:
@@ -267,6 +316,32 @@ LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subje
           "ts_div": "diversity of the varied takes"}
 
 
+def _load_extended(ap, args) -> dict:
+    """The earlier run that ``--extend`` adds the varied takes to, checked against this run's
+    settings (one line and exit 2 on a mismatch, before any scoring)."""
+    if args.vary is None:
+        ap.error("--extend: expected --vary SPREAD too (the varied takes are what it adds)")
+    if args.training_pairs:
+        ap.error("--extend: expected no --training-pairs (it keeps the earlier run's animations)")
+    try:
+        old = json.loads(open(args.extend).read())
+    except (OSError, ValueError) as e:
+        ap.error(f"--extend {args.extend}: expected a bench_generalisation.py --json output ({e})")
+    splits = ("held-out subjects", "training subjects")
+    if not isinstance(old, dict) or not all(isinstance(old.get(k), dict) and "rows" in old[k] and "items" in old[k]
+                                            and "subjects" in old[k] for k in splits):
+        ap.error(f"--extend {args.extend}: expected a bench_generalisation.py --json output with both splits' "
+                 "rows, animations and subjects")
+    if old.get("vary") is not None:
+        ap.error(f"--extend {args.extend}: it has varied takes already (--vary {old['vary']})")
+    mine = {"samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T", "anchor": not args.no_anchor}
+    theirs = {k: old.get(k) for k in mine}
+    if mine != theirs or old.get("seed", args.seed) != args.seed:
+        ap.error(f"--extend {args.extend}: it was scored with {theirs} (seed {old.get('seed', '?')}), this run "
+                 f"with {mine} (seed {args.seed})")
+    return old
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
@@ -292,6 +367,16 @@ def main(argv=None) -> int:
                     help="how --max-items picks the animations of each split: spread over expressions, then "
                          "subjects (the default since session 20), or every k-th in index order (sessions <= 19; "
                          "on 3 subjects x 12 expressions every third is 4 expressions, the same for every subject)")
+    ap.add_argument("--training-pairs", default=None, metavar="PLAN_JSON",
+                    help="score as training rows exactly the (subject, expression) pairs that this plan "
+                         "(bench_crossval.py --plan-matched) assigns to this fold: the other folds' held-out "
+                         "animations, seen here in training (the matched held-out / training gap)")
+    ap.add_argument("--splits", choices=("both", "held-out", "training"), default="both",
+                    help="score both splits (the default), only the held-out rows (with --extend) or only the "
+                         "training rows (with --training-pairs, beside held-out rows already scored)")
+    ap.add_argument("--extend", default=None, metavar="JSON",
+                    help="keep every row of this earlier --json run (the same checkpoint, data and settings) and "
+                         "score only the varied takes of --vary beside them, on the same animations")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
@@ -300,9 +385,26 @@ def main(argv=None) -> int:
         args.vary = 1.0 if args.vary is None else args.vary
     if args.vary is not None and not 0.0 <= args.vary <= 1.0:
         ap.error(f"--vary: expected a spread in [0, 1], found {args.vary}")
+    if args.splits == "training" and not args.training_pairs:
+        ap.error("--splits training: expected --training-pairs PLAN_JSON too (the held-out rows come from "
+                 "the folds' own runs)")
+    if args.splits == "held-out" and not args.extend:
+        ap.error("--splits held-out: expected --extend JSON too (its training rows are kept)")
+    plan = None
+    if args.training_pairs:
+        try:
+            plan = json.loads(open(args.training_pairs).read())
+        except (OSError, ValueError) as e:
+            ap.error(f"--training-pairs {args.training_pairs}: expected a bench_crossval.py --plan-matched JSON ({e})")
+    old = _load_extended(ap, args) if args.extend else None
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     ds = PreparedDataset.load(args.data)
+    if plan is not None:
+        try:
+            matched = matched_training_items(ds, plan, f"--training-pairs {args.training_pairs}")
+        except ValueError as e:
+            ap.error(str(e))
     model = load_checkpoint(args.ckpt)
     scaling = getattr(model, "train_config", {}).get("scaling", "global") if isinstance(
         getattr(model, "train_config", None), dict) else "global"
@@ -312,13 +414,32 @@ def main(argv=None) -> int:
     print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
     n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
     splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj, args.training_subjects)}
+    if plan is not None:
+        splits["training subjects"] = matched
+    for name in list(splits):
+        if old is not None:                                   # the earlier run's animations, as they were
+            splits[name] = np.asarray(old[name]["items"], dtype=np.int64)
+        elif not (plan is not None and name == "training subjects"):   # a plan's pairs are scored as given
+            splits[name] = pick_items(ds, splits[name], args.max_items, args.items)
+    if args.splits != "both":
+        del splits["held-out subjects" if args.splits == "training" else "training subjects"]
     result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T",
-              "anchor": not args.no_anchor, "vary": args.vary, "training_subjects": args.training_subjects,
-              "items": args.items}
+              "anchor": not args.no_anchor, "vary": args.vary, "seed": args.seed,
+              "training_subjects": "matched" if plan is not None else args.training_subjects,
+              "items": args.items, "held_out": held_out_subjects(ds)}
+    if old is not None:
+        result = {**old, "vary": args.vary, "seed": args.seed, "held_out": held_out_subjects(ds), "extended_from": args.extend}
     for name, items in splits.items():
-        items = pick_items(ds, items, args.max_items, args.items)
+        if old is not None and (len(items) == 0 or items.max() >= len(ds.label) or [
+                str(ds.subjects[int(ds.subject[a])]) for a in items] != old[name]["subjects"]):
+            ap.error(f"--extend {args.extend}: its {name} animations are not this data's (expected the --data it scored)")
         rows = evaluate_items(model, ds, items, means, medians, tm, args.samples, args.steps, args.seed, scaling,
-                              args.sampler, anchor=not args.no_anchor, vary=args.vary)
+                              args.sampler, anchor=not args.no_anchor, vary=args.vary, varied_only=old is not None)
+        if old is not None:
+            if not np.allclose(rows["mean"], old[name]["rows"]["mean"], rtol=1e-5, atol=1e-6):
+                ap.error(f"--extend {args.extend}: its mean-interpolation rows differ from this data's (expected "
+                         "the --data it scored)")
+            rows = {**old[name]["rows"], **{k: v for k, v in rows.items() if k.startswith("ts_")}}
         subjects = [str(ds.subjects[int(ds.subject[a])]) for a in items]
         result[name] = {"summary": summarise(rows, subjects), "rows": rows, "items": [int(a) for a in items],
                         "subjects": subjects, "expressions": [str(ds.classes[int(ds.label[a])]) for a in items]}
@@ -343,6 +464,13 @@ def main(argv=None) -> int:
             r, r3 = s[f"{d}/gt_spread"], s.get(f"{d}/gt_spread@subjects")
             print(f"  {label:52s} {r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]"
                   + (f" (subjects [{r3[1]:.3f}, {r3[2]:.3f}])" if r3 else ""))
+    if "held-out subjects" not in result or "training subjects" not in result:
+        print(f"time {time.perf_counter() - t0:.0f} s")
+        if args.json:
+            from animateme.utils import write_json_atomic
+
+            write_json_atomic(args.json, result)
+        return 0
     h, t = result["held-out subjects"]["summary"], result["training subjects"]["summary"]
     gap = h["tm_t0"][0] / t["tm_t0"][0]
     gap_mean = h["mean"][0] / t["mean"][0]

@@ -224,3 +224,224 @@ def test_pick_items_balanced_or_the_old_stride():
     assert list(bg.pick_items(ds, order, None)) == list(order)
     with pytest.raises(ValueError, match="balanced.*stride"):
         bg.pick_items(ds, order, k, "every")
+
+
+def _named_folds(n_folds=4, subj_per=2, expressions=("smile", "brows", "open")):
+    """Fake fold JSONs holding out disjoint subjects, each subject performing every expression once;
+    mean interpolation scores a subject-and-expression-dependent number, τ = 0 0.9x of it."""
+    folds, scale = [], {}
+    for f in range(n_folds):
+        subj = [f"s{f}{i}" for i in range(subj_per)]
+        names = [s for s in subj for _ in expressions]
+        exprs = [e for _ in subj for e in expressions]
+        base = np.array([0.3 + 0.2 * f + 0.1 * i + 0.05 * j for i in range(subj_per) for j in range(len(expressions))])
+        scale.update({(s, e): v for s, e, v in zip(names, exprs, base)})
+        rows = {k: list(base) for k in KEYS}
+        rows["tm_t0"] = list(0.9 * base)
+        d = {"samples": 4, "sampler": "ddim-25, t_s = T", "anchor": True, "seed": 0, "items": "balanced",
+             "path": f"fold{f}.json"}
+        # the unmatched training rows: other subjects' easy animations
+        d["held-out subjects"] = {"rows": rows, "subjects": names, "expressions": exprs,
+                                  "summary": bg.summarise(rows, names)}
+        trows = {k: list(0.5 * base) for k in KEYS}
+        d["training subjects"] = {"rows": trows, "subjects": [f"T{s}" for s in names], "expressions": exprs,
+                                  "summary": bg.summarise(trows, names)}
+        folds.append(d)
+    return folds, scale
+
+
+def test_matched_plan_scores_every_held_out_animation_once_elsewhere():
+    """--plan-matched: every held-out (subject, expression) pair goes to exactly one other fold,
+    and with equal folds every fold scores as many as it held out, from every other fold."""
+    folds, _ = _named_folds(4, 2)
+    plan = cv.matched_plan(folds)["folds"]
+    keys = [bg.fold_key(d["held-out subjects"]["subjects"]) for d in folds]
+    assert list(plan) == keys and [len(plan[k]) for k in keys] == [6, 6, 6, 6]
+    held = [(s, e) for d in folds for s, e in zip(d["held-out subjects"]["subjects"],
+                                                 d["held-out subjects"]["expressions"])]
+    assigned = [tuple(p) for k in keys for p in plan[k]]
+    assert sorted(assigned) == sorted(held)                      # each exactly once
+    for f, k in enumerate(keys):
+        own = set(folds[f]["held-out subjects"]["subjects"])
+        assert not any(s in own for s, _ in plan[k])             # never scored by the fold that held it out
+        sources = {next(g for g, d in enumerate(folds) if s in d["held-out subjects"]["subjects"]) for s, _ in plan[k]}
+        assert sources == set(range(4)) - {f}                    # a few of every other fold's
+    old = [dict(d, **{"held-out subjects": {k: v for k, v in d["held-out subjects"].items() if k != "expressions"}})
+           for d in folds]
+    with pytest.raises(cv.CrossValError, match="name the expressions"):
+        cv.matched_plan(old)
+
+
+def _matched_jsons(folds, plan, tmp_path, factor=1.25, swap=False):
+    """Training-row JSONs on ``plan``: every pair's τ = 0 row is its held-out value / ``factor``,
+    mean interpolation the same as held out."""
+    held = {}
+    for d in folds:
+        h = d["held-out subjects"]
+        for i, (s, e) in enumerate(zip(h["subjects"], h["expressions"])):
+            held[(s, e)] = {k: h["rows"][k][i] for k in h["rows"]}
+    paths = []
+    for d in folds:
+        key = bg.fold_key(d["held-out subjects"]["subjects"])
+        pairs = [tuple(p) for p in plan[key]]
+        rows = {k: [held[p][k] for p in pairs] for k in KEYS}
+        rows["tm_t0"] = [held[p]["tm_t0"] / factor for p in pairs]
+        if swap:
+            rows["tm_t0"] = rows["tm_t0"][::-1]
+        out = {"samples": 4, "sampler": "ddim-25, t_s = T", "anchor": True, "seed": 0, "training_subjects": "matched",
+               "held_out": sorted(set(d["held-out subjects"]["subjects"])),
+               "training subjects": {"rows": rows, "subjects": [p[0] for p in pairs],
+                                     "expressions": [p[1] for p in pairs]}}
+        p = tmp_path / f"m_{key}.json"
+        p.write_text(json.dumps(out))
+        paths.append(str(p))
+    return paths
+
+
+def test_matched_gap_pairs_each_held_out_animation_with_itself_in_training(tmp_path, capsys):
+    """--matched: the held-out / training ratio on the same performances, paired, with its interval
+    over subjects; the unmatched ratio of the same folds compares other animations (here 2x easier
+    ones) and is far off; a pair scored by a model that held it out, or left unscored, is refused."""
+    folds, _ = _named_folds(4, 2)
+    fold_paths = []
+    for d in folds:
+        p = tmp_path / d["path"]
+        p.write_text(json.dumps({k: v for k, v in d.items() if k != "path"}))
+        fold_paths.append(str(p))
+    plan_path = tmp_path / "plan.json"
+    assert cv.main(fold_paths + ["--plan-matched", str(plan_path)]) == 0
+    assert "6 training rows" in capsys.readouterr().out
+    plan = json.loads(plan_path.read_text())["folds"]
+    m = _matched_jsons(folds, plan, tmp_path)
+    out = tmp_path / "pooled.json"
+    assert cv.main(fold_paths + ["--matched", *m, "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    g = res["matched_gap"]
+    assert g["n"] == 24 and g["n_subjects"] == 8
+    assert g["tm_t0"] == pytest.approx([1.25, 1.25, 1.25], abs=1e-9)       # paired: every resample the same
+    assert g["mean"] == pytest.approx([1.0, 1.0, 1.0], abs=1e-9)
+    assert res["gap"]["ours_t0"] == pytest.approx(0.9 / 0.5, abs=1e-9)        # the unmatched rows: other animations
+    assert "on the same performances (matched, τ = 0): ×1.250 [1.250, 1.250] -> not met" in text
+    # pairs mixed up within a fold: the ratio of means stays, the paired interval does not
+    swapped = _matched_jsons(folds, plan, tmp_path, swap=True)
+    assert cv.main(fold_paths + ["--matched", *swapped, "--json", str(out)]) == 0
+    capsys.readouterr()
+    lo, hi = json.loads(out.read_text())["matched_gap"]["tm_t0"][1:]
+    assert hi - lo > 0.05
+    fine = _matched_jsons(folds, plan, tmp_path, factor=1.0)
+    assert cv.main(fold_paths + ["--matched", *fine]) == 0
+    assert "(matched, τ = 0): ×1.000 [1.000, 1.000] -> met" in capsys.readouterr().out
+    assert cv.main(fold_paths + ["--matched", *m[:3]]) == 2                  # one fold's rows missing
+    err = capsys.readouterr().err
+    assert "have no training row" in err and err.count("\n") == 1
+    bad = json.loads(Path(m[0]).read_text())
+    bad["held_out"] = sorted(set(bad["training subjects"]["subjects"][:1]) | set(folds[0]["held-out subjects"]["subjects"]))
+    Path(m[0]).write_text(json.dumps(bad))
+    assert cv.main(fold_paths + ["--matched", *m]) == 2
+    assert "which is no fold's held-out set" in capsys.readouterr().err
+    bad["held_out"] = sorted(set(folds[1]["held-out subjects"]["subjects"]))   # its rows include fold 1's subjects
+    Path(m[0]).write_text(json.dumps(bad))
+    assert cv.main(fold_paths + ["--matched", *m]) == 2
+    assert "was held out by its model" in capsys.readouterr().err
+    other = json.loads(Path(m[1]).read_text())
+    other["samples"] = 2
+    Path(m[1]).write_text(json.dumps(other))
+    assert cv.main(fold_paths + ["--matched", m[1]]) == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+def test_matched_training_items_reads_the_plan_for_this_fold():
+    from _nn_fixtures import tiny_dataset
+
+    ds = tiny_dataset(n=12, subjects=4, classes=3, frames=6)             # S3 held out
+    assert bg.held_out_subjects(ds) == ["S3"]
+    plan = {"folds": {"S3": [["S1", "eyebrow"], ["S0", "bareteeth"]], "S0": [["S3", "cheeks_in"]]}}
+    got = bg.matched_training_items(ds, plan)
+    assert [(ds.subjects[int(ds.subject[a])], ds.classes[int(ds.label[a])]) for a in got] == \
+        [("S1", "eyebrow"), ("S0", "bareteeth")]
+    assert not ds.is_test[got].any()
+    with pytest.raises(ValueError, match="entry for the held-out subjects S3"):
+        bg.matched_training_items(ds, {"folds": {"S0": []}}, "plan.json")
+    with pytest.raises(ValueError, match="S3 performing cheeks_in is not a training animation"):
+        bg.matched_training_items(ds, {"folds": {"S3": [["S3", "cheeks_in"]]}})
+    with pytest.raises(ValueError, match=r"\[subject, expression\] pairs"):
+        bg.matched_training_items(ds, {"folds": {"S3": ["S1"]}})
+
+
+@pytest.fixture(scope="module")
+def tiny_fold(tmp_path_factory):
+    """A 4-subject tiny dataset (S3 held out) saved as a file, and a 10-step model trained on it."""
+    from _nn_fixtures import tiny_dataset
+    from animateme.diffusion.schedule import ScheduleConfig
+    from animateme.nn import DenoiserConfig
+    from animateme.train import TrainConfig, train
+
+    tmp = tmp_path_factory.mktemp("fold")
+    ds = tiny_dataset(n=12, subjects=4, classes=3, frames=6)
+    data = tmp / "d.npz"
+    ds.save(data)
+    cfg = TrainConfig(steps=10, batch_size=8, log_every=5, checkpoint_every=0, warmup_steps=2, seed=0, threads=1,
+                      model=DenoiserConfig(channels=(8, 8, 8), time_dim=16, index_embedding_dim=4),
+                      schedule=ScheduleConfig(num_steps=20))
+    return data, train(ds, tmp / "run", cfg)
+
+
+def test_generalisation_scores_a_plan_s_training_rows_only(tmp_path, tiny_fold):
+    """bench_generalisation.py --training-pairs PLAN --splits training: exactly the plan's pairs as
+    training rows, no held-out rows, the fold named in the JSON; a plan without this fold, or
+    --splits training without a plan, is refused before any scoring."""
+    data, ckpt = tiny_fold
+    plan = tmp_path / "plan.json"
+    plan.write_text(json.dumps({"folds": {"S3": [["S2", "eyebrow"], ["S0", "bareteeth"]]}}))
+    out = tmp_path / "m.json"
+    assert bg.main(["--data", str(data), "--ckpt", str(ckpt), "--samples", "2", "--steps", "3",
+                    "--training-pairs", str(plan), "--splits", "training", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert "held-out subjects" not in res and res["training_subjects"] == "matched" and res["held_out"] == ["S3"]
+    t = res["training subjects"]
+    assert list(zip(t["subjects"], t["expressions"])) == [("S2", "eyebrow"), ("S0", "bareteeth")]
+    assert len(t["rows"]["tm_t0"]) == 2 and all(v > 0 for v in t["rows"]["tm_t0"])
+    plan.write_text(json.dumps({"folds": {"S1": []}}))
+    with pytest.raises(SystemExit) as e:
+        bg.main(["--data", str(data), "--ckpt", str(ckpt), "--training-pairs", str(plan), "--splits", "training"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit):
+        bg.main(["--data", str(data), "--ckpt", str(ckpt), "--splits", "training"])
+
+
+def test_extend_adds_only_the_varied_takes_to_an_earlier_run(tmp_path, tiny_fold, capsys):
+    """--extend JSON --vary V: the earlier run's rows kept bit for bit, the varied takes' rows the
+    same as a run that scores everything with --vary V; --splits held-out keeps its training rows
+    as they were; other settings, no --vary, or another data file are refused in one line."""
+    data, ckpt = tiny_fold
+    base = ["--data", str(data), "--ckpt", str(ckpt), "--samples", "2", "--steps", "3", "--max-items", "2",
+            "--training-subjects", "all"]
+    j0, j1, j2 = tmp_path / "plain.json", tmp_path / "full.json", tmp_path / "ext.json"
+    assert bg.main(base + ["--json", str(j0)]) == 0
+    assert bg.main(base + ["--vary", "0.5", "--json", str(j1)]) == 0
+    assert bg.main(base + ["--vary", "0.5", "--extend", str(j0), "--splits", "held-out", "--json", str(j2)]) == 0
+    capsys.readouterr()
+    plain, full, ext = (json.loads(p.read_text()) for p in (j0, j1, j2))
+    h = "held-out subjects"
+    assert ext["vary"] == 0.5 and ext["extended_from"] == str(j0) and ext[h]["items"] == plain[h]["items"]
+    for k, v in plain[h]["rows"].items():
+        assert ext[h]["rows"][k] == v                                   # kept as they were
+    for k in ("ts_t1", "ts_mean", "ts_div"):
+        assert ext[h]["rows"][k] == pytest.approx(full[h]["rows"][k], rel=1e-6) and min(ext[h]["rows"][k]) > 0
+    assert ext["training subjects"] == plain["training subjects"]      # not re-scored
+    assert "ts_div/gt_spread" in ext[h]["summary"]
+    for extra, msg in ((["--extend", str(j0)], "expected --vary SPREAD too"),
+                       (["--vary", "0.5", "--extend", str(j1)], "has varied takes already"),
+                       (["--vary", "0.5", "--extend", str(j0), "--samples", "3"], "it was scored with"),
+                       (["--splits", "held-out"], "expected --extend JSON too")):
+        with pytest.raises(SystemExit) as e:
+            bg.main(base + extra)
+        assert e.value.code == 2 and msg in capsys.readouterr().err
+    other = json.loads(j0.read_text())
+    other[h]["rows"]["mean"] = [2 * v for v in other[h]["rows"]["mean"]]
+    j3 = tmp_path / "other.json"
+    j3.write_text(json.dumps(other))
+    with pytest.raises(SystemExit):
+        bg.main(base + ["--vary", "0.5", "--extend", str(j3)])
+    assert "mean-interpolation rows differ" in capsys.readouterr().err
