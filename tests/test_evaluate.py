@@ -434,6 +434,7 @@ def test_training_mean_signal_intervals_and_paired_ratios(data, clf, tmp_path):
     assert not set(g["subjects"]) & set(out["dataset"]["test_subjects"])
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "Training subjects vs held-out subjects" in text and "Noise floor of this data" in text
+    assert "bench_crossval.py --matched` measures it on the same performances" in text
 
 
 def test_evaluate_takes_one_settings_object_or_its_keywords(data, clf, tmp_path):

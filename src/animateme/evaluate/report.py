@@ -153,7 +153,10 @@ def render_intervals(results: dict) -> list[str]:
         lines += ["", "### Training subjects vs held-out subjects", "",
                   f"The same rows on {gap['animations']} animations of {len(gap['subjects'])} *training* subjects "
                   f"({', '.join(gap['subjects'])}); a model that generalises keeps the ratio near the mean "
-                  "interpolation's.", "", "| Method | Training subjects (mm) | Held-out (mm) | Held-out / training |",
+                  "interpolation's. These are other subjects' animations than the held-out ones, so with a few "
+                  "subjects a side the ratio also shows which were drawn; across cross-validation folds "
+                  "`benchmarks/bench_crossval.py --matched` measures it on the same performances, each scored "
+                  "by a model that trained on it and by one that did not.", "", "| Method | Training subjects (mm) | Held-out (mm) | Held-out / training |",
                   "|---|---:|---:|---:|"]
         for key, g in gap["rows"].items():
             lines.append(f"| {g['name']} | {fmt_num(g['train_mm'])} {_ci(g.get('train_ci95'))} | {fmt_num(g['heldout_mm'])} | "
