@@ -328,8 +328,7 @@ def report(res: dict) -> str:
     out.append(f"  τ = 1 <= 1.2 x mean interpolation: ×{t1[0]:.3f} [{t1[1]:.3f}, {t1[2]:.3f}] -> "
                f"{verdict(t1[2] <= 1.2, t1[1] <= 1.2)}")
     out.append(f"  held-out / training <= 1.15 (τ = 0): {g['ours_t0']:.3f} -> {'met' if g['ours_t0'] <= 1.15 else 'not met'}"
-               + (" (other subjects and expressions in each split)" if "matched_gap" in res else ""))
-    mg = res.get("matched_gap")
+               + (" (other subjects and expressions in each split)" if mg else ""))
     if mg and "tm_t0" in mg:
         r = mg["tm_t0"]
         out.append(f"  … on the same performances (matched, τ = 0): ×{r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}] -> "

@@ -316,6 +316,11 @@ LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subje
           "ts_div": "diversity of the varied takes"}
 
 
+def _sampler_name(args) -> str:
+    """How a run's JSON names its sampler (compared by ``--extend`` and ``bench_crossval.py``)."""
+    return f"{args.sampler}-{args.steps}, t_s = T"
+
+
 def _load_extended(ap, args) -> dict:
     """The earlier run that ``--extend`` adds the varied takes to, checked against this run's
     settings (one line and exit 2 on a mismatch, before any scoring)."""
@@ -334,7 +339,7 @@ def _load_extended(ap, args) -> dict:
                  "rows, animations and subjects")
     if old.get("vary") is not None:
         ap.error(f"--extend {args.extend}: it has varied takes already (--vary {old['vary']})")
-    mine = {"samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T", "anchor": not args.no_anchor}
+    mine = {"samples": args.samples, "sampler": _sampler_name(args), "anchor": not args.no_anchor}
     theirs = {k: old.get(k) for k in mine}
     if mine != theirs or old.get("seed", args.seed) != args.seed:
         ap.error(f"--extend {args.extend}: it was scored with {theirs} (seed {old.get('seed', '?')}), this run "
@@ -412,8 +417,8 @@ def main(argv=None) -> int:
     tm = training_mean_signals(ds, scaling)
     ALPHA[0] = fit_shrinkage(ds)
     print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
-    n_test_subj = len({int(ds.subject[a]) for a in ds.test_indices})
-    splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, n_test_subj, args.training_subjects)}
+    held_out = held_out_subjects(ds)
+    splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, len(held_out), args.training_subjects)}
     if plan is not None:
         splits["training subjects"] = matched
     for name in list(splits):
@@ -423,15 +428,15 @@ def main(argv=None) -> int:
             splits[name] = pick_items(ds, splits[name], args.max_items, args.items)
     if args.splits != "both":
         del splits["held-out subjects" if args.splits == "training" else "training subjects"]
-    result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": f"{args.sampler}-{args.steps}, t_s = T",
+    result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": _sampler_name(args),
               "anchor": not args.no_anchor, "vary": args.vary, "seed": args.seed,
               "training_subjects": "matched" if plan is not None else args.training_subjects,
-              "items": args.items, "held_out": held_out_subjects(ds)}
+              "items": args.items, "held_out": held_out}
     if old is not None:
-        result = {**old, "vary": args.vary, "seed": args.seed, "held_out": held_out_subjects(ds), "extended_from": args.extend}
+        result = {**old, "vary": args.vary, "seed": args.seed, "held_out": held_out, "extended_from": args.extend}
     for name, items in splits.items():
-        if old is not None and (len(items) == 0 or items.max() >= len(ds.label) or [
-                str(ds.subjects[int(ds.subject[a])]) for a in items] != old[name]["subjects"]):
+        subjects = [str(ds.subjects[int(ds.subject[a])]) for a in items if 0 <= a < len(ds.label)]
+        if old is not None and (len(items) == 0 or subjects != old[name]["subjects"]):
             ap.error(f"--extend {args.extend}: its {name} animations are not this data's (expected the --data it scored)")
         rows = evaluate_items(model, ds, items, means, medians, tm, args.samples, args.steps, args.seed, scaling,
                               args.sampler, anchor=not args.no_anchor, vary=args.vary, varied_only=old is not None)
@@ -440,7 +445,6 @@ def main(argv=None) -> int:
                 ap.error(f"--extend {args.extend}: its mean-interpolation rows differ from this data's (expected "
                          "the --data it scored)")
             rows = {**old[name]["rows"], **{k: v for k, v in rows.items() if k.startswith("ts_")}}
-        subjects = [str(ds.subjects[int(ds.subject[a])]) for a in items]
         result[name] = {"summary": summarise(rows, subjects), "rows": rows, "items": [int(a) for a in items],
                         "subjects": subjects, "expressions": [str(ds.classes[int(ds.label[a])]) for a in items]}
         s = result[name]["summary"]
@@ -464,13 +468,18 @@ def main(argv=None) -> int:
             r, r3 = s[f"{d}/gt_spread"], s.get(f"{d}/gt_spread@subjects")
             print(f"  {label:52s} {r[0]:.3f} [{r[1]:.3f}, {r[2]:.3f}]"
                   + (f" (subjects [{r3[1]:.3f}, {r3[2]:.3f}])" if r3 else ""))
-    if "held-out subjects" not in result or "training subjects" not in result:
-        print(f"time {time.perf_counter() - t0:.0f} s")
-        if args.json:
-            from animateme.utils import write_json_atomic
+    if "held-out subjects" in result and "training subjects" in result:
+        _print_gap(result)
+    print(f"time {time.perf_counter() - t0:.0f} s")
+    if args.json:
+        from animateme.utils import write_json_atomic
 
-            write_json_atomic(args.json, result)
-        return 0
+        write_json_atomic(args.json, result)
+    return 0
+
+
+def _print_gap(result: dict) -> None:
+    """The held-out / training-subject ratios of a run that scored both splits, into ``result["gap"]``."""
     h, t = result["held-out subjects"]["summary"], result["training subjects"]["summary"]
     gap = h["tm_t0"][0] / t["tm_t0"][0]
     gap_mean = h["mean"][0] / t["mean"][0]
@@ -479,12 +488,6 @@ def main(argv=None) -> int:
     print(f"\nheld-out / training-subject specificity: Ours (training-mean, τ = 0) {gap:.3f}; mean interpolation "
           f"{gap_mean:.3f} (leave-one-out on training subjects), {gap_in:.3f} (in-sample, as a face-blind model "
           "fits its training set)")
-    print(f"time {time.perf_counter() - t0:.0f} s")
-    if args.json:
-        from animateme.utils import write_json_atomic
-
-        write_json_atomic(args.json, result)
-    return 0
 
 
 if __name__ == "__main__":
