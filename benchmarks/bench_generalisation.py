@@ -212,10 +212,12 @@ def class_mean_rows(ds, a: int, means, medians) -> dict:
 
 
 def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, seed, scaling, sampler="ddim",
-                   anchor=True, vary=None, varied_only=False) -> dict:
+                   anchor=True, vary=None, varied_only=False, temperature=1.0) -> dict:
     """Every row for ``items``; on a training animation the class mean leaves that animation out
     (leave-one-out), so mean interpolation is not scored on its own input (``class_mean_rows``).
-    ``varied_only``: the face-blind rows and the varied takes' (``vary``) only, for ``--extend``."""
+    ``varied_only``: the face-blind rows and the varied takes' (``vary``) only, for ``--extend``.
+    ``temperature``: every take's (the "τ = 1" rows', the own-signal and varied takes'); the
+    τ = 0 row stays at 0."""
     own = ds.expression_signal(scaling)
     model_rows = () if varied_only else ("tm_t1", "tm_mean", "tm_t0", "own_t1", "own_mean", "div", "apex_t0",
                                          "apex_t1", "tm_mean_rms", "tm_t0_rms")
@@ -234,7 +236,7 @@ def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, 
         neu = ds.neutral[a]
         kw = dict(sampler=sampler, steps=steps, seed=seed + a, branch_step=None, anchor=anchor)
         if not varied_only:
-            _model_rows(rows, model, neu, gt, gt_apex, tm_signal[lab], own[a], samples, kw)
+            _model_rows(rows, model, neu, gt, gt_apex, tm_signal[lab], own[a], samples, kw, temperature)
         if vary is not None:
             # every take its own signal, as `generate --vary` draws it: the class's mean training
             # performance plus `vary` x a random training performance's deviation from it (1: that
@@ -243,16 +245,17 @@ def evaluate_items(model, ds, items, means, medians, tm_signal, samples, steps, 
             bank = TrainingSignals.from_dataset(ds, tr[tr != a], scaling)
             weights = np.eye(ds.num_classes, dtype=np.float32)[lab]
             sig = bank.take_signals(weights, samples, seed + 7919 * a, vary)
-            xt = sample_deformations(model, neu, sig, samples=samples, **kw)
+            xt = sample_deformations(model, neu, sig, samples=samples, temperature=temperature, **kw)
             rows["ts_t1"].append(float(np.mean([spec_mm(s, gt) for s in xt])))
             rows["ts_mean"].append(spec_mm(xt.mean(0), gt))
             rows["ts_div"].append(diversity(xt))
     return rows
 
 
-def _model_rows(rows, model, neu, gt, gt_apex, tm_signal, own_signal, samples, kw) -> None:
-    """The training-mean-signal and own-signal rows of one animation, appended to ``rows``."""
-    x = sample_deformations(model, neu, tm_signal, samples=samples, **kw)
+def _model_rows(rows, model, neu, gt, gt_apex, tm_signal, own_signal, samples, kw, temperature=1.0) -> None:
+    """The training-mean-signal and own-signal rows of one animation, appended to ``rows`` (the
+    takes at ``temperature``, the τ = 0 take at 0)."""
+    x = sample_deformations(model, neu, tm_signal, samples=samples, temperature=temperature, **kw)
     rows["tm_t1"].append(float(np.mean([spec_mm(s, gt) for s in x])))
     rows["tm_mean"].append(spec_mm(x.mean(0), gt))
     rows["tm_mean_rms"].append(rms_mm(x.mean(0), gt))
@@ -262,7 +265,7 @@ def _model_rows(rows, model, neu, gt, gt_apex, tm_signal, own_signal, samples, k
     rows["tm_t0_rms"].append(rms_mm(x0[0], gt))
     rows["apex_t0"].append(float(np.linalg.norm(x0[0, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
     rows["apex_t1"].append(float(np.linalg.norm(x[:, -1], axis=-1).mean()) / max(gt_apex, 1e-12))
-    xo = sample_deformations(model, neu, own_signal, samples=samples, **kw)
+    xo = sample_deformations(model, neu, own_signal, samples=samples, temperature=temperature, **kw)
     rows["own_t1"].append(float(np.mean([spec_mm(s, gt) for s in xo])))
     rows["own_mean"].append(spec_mm(xo.mean(0), gt))
 
@@ -317,8 +320,10 @@ LABELS = {"mean": "per-class mean interpolation (leave-one-out on training subje
 
 
 def _sampler_name(args) -> str:
-    """How a run's JSON names its sampler (compared by ``--extend`` and ``bench_crossval.py``)."""
-    return f"{args.sampler}-{args.steps}, t_s = T"
+    """How a run's JSON names its sampler (compared by ``--extend`` and ``bench_crossval.py``; a
+    temperature other than 1 is part of it)."""
+    temp = "" if args.temperature == 1.0 else f", temperature {args.temperature:g}"
+    return f"{args.sampler}-{args.steps}, t_s = T{temp}"
 
 
 def _load_extended(ap, args) -> dict:
@@ -382,12 +387,17 @@ def main(argv=None) -> int:
     ap.add_argument("--extend", default=None, metavar="JSON",
                     help="keep every row of this earlier --json run (the same checkpoint, data and settings) and "
                          "score only the varied takes of --vary beside them, on the same animations")
+    ap.add_argument("--temperature", type=float, default=1.0,
+                    help="the takes' sampling temperature (`generate --temperature`; the τ = 1 rows, the "
+                         "own-signal and varied takes; the τ = 0 row stays at 0), in (0, 2]; default 1")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.sampled_signal:
         args.vary = 1.0 if args.vary is None else args.vary
+    if not 0.0 < args.temperature <= 2.0:
+        ap.error(f"--temperature: expected a value in (0, 2], found {args.temperature}")
     if args.vary is not None and not 0.0 <= args.vary <= 1.0:
         ap.error(f"--vary: expected a spread in [0, 1], found {args.vary}")
     if args.splits == "training" and not args.training_pairs:
@@ -417,6 +427,8 @@ def main(argv=None) -> int:
     tm = training_mean_signals(ds, scaling)
     ALPHA[0] = fit_shrinkage(ds)
     print(f"shrinkage of the class mean fitted on the training subjects (leave-one-out): alpha = {ALPHA[0]:.2f}")
+    if args.temperature != 1.0:
+        print(f"every take at temperature {args.temperature:g} (the rows named τ = 1 below; τ = 0 stays 0)")
     held_out = held_out_subjects(ds)
     splits = {"held-out subjects": np.asarray(ds.test_indices), "training subjects": pick_training_items(ds, len(held_out), args.training_subjects)}
     if plan is not None:
@@ -429,7 +441,7 @@ def main(argv=None) -> int:
     if args.splits != "both":
         del splits["held-out subjects" if args.splits == "training" else "training subjects"]
     result = {"data": args.data, "ckpt": args.ckpt, "samples": args.samples, "sampler": _sampler_name(args),
-              "anchor": not args.no_anchor, "vary": args.vary, "seed": args.seed,
+              "anchor": not args.no_anchor, "vary": args.vary, "seed": args.seed, "temperature": args.temperature,
               "training_subjects": "matched" if plan is not None else args.training_subjects,
               "items": args.items, "held_out": held_out}
     if old is not None:
@@ -439,7 +451,8 @@ def main(argv=None) -> int:
         if old is not None and (len(items) == 0 or subjects != old[name]["subjects"]):
             ap.error(f"--extend {args.extend}: its {name} animations are not this data's (expected the --data it scored)")
         rows = evaluate_items(model, ds, items, means, medians, tm, args.samples, args.steps, args.seed, scaling,
-                              args.sampler, anchor=not args.no_anchor, vary=args.vary, varied_only=old is not None)
+                              args.sampler, anchor=not args.no_anchor, vary=args.vary, varied_only=old is not None,
+                              temperature=args.temperature)
         if old is not None:
             if not np.allclose(rows["mean"], old[name]["rows"]["mean"], rtol=1e-5, atol=1e-6):
                 ap.error(f"--extend {args.extend}: its mean-interpolation rows differ from this data's (expected "

@@ -445,3 +445,45 @@ def test_extend_adds_only_the_varied_takes_to_an_earlier_run(tmp_path, tiny_fold
     with pytest.raises(SystemExit):
         bg.main(base + ["--vary", "0.5", "--extend", str(j3)])
     assert "mean-interpolation rows differ" in capsys.readouterr().err
+
+
+def test_temperature_scales_the_takes_not_the_mode_and_names_the_run(tmp_path, tiny_fold, capsys):
+    """--temperature T: every take sampled at T (the τ = 1, own-signal and varied rows differ from
+    a run at 1 and equal a hand-made draw at T), the τ = 0 row and the face-blind rows unchanged;
+    the JSON names the temperature in its sampler, so --extend and bench_crossval keep runs at
+    different temperatures apart; a temperature outside (0, 2] is refused in one line."""
+    from animateme.checkpoint import load_checkpoint
+    from animateme.data.prepare import PreparedDataset
+    from animateme.generation import sample_deformations
+
+    data, ckpt = tiny_fold
+    base = ["--data", str(data), "--ckpt", str(ckpt), "--samples", "2", "--steps", "3", "--max-items", "2",
+            "--vary", "0.5"]
+    j1, j2 = tmp_path / "t1.json", tmp_path / "t2.json"
+    assert bg.main(base + ["--json", str(j1)]) == 0
+    assert bg.main(base + ["--temperature", "1.8", "--json", str(j2)]) == 0
+    capsys.readouterr()
+    r1, r2 = (json.loads(p.read_text()) for p in (j1, j2))
+    assert r1["sampler"] == "ddim-3, t_s = T" and r2["sampler"] == "ddim-3, t_s = T, temperature 1.8"
+    assert r1["temperature"] == 1.0 and r2["temperature"] == 1.8
+    h = "held-out subjects"
+    a, b = r1[h]["rows"], r2[h]["rows"]
+    for k in ("mean", "median", "shrunk", "gt_spread", "tm_t0", "apex_t0"):
+        assert a[k] == b[k]
+    for k in ("tm_t1", "div", "own_t1", "ts_t1", "ts_div"):
+        assert all(x != y for x, y in zip(a[k], b[k])), k
+    assert np.mean(b["div"]) > 1.3 * np.mean(a["div"])                  # the noise is scaled by 1.8
+    ds, model = PreparedDataset.load(data), load_checkpoint(ckpt)
+    item = r2[h]["items"][0]
+    tm = bg.training_mean_signals(ds, "global")[int(ds.label[item])]
+    x = sample_deformations(model, ds.neutral[item], tm, samples=2, sampler="ddim", steps=3, seed=item,
+                            branch_step=None, anchor=True, temperature=1.8)
+    assert b["tm_t1"][0] == pytest.approx(float(np.mean([bg.spec_mm(s, ds.deformations[item]) for s in x])), rel=1e-6)
+    with pytest.raises(SystemExit) as e:
+        bg.main(base + ["--temperature", "0"])
+    assert e.value.code == 2 and "--temperature" in capsys.readouterr().err
+    plain = base[:-2] + ["--training-subjects", "all"]
+    assert bg.main(plain + ["--json", str(tmp_path / "p.json")]) == 0
+    with pytest.raises(SystemExit) as e:                                 # another temperature: another sampler
+        bg.main(plain + ["--vary", "0.5", "--temperature", "1.8", "--extend", str(tmp_path / "p.json")])
+    assert e.value.code == 2 and "temperature 1.8" in capsys.readouterr().err

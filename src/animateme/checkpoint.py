@@ -65,6 +65,16 @@ class Normalisation:
     "per_vertex" (per-vertex-coordinate mean and std over training frames, std floored at
     10% of the global RMS). d_mean, d_std: float32 [N,3]. neutral_mean float32 [N,3] (mean centred
     training neutral), neutral_std: float scalar.
+
+    basis: the **signal prior** (``train --signal-prior``; None = none, every model before
+    session 22), float32 [M,N,3] metres: the least-squares linear map from a frame's expression
+    signal e [M] to its deformation over the training frames, d ~ e . basis (per class the
+    training animations' average motion per unit of signal: what per-class mean interpolation
+    predicts). The network then works on the residual ``x = (d - e . basis - d_mean) / d_std``,
+    with d_mean / d_std fitted on the residuals (for "global", unit-variance residuals), so the
+    diffusion models only how a performance departs from its class's average, at unit scale (as
+    PriorGrad, Lee et al. 2022, diffuses around a condition-dependent mean). Normalising and
+    denormalising then need each frame's signal.
     """
 
     kind: str
@@ -72,19 +82,45 @@ class Normalisation:
     d_std: torch.Tensor
     neutral_mean: torch.Tensor
     neutral_std: float
+    basis: torch.Tensor | None = None
+
+    @staticmethod
+    def fit_basis(deformations: np.ndarray, signal: np.ndarray, idx) -> np.ndarray:
+        """The signal prior's basis float64 [M,N,3]: least squares d ~ e . basis over every frame
+        of the animations ``idx`` (deformations [A,K,N,3], signal [A,K,M]); a class no training
+        frame carries gets a zero row (the pseudo-inverse)."""
+        m = signal.shape[-1]
+        n_vert = deformations.shape[-2]
+        ete = np.zeros((m, m))
+        etd = np.zeros((m, n_vert * 3))
+        for a in idx:
+            e = np.asarray(signal[a], dtype=np.float64)
+            ete += e.T @ e
+            etd += e.T @ np.asarray(deformations[a], dtype=np.float64).reshape(e.shape[0], -1)
+        return (np.linalg.pinv(ete, hermitian=True) @ etd).reshape(m, n_vert, 3)
 
     @classmethod
     def fit(cls, deformations: np.ndarray, neutral: np.ndarray, kind: str = "global",
-            indices=None) -> "Normalisation":
+            indices=None, signal: np.ndarray | None = None) -> "Normalisation":
         """Fit on deformations float32 [A,K,N,3] and neutral [A,N,3] of the animations ``indices``
-        (default all; pass the *training* animations)."""
+        (default all; pass the *training* animations). ``signal`` [A,K,M]: fit the signal prior
+        (:attr:`basis`) too, and the scale on the residuals."""
         deformations = np.asarray(deformations)
         idx = np.arange(deformations.shape[0]) if indices is None else np.asarray(indices, dtype=np.int64)
         n_vert = deformations.shape[-2]
+        basis = None
+        if signal is not None:
+            signal = np.asarray(signal)
+            if signal.shape[:2] != deformations.shape[:2]:
+                raise ValueError(f"signal: expected [A, K, M] with A, K = {deformations.shape[:2]}, "
+                                 f"found {signal.shape}")
+            basis = cls.fit_basis(deformations, signal, idx)
         s1 = np.zeros((n_vert, 3))
         s2 = np.zeros((n_vert, 3))
         for a in idx:  # float64 accumulation, one animation at a time (no full copy)
             c = deformations[a].astype(np.float64)
+            if basis is not None:
+                c = c - np.einsum("km,mnc->knc", np.asarray(signal[a], dtype=np.float64), basis)
             s1 += c.sum(0)
             s2 += (c ** 2).sum(0)
         cnt = max(len(idx) * deformations.shape[1], 1)
@@ -106,19 +142,31 @@ class Normalisation:
         nstd = float(np.sqrt(np.mean((nc - nmean) ** 2)))
         nstd = max(nstd, 1e-4)
         f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
-        return cls(kind, f(mean), f(std), f(nmean), nstd)
+        return cls(kind, f(mean), f(std), f(nmean), nstd, None if basis is None else f(basis))
 
     def to(self, device) -> "Normalisation":
         return Normalisation(self.kind, self.d_mean.to(device), self.d_std.to(device),
-                             self.neutral_mean.to(device), self.neutral_std)
+                             self.neutral_mean.to(device), self.neutral_std,
+                             None if self.basis is None else self.basis.to(device))
 
-    def normalise(self, d: torch.Tensor) -> torch.Tensor:
-        """d [..., N, 3] metres -> network units."""
-        return (d - self.d_mean.to(d)) / self.d_std.to(d)
+    def prior(self, signal: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor | float:
+        """The signal prior's deformation e . basis [..., N, 3] (metres) for signals [..., M] (0
+        without a basis). A model with one needs every frame's signal."""
+        if self.basis is None:
+            return 0.0
+        if signal is None:
+            raise ValueError("normalisation: this model has a signal prior; pass each frame's signal")
+        b = self.basis.to(like)
+        s = torch.as_tensor(signal).to(like)[..., : b.shape[0]]
+        return torch.einsum("...m,mnc->...nc", s, b)
 
-    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
-        """x [..., N, 3] network units -> metres."""
-        return x * self.d_std.to(x) + self.d_mean.to(x)
+    def normalise(self, d: torch.Tensor, signal: torch.Tensor | None = None) -> torch.Tensor:
+        """d [..., N, 3] metres (and with a signal prior its frames' signals [..., M]) -> network units."""
+        return (d - self.prior(signal, d) - self.d_mean.to(d)) / self.d_std.to(d)
+
+    def denormalise(self, x: torch.Tensor, signal: torch.Tensor | None = None) -> torch.Tensor:
+        """x [..., N, 3] network units (and with a signal prior its frames' signals [..., M]) -> metres."""
+        return x * self.d_std.to(x) + self.d_mean.to(x) + self.prior(signal, x)
 
     def normalise_neutral(self, neutral: torch.Tensor) -> torch.Tensor:
         """neutral [..., N, 3] metres -> centred, mean-subtracted, scaled network input."""
@@ -126,14 +174,19 @@ class Normalisation:
         return (c - self.neutral_mean.to(neutral)) / self.neutral_std
 
     def to_tensors(self, prefix: str = "norm/") -> dict[str, Any]:
-        return {f"{prefix}kind": self.kind, f"{prefix}d_mean": self.d_mean.cpu(),
-                f"{prefix}d_std": self.d_std.cpu(), f"{prefix}neutral_mean": self.neutral_mean.cpu(),
-                f"{prefix}neutral_std": torch.tensor(float(self.neutral_std), dtype=torch.float64)}
+        out = {f"{prefix}kind": self.kind, f"{prefix}d_mean": self.d_mean.cpu(),
+               f"{prefix}d_std": self.d_std.cpu(), f"{prefix}neutral_mean": self.neutral_mean.cpu(),
+               f"{prefix}neutral_std": torch.tensor(float(self.neutral_std), dtype=torch.float64)}
+        if self.basis is not None:
+            out[f"{prefix}basis"] = self.basis.cpu()
+        return out
 
     @classmethod
     def from_tensors(cls, d: dict, prefix: str = "norm/") -> "Normalisation":
+        basis = d.get(f"{prefix}basis")
         return cls(str(d[f"{prefix}kind"]), d[f"{prefix}d_mean"].float(), d[f"{prefix}d_std"].float(),
-                   d[f"{prefix}neutral_mean"].float(), float(d[f"{prefix}neutral_std"]))
+                   d[f"{prefix}neutral_mean"].float(), float(d[f"{prefix}neutral_std"]),
+                   None if basis is None else basis.float())
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,11 +332,13 @@ class LoadedModel:
         """``eps_fn(x [B,N,3] normalised, t [B], signal [B,M], neutral [B,N,3] normalised | None)``."""
         return self.eps
 
-    def normalise(self, d: torch.Tensor) -> torch.Tensor:
-        return self.normalisation.normalise(torch.as_tensor(d, dtype=torch.float32))
+    def normalise(self, d: torch.Tensor, signal=None) -> torch.Tensor:
+        """Deformations [..., N, 3] metres -> network units (``signal`` [..., M]: with a signal prior)."""
+        return self.normalisation.normalise(torch.as_tensor(d, dtype=torch.float32), signal)
 
-    def denormalise(self, x: torch.Tensor) -> torch.Tensor:
-        return self.normalisation.denormalise(torch.as_tensor(x, dtype=torch.float32))
+    def denormalise(self, x: torch.Tensor, signal=None) -> torch.Tensor:
+        """Network units -> metres (``signal`` [..., M]: with a signal prior)."""
+        return self.normalisation.denormalise(torch.as_tensor(x, dtype=torch.float32), signal)
 
     def normalise_neutral(self, neutral) -> torch.Tensor:
         """neutral [..., N, 3] metres -> network input."""

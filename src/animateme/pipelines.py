@@ -113,6 +113,7 @@ class GeometryPipeline:
         if sig.dim() == 2:
             sig = sig.expand(samples, *sig.shape)
         sig, extra = settings.anchor_signal(sig)
+        sig_e = sig  # the expression signal of every frame (the signal prior's input, without style codes)
         if getattr(self.model, "style_codes", None) is not None:  # each take its own style code, every frame
             keys = range(sig.shape[0]) if sample_ids is None else sample_ids
             z = self.model.draw_styles(list(keys), seed, settings.temperature).to(sig.device, sig.dtype)
@@ -122,7 +123,7 @@ class GeometryPipeline:
             eps_fn, cond = self.eps_fn(neu, sig.contiguous(), shared=np.asarray(neutral).ndim == 2)
             x = sample(eps_fn, cond, frame_shape, schedule=self.schedule, seed=seed, **settings.sample_kwargs(),
                        sample_ids=sample_ids, device=dev, max_batch=max_batch, stats=stats, progress=progress)
-            d = norm.denormalise(x.float())
+            d = norm.denormalise(x.float(), sig_e)
             if settings.anchored:
                 d, ref = split_anchor(d, extra)
                 d = d - ref

@@ -86,6 +86,9 @@ class TrainConfig:
     ("global" = onehot*progression*extremeness, "local" = without extremeness);
     normalisation: the deformation scale, saved with the model: "global" (one scalar RMS: unit
     variance) | "per_vertex" | "face" (the neutral face's RMS size, the paper's scale);
+    signal_prior: diffuse around the training frames' least-squares linear map from signal to
+    deformation (per class its average motion per unit of signal), on the residual at unit scale
+    (:attr:`animateme.checkpoint.Normalisation.basis`; False = the deformation itself, as before);
     frame_sampling: "progression" | "uniform" (see module doc); eval_every: held-out denoising loss
     every N steps (0 = off), on ``eval_frames`` fixed test frames; threads: torch CPU threads
     (0 = auto: re-measures every 1000 steps whether 1 thread or all cores / local ranks is faster —
@@ -121,6 +124,7 @@ class TrainConfig:
     style_prior: float = 1e-3
     scaling: str = "global"
     normalisation: str = "global"
+    signal_prior: bool = False
     frame_sampling: str = "progression"
     progression_floor: float = 0.25
     seed: int = 0
@@ -599,9 +603,9 @@ def heldout_metrics(model: torch.nn.Module, schedule: DiffusionSchedule, norm: N
         sl = slice(i, i + batch)
         aa, ff = a[sl].to(deformations.device), f[sl].to(deformations.device)
         d0 = deformations[aa, ff].to(dev)
-        x0 = norm.normalise(d0)
-        nz = noise[sl].to(dev)
         sig, neu = signal[aa, ff].to(dev), neutral_n[aa].to(dev)
+        x0 = norm.normalise(d0, sig)
+        nz = noise[sl].to(dev)
         tt = t[sl].to(dev)
         eps = model.eps(schedule.q_sample(x0, tt, nz), tt, sig, neu, schedule=schedule)
         tot += float(F.mse_loss(eps, nz, reduction="sum"))
@@ -610,7 +614,7 @@ def heldout_metrics(model: torch.nn.Module, schedule: DiffusionSchedule, norm: N
             ab = ab_all[ts].view(-1, 1, 1)
             xt = ab.sqrt() * x0 + (1 - ab).sqrt() * nz
             e = model.eps(xt, ts, sig, neu, schedule=schedule)
-            x0h = norm.denormalise((xt - (1 - ab).sqrt() * e) / ab.sqrt())
+            x0h = norm.denormalise((xt - (1 - ab).sqrt() * e) / ab.sqrt(), sig)
             x0err[s_] += float((x0h - d0).norm(dim=-1).mean(dim=-1).sum()) * 1e3
     model.train(was)
     out = {"eps_mse": tot / (n_frames * n_vert * 3)}
@@ -769,10 +773,15 @@ class GeometryTrainer:
         defs_np = np.asarray(data.deformations, dtype=np.float32)
         if ck is not None:  # keep the run's normalisation
             norm = Normalisation.from_tensors(ck)
-        else:
-            norm = Normalisation.fit(defs_np, np.asarray(data.neutral), cfg.normalisation, indices=train_idx)
+            if (norm.basis is not None) != bool(cfg.signal_prior):
+                raise AnimateMeError(f"{ckpt_path}: expected signal_prior {norm.basis is not None} to resume "
+                                     f"(the run's own), found {bool(cfg.signal_prior)}")
+        sig_np = np.asarray(data.expression_signal(cfg.scaling), dtype=np.float32)
+        if ck is None:
+            norm = Normalisation.fit(defs_np, np.asarray(data.neutral), cfg.normalisation, indices=train_idx,
+                                     signal=sig_np if cfg.signal_prior else None)
         self.deformations = torch.from_numpy(defs_np).to(device)
-        self.signal = torch.from_numpy(np.asarray(data.expression_signal(cfg.scaling), dtype=np.float32)).to(device)
+        self.signal = torch.from_numpy(sig_np).to(device)
         self.norm_dev = norm.to(device)
         self.neutral_n = self.norm_dev.normalise_neutral(
             torch.from_numpy(np.asarray(data.neutral, dtype=np.float32)).to(device))
@@ -913,7 +922,7 @@ class GeometryTrainer:
             d, sig = d * r.view(-1, 1, 1), sig * r.view(-1, 1)
         if jit is not None:  # the signal alone scaled (signal_jitter)
             sig = sig * jit.to(dev).view(-1, 1)
-        x0 = self.norm_dev.normalise(d)
+        x0 = self.norm_dev.normalise(d, sig)
         neutral = self.neutral_n[a_neu.to(dev)]
         if keep is not None:
             neutral = neutral * keep.to(dev)

@@ -31,6 +31,11 @@ def register(app: typer.Typer) -> None:
         normalisation: Optional[str] = typer.Option(
             None, "--normalisation", help="The deformation scale, saved with the model: global (unit variance, "
                                           "the default) | per_vertex | face (the face's size, the paper's)."),
+        signal_prior: Optional[bool] = typer.Option(
+            None, "--signal-prior/--no-signal-prior",
+            help="Diffuse around each class's average motion per unit of signal (the training "
+                 "frames' least-squares fit, saved with the model), on the residual at unit scale "
+                 "(off by default)."),
         preset: Optional[str] = typer.Option(
             None, "--preset", help="paper: the paper's network (--architecture scn, no identity inputs, a learned "
                                    "128-d timestep embedding) and face-scale deformations; sample it with "
@@ -92,7 +97,7 @@ def register(app: typer.Typer) -> None:
 
             check_threads(threads)
         over = dict(steps=steps, batch_size=batch_size, lr=lr, lr_final=lr_final, device=device,
-                    scaling=scaling, normalisation=normalisation, seed=seed,
+                    scaling=scaling, normalisation=normalisation, signal_prior=signal_prior, seed=seed,
                     checkpoint_every=checkpoint_every, log_every=log_every, eval_every=eval_every,
                     threads=threads, identity_swap=identity_swap,
                     identity_dropout=identity_dropout, intensity_augment=intensity_augment, style_mix=style_mix, signal_jitter=signal_jitter, min_snr=min_snr,
