@@ -65,7 +65,10 @@ def register(app: typer.Typer) -> None:
         eta: float = typer.Option(0.0, help="DDIM stochasticity (0 = deterministic)."),
         temperature: float = typer.Option(1.0, "--temperature", "-t",
                                           help="Noise scale in [0, 2]: 1 = the learned variety of takes, lower = "
-                                               "takes closer to the average animation, 0 = one deterministic take."),
+                                               "takes closer to the average animation, 0 = one deterministic take; "
+                                               "above 1 = wider takes (the model's vary about half as much as real "
+                                               "performances: 1.5 gives ~0.6x their spread, each take ~8% further "
+                                               "from a real one)."),
         anchor: bool = typer.Option(True, "--anchor/--no-anchor",
                                     help="Subtract each take's own output at the neutral signal from its frames, "
                                          "so the animation starts exactly at the neutral (default; closer to "
