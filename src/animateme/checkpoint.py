@@ -156,9 +156,7 @@ class Normalisation:
             return 0.0
         if signal is None:
             raise ValueError("normalisation: this model has a signal prior; pass each frame's signal")
-        b = self.basis.to(like)
-        s = torch.as_tensor(signal).to(like)[..., : b.shape[0]]
-        return torch.einsum("...m,mnc->...nc", s, b)
+        return torch.einsum("...m,mnc->...nc", torch.as_tensor(signal).to(like), self.basis.to(like))
 
     def normalise(self, d: torch.Tensor, signal: torch.Tensor | None = None) -> torch.Tensor:
         """d [..., N, 3] metres (and with a signal prior its frames' signals [..., M]) -> network units."""

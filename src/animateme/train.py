@@ -771,13 +771,13 @@ class GeometryTrainer:
                                      f"found {ck.get('template_hash')}")
             _check_resume_data(ckpt_path, ck, data)
         defs_np = np.asarray(data.deformations, dtype=np.float32)
+        sig_np = np.asarray(data.expression_signal(cfg.scaling), dtype=np.float32)
         if ck is not None:  # keep the run's normalisation
             norm = Normalisation.from_tensors(ck)
             if (norm.basis is not None) != bool(cfg.signal_prior):
                 raise AnimateMeError(f"{ckpt_path}: expected signal_prior {norm.basis is not None} to resume "
                                      f"(the run's own), found {bool(cfg.signal_prior)}")
-        sig_np = np.asarray(data.expression_signal(cfg.scaling), dtype=np.float32)
-        if ck is None:
+        else:
             norm = Normalisation.fit(defs_np, np.asarray(data.neutral), cfg.normalisation, indices=train_idx,
                                      signal=sig_np if cfg.signal_prior else None)
         self.deformations = torch.from_numpy(defs_np).to(device)
