@@ -27,7 +27,7 @@ their pairwise distances (about 0.28 mm on the default data, two 0.2 mm floors);
 filters every animation over time with a 5-frame binomial kernel first (ground truth included).
 
     python benchmarks/bench_real_takes.py --data data/prepared.npz [--data FOLD2.npz ...] [--vary 0] [--smooth] \\
-        [--json out.json]
+        [--max-items N] [--items balanced|stride] [--json out.json]
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ import numpy as np
 
 from animateme.data.prepare import PreparedDataset
 from animateme.evaluate.run import bootstrap_ci, paired_ratio
-from bench_generalisation import spec_mm   # the same specificity as the model's rows
+from bench_generalisation import pick_items, spec_mm   # the same specificity and animations as the model's rows
 
 
 def smooth_frames(d: np.ndarray) -> np.ndarray:
@@ -129,7 +129,11 @@ def main(argv=None) -> int:
     ap.add_argument("--vary", type=float, default=0.0, metavar="V",
                     help="the takes' signal as `generate --vary V` draws it (0: the training-mean signal)")
     ap.add_argument("--smooth", action="store_true", help="filter every animation over time first")
-    ap.add_argument("--max-items", type=int, default=None)
+    ap.add_argument("--max-items", type=int, default=None,
+                    help="score this many held-out animations per --data, picked as bench_generalisation.py picks them")
+    ap.add_argument("--items", choices=("balanced", "stride"), default="balanced",
+                    help="how --max-items picks them (bench_generalisation.py's --items): balanced over expressions, "
+                         "then subjects; stride: every k-th, as sessions <= 19 did (4 of the 12 expressions)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if not 0.0 <= args.vary <= 1.0:
@@ -140,8 +144,7 @@ def main(argv=None) -> int:
         items = np.asarray(ds.test_indices)
         if len(items) == 0:
             ap.error(f"--data: {path} has no held-out animations (prepare it with --test-subjects)")
-        if args.max_items:
-            items = items[::max(1, len(items) // args.max_items)][: args.max_items]
+        items = pick_items(ds, items, args.max_items, args.items)
         names = [str(ds.subjects[int(ds.subject[a])]) for a in items]
         if set(names) & set(subjects):
             ap.error(f"--data: {path} holds out {sorted(set(names) & set(subjects))[0]}, held out by an earlier "

@@ -77,7 +77,7 @@ def measure(model, ds, items, signals, spec: str, samples: int, every: int, time
     seconds of one full K-frame animation: timed on the first item's full run (``time_full``) or,
     when only the frame subset is run (the expensive reference), scaled by K / len(subset)."""
     name, steps, branch = parse_sampler(spec)
-    settings = SamplingSettings(name, steps, branch)
+    settings = SamplingSettings(name, steps, branch, temperature=1.0)   # the learned distribution, as DDPM-1000 samples it
     pipe = GeometryPipeline.from_checkpoint(model)
     K = ds.deformations.shape[1]
     frames = np.arange(0, K, every)

@@ -91,3 +91,23 @@ def test_cli_pools_folds_and_refuses_a_subject_held_out_twice(tmp_path, capsys):
     with pytest.raises(SystemExit):
         rt.main(["--data", str(p1), "--vary", "2"])
     assert "--vary: expected a spread in [0, 1], found 2.0" in capsys.readouterr().err
+
+
+def test_max_items_picks_the_animations_bench_generalisation_scores(tmp_path):
+    """--max-items spreads the picked animations over expressions, as bench_generalisation.py does;
+    the old stride picked the same expression from every subject here."""
+    from bench_generalisation import pick_items
+
+    ds = timed_dataset(seed=3)
+    ds.is_test = ds.subject <= 1                                           # two subjects held out
+    test = np.asarray(ds.test_indices)
+    order = np.lexsort((ds.label[test], ds.subject[test]))
+    assert np.array_equal(order, np.arange(len(test)))                     # subject by subject, expression by expression
+    p = tmp_path / "two.npz"
+    ds.save(p)
+    for how, classes in (("balanced", 2), ("stride", 1)):
+        out = tmp_path / f"{how}.json"
+        assert rt.main(["--data", str(p), "--max-items", "2", "--items", how, "--json", str(out)]) == 0
+        picked = json.loads(out.read_text())["items"][str(p)]
+        assert picked == [int(a) for a in pick_items(ds, test, 2, how)]
+        assert len(picked) == 2 and len({int(ds.label[a]) for a in picked}) == classes

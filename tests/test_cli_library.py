@@ -76,10 +76,11 @@ def test_the_paper_sampling_preset():
 
     assert sampling_preset("paper") == ("consistent", None, "paper")
     assert sampling_preset("paper", "consistent", None, 300) == ("consistent", None, 300)
-    s = SamplingSettings(*sampling_preset("paper", DEFAULT_SAMPLER)).for_schedule(50)
-    assert (s.sampler, s.branch_step, s.network_steps(50)) == ("consistent", 20, 50)
-    with pytest.raises(AnimateMeError, match="--preset paper"):
-        sampling_preset("paper", "ddim")
+    s = SamplingSettings(*sampling_preset("paper", None)).for_schedule(50)
+    assert (s.sampler, s.branch_step, s.network_steps(50), s.temperature) == ("consistent", 20, 50, 1.0)
+    for other in (DEFAULT_SAMPLER, "dpm++2m-sde"):       # an explicit sampler, the default's name included
+        with pytest.raises(AnimateMeError, match="--preset paper"):
+            sampling_preset("paper", other)
     with pytest.raises(AnimateMeError, match="--preset paper"):
         sampling_preset("paper", steps=10)
     with pytest.raises(AnimateMeError, match="--preset: expected paper"):

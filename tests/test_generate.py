@@ -78,27 +78,34 @@ def test_seeds_reproduce_and_differ(trained):
 def test_temperature_trades_diversity_for_the_average_take(trained):
     ds, _, model = trained
     kw = dict(frames=4, samples=3, sampler="ddim", steps=8, checkpoint=model, seed=3)
-    warm = generate(_neutral(ds), "bareteeth", **kw)
+    hot = generate(_neutral(ds), "bareteeth", **kw)             # deterministic DDIM's default: 1.5
+    warm = generate(_neutral(ds), "bareteeth", temperature=1.0, **kw)
     cool = generate(_neutral(ds), "bareteeth", temperature=0.3, **kw)
     cold = generate(_neutral(ds), "bareteeth", temperature=0.0, **kw)
-    spread = [float(np.abs(r.deformations - r.deformations.mean(0)).mean()) for r in (warm, cool, cold)]
+    spread = [float(np.abs(r.deformations - r.deformations.mean(0)).mean()) for r in (hot, warm, cool, cold)]
     # tau 0: one deterministic take (up to float summation order across batch rows)
-    assert spread[0] > spread[1] > 1e-3 * spread[0] and spread[2] < 1e-6 * spread[0]
-    assert cold.metadata["temperature"] == 0.0 and warm.metadata["temperature"] == 1.0
+    assert spread[0] > 1.2 * spread[1] and spread[1] > spread[2] > 1e-3 * spread[1] and spread[3] < 1e-6 * spread[1]
+    assert hot.metadata["temperature"] == 1.5 and warm.metadata["temperature"] == 1.0
+    assert cold.metadata["temperature"] == 0.0
+    hot_again = generate(_neutral(ds), "bareteeth", temperature=1.5, **kw)
+    np.testing.assert_array_equal(hot.deformations, hot_again.deformations)
+    # the stochastic samplers default to 1 (they draw fresh noise every step), so does DDIM with eta > 0
+    assert generate(_neutral(ds), "bareteeth", **{**kw, "sampler": "dpm++2m-sde"}).metadata["temperature"] == 1.0
+    assert generate(_neutral(ds), "bareteeth", eta=0.5, **kw).metadata["temperature"] == 1.0
     with pytest.raises(AnimateMeError, match="temperature"):
         generate(_neutral(ds), "bareteeth", temperature=3.0, **kw)
 
 
 def test_default_branch_step_is_T_every_frame_from_the_shared_noise(trained):
     ds, _, model = trained
-    kw = dict(frames=5, sampler="ddim", steps=10, checkpoint=model, seed=4)
+    kw = dict(frames=5, sampler="ddim", steps=10, checkpoint=model, seed=4, temperature=1.0)
     res = generate(_neutral(ds), "bareteeth", **kw)
     T = model.schedule.num_steps
     assert res.metadata["branch_step"] == T
     assert res.metadata["frame_evaluations"] == 5 * 10  # no shared trunk: K chains of 10 steps
     # the apex frame of the animation equals a one-frame animation with the apex's signal
     alone = generate(_neutral(ds), "bareteeth", frames=2, progression=np.array([1.0, 1.0]), sampler="ddim",
-                     steps=10, checkpoint=model, seed=4)
+                     steps=10, checkpoint=model, seed=4, temperature=1.0)
     assert np.abs(alone.deformations[0, 1] - res.deformations[0, -1]).max() <= 1e-5 * (
         np.abs(res.deformations[0, -1]).max() + 1e-9)
     assert T == 50
@@ -225,3 +232,26 @@ def test_sampling_with_the_prepared_neutral_equals_the_plain_passes(trained, sam
                             neu.astype(np.float32), sig, **kw)
     assert np.abs(a).max() > 1e-4
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * np.abs(a).max() + 1e-9)
+
+
+def test_the_cli_defaults_to_ddim_10_at_temperature_1_5(trained, tmp_path, capsys):
+    """`generate` without --sampler / --temperature: deterministic DDIM, 10 network calls, the
+    takes at temperature 1.5 (what session 23 measured); the same as the Python API's default."""
+    ds, ckpt, model = trained
+    neu = tmp_path / "n.ply"
+    write_mesh(neu, _neutral(ds), ds.template.faces)
+    base = ["generate", str(neu), "--ckpt", str(ckpt), "-e", "cheeks_in", "--frames", "4", "--samples", "2",
+            "--formats", "npz", "--threads", "1", "--quiet"]
+    for args, want in (([], ("ddim", 1.5, 10)), (["-t", "1"], ("ddim", 1.0, 10)),
+                       (["--sampler", "dpm++2m-sde"], ("dpm++2m-sde", 1.0, 10))):
+        out = tmp_path / f"o{len(args)}{want[0]}"
+        with pytest.raises(SystemExit) as ok:
+            main(base + ["--out", str(out)] + args)
+        assert ok.value.code in (0, None)
+        meta = json.loads((out / "metadata.json").read_text())
+        assert (meta["sampler"], meta["temperature"], meta["network_calls"]) == want
+        assert f"temperature {want[1]:g}" in capsys.readouterr().out
+    api = generate(_neutral(ds), "cheeks_in", frames=4, samples=2, checkpoint=model)
+    cli = np.load(tmp_path / "o0ddim" / "animation.npz")
+    np.testing.assert_allclose(cli["deformations"], api.deformations, atol=1e-6)
+    assert api.metadata["temperature"] == 1.5

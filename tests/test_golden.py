@@ -66,7 +66,7 @@ def _geometry(tmp: Path) -> dict:
     # anchor=False: the sampler's raw output, as recorded (the neutral anchor, session 10, is an
     # exact subtraction on top of it, tested in test_pipelines.py)
     r = generate(neu, "cheeks_in=0.7,eyebrow=0.3", 0.8, frames=5, samples=2, seed=3, sampler="ddim", steps=6,
-                 checkpoint=lm, progression="ease-in-out", anchor=False)
+                 checkpoint=lm, progression="ease-in-out", anchor=False, temperature=1.0)
     out["geo_ddim"] = r.deformations
     out["geo_ddim_signal"] = r.signal
     r = generate(neu, "bareteeth", 0.9, frames=4, samples=1, seed=1, sampler="consistent", branch_step=20,

@@ -231,8 +231,8 @@ def test_the_varied_takes_row_of_evaluate(varied, tmp_path):
     lab = int(ds.label[a])
     got = m.fn(ds.neutral[a], lab, prog[lab], float(ext[lab]), 3, 11)
     want = generate(ds.neutral[a], ds.classes[lab], float(ext[lab]), frames=8, progression=prog[lab], samples=3,
-                    seed=11, sampler="ddim", steps=3, vary=0.5, checkpoint=model)
-    assert np.array_equal(got, want.deformations)
+                    seed=11, sampler="ddim", steps=3, vary=0.5, checkpoint=model, temperature=1.0)
+    assert np.array_equal(got, want.deformations)          # evaluate scores the learned distribution (T = 1)
     flat = ours_method(model, "ours-mean-signal", ds.classes, sampler="ddim", steps=3)
     assert not np.array_equal(flat.fn(ds.neutral[a], lab, prog[lab], float(ext[lab]), 3, 11), got)
     d = read_checkpoint(ckpt)

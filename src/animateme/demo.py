@@ -13,11 +13,11 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from .diffusion.samplers import FEW_STEP_SAMPLERS
+from .diffusion.samplers import DEFAULT_SAMPLER, FEW_STEP_SAMPLERS
 from .generation import generate, load_checkpoint
 
 DEMO_EXPRESSIONS = ("high_smile", "mouth_open", "eyebrow", "bareteeth", "mouth_side", "lips_up")
-DEMO_SAMPLER = "dpm++2m-sde"
+DEMO_SAMPLER = DEFAULT_SAMPLER   # ddim-10 at its temperature 1.5 (animateme generate's default)
 DEMO_STEPS = 10
 # the textured animation: expression, built-in subject, skin seed of its procedural neutral texture;
 # DDIM steps of its geometry and texture sampling (25 keeps the geometry's held-out specificity,
@@ -91,7 +91,8 @@ def _run_demo(out: Path, final: Path, model, expressions, samples, frames, sampl
                        builtin_seed=subject, out=out / expr, render_size=render_size, formats=gen_formats,
                        progress=progress)
         entries.append(_entry(out, expr, f"{expr} (built-in subject {subject}, {samples} samples)",
-                              f"{sampler}{'-' + str(steps) if sampler in FEW_STEP_SAMPLERS else ''}, K={frames}, "
+                              f"{sampler}{'-' + str(steps) if sampler in FEW_STEP_SAMPLERS else ''} at temperature "
+                              f"{res.metadata['temperature']:g}, K={frames}, "
                               f"sampled in {res.metadata['sampling_seconds']:.1f} s", res.files, viewer))
         dt = time.perf_counter() - t1
         rows.append({"expression": expr, "subject": f"builtin:{subject}", "seconds": round(dt, 2),

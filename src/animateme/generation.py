@@ -289,7 +289,8 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
              frames: int | None = None, progression="linear", timeline=None, samples: int = 1, seed: int = 0,
              vary: float = 0.0,
              sampler: str = DEFAULT_SAMPLER, steps: int | None = None, branch_step: int | None = DEFAULT_BRANCH_STEP,
-             eta: float = 0.0, temperature: float = 1.0, anchor: bool = True, checkpoint=None, subject: str | None = None,
+             eta: float = 0.0, temperature: float | None = None, anchor: bool = True, checkpoint=None,
+             subject: str | None = None,
              data=None, builtin_seed: int = 0, device: str | None = None, out: str | os.PathLike | None = None,
              formats: Sequence[str] | str = DEFAULT_FORMATS, render_size: int = DEFAULT_RENDER_SIZE,
              fps: float = DEFAULT_FPS, quantize: bool = False, supersample: int = DEFAULT_SUPERSAMPLE,
@@ -321,11 +322,14 @@ def generate(neutral=None, expression: str | Mapping[str, float] | None = None, 
             (:func:`parse_timeline`, :func:`timeline_signal`), sampled with the same (consistent)
             noise for every frame.
         samples: S different animations (different noise draws).
-        sampler: consistent (default) | independent | shared | ddim; ``steps`` for ddim.
+        sampler: ddim (default: 10 steps) | dpm++2m-sde | dpm++2m | unipc (``steps`` network
+            calls) | consistent (the paper's DDPM over all T steps) | independent | shared.
         branch_step: t_s, the final steps over which frames 1..K-1 branch from frame 0 (default
             None = T: every frame starts from the shared initial noise; see ``DEFAULT_BRANCH_STEP``).
         temperature: scale of every noise draw (1 = the learned distribution; lower = less
-            diverse takes closer to the model's average animation; 0 = one deterministic take);
+            diverse takes closer to the model's average animation; 0 = one deterministic take;
+            None = :func:`~animateme.diffusion.settings.default_temperature`: 1.5 with the default
+            deterministic DDIM, whose takes at 1 vary half as much as real performances, else 1);
             with a model trained with style codes (``train --style-dim``) it also scales each
             take's code's deviation from the codes' mean.
         anchor: subtract from every frame of a take its own output at the neutral signal, so the

@@ -48,10 +48,11 @@ def register(app: typer.Typer) -> None:
                                                     "them (one per line, or a JSON list)."),
         samples: int = typer.Option(1, "--samples", "-s", help="Number of different animations."),
         seed: int = typer.Option(0, help="Noise seed (same seed -> same result)."),
-        sampler: str = typer.Option("dpm++2m-sde", help="dpm++2m-sde (default: 10 steps, within 5% of the paper's "
-                                                         "sampler) | consistent (the paper's DDPM-1000) | ddim | "
-                                                         "dpm++2m | unipc | independent | shared."),
-        steps: Optional[int] = typer.Option(None, help="Network calls of ddim (default 50), dpm++2m-sde (default 10), "
+        sampler: Optional[str] = typer.Option(None, help="ddim (default: 10 steps, deterministic, at temperature 1.5) | "
+                                                  "dpm++2m-sde (10 steps, within 5% of the paper's sampler) | "
+                                                  "consistent (the paper's DDPM-1000) | dpm++2m | unipc | "
+                                                  "independent | shared."),
+        steps: Optional[int] = typer.Option(None, help="Network calls of ddim or dpm++2m-sde (default 10), "
                                                        "dpm++2m or unipc (default 20)."),
         branch_step: Optional[int] = typer.Option(None, "--branch-step",
                                                   help="Branch step t_s of consistent noise sampling (default: "
@@ -63,12 +64,12 @@ def register(app: typer.Typer) -> None:
                                                   "consistent noise and t_s = 0.4 T (400 of 1,000); for a "
                                                   "model trained with `train --preset paper`."),
         eta: float = typer.Option(0.0, help="DDIM stochasticity (0 = deterministic)."),
-        temperature: float = typer.Option(1.0, "--temperature", "-t",
-                                          help="Noise scale in [0, 2]: 1 = the learned variety of takes, lower = "
-                                               "takes closer to the average animation, 0 = one deterministic take; "
-                                               "above 1 = wider takes (the model's vary about half as much as real "
-                                               "performances: 1.5 gives ~0.6x their spread, each take ~8% further "
-                                               "from a real one)."),
+        temperature: Optional[float] = typer.Option(
+            None, "--temperature", "-t",
+            help="Noise scale in [0, 2] (default: 1.5 with deterministic ddim, else 1). 1 = the learned "
+                 "distribution, whose takes vary about half as much as real performances; 1.5 widens them to "
+                 "~0.6x their spread, each take ~7% further from a real one; lower = takes closer to the "
+                 "average animation; 0 = one deterministic take."),
         anchor: bool = typer.Option(True, "--anchor/--no-anchor",
                                     help="Subtract each take's own output at the neutral signal from its frames, "
                                          "so the animation starts exactly at the neutral (default; closer to "
@@ -128,6 +129,10 @@ def register(app: typer.Typer) -> None:
             from ..diffusion.settings import sampling_preset
 
             sampler, steps, branch_step = sampling_preset(preset, sampler, steps, branch_step)
+        elif sampler is None:
+            from ..diffusion.samplers import DEFAULT_SAMPLER
+
+            sampler = DEFAULT_SAMPLER
 
         if mesh_format not in ("ply", "obj"):
             raise AnimateMeError(f"--format: expected ply or obj, found {mesh_format!r}")
@@ -155,7 +160,8 @@ def register(app: typer.Typer) -> None:
         if m["alignment"]["aligned"]:
             typer.echo(f"neutral rotated {m['alignment']['rotation_deg']:.1f} deg against the model's template: "
                        "aligned for sampling, the animation rotated back onto it")
-        typer.echo(f"{samples} animation(s) of {m['frames']} frames, {m['sampler']} sampler, "
+        typer.echo(f"{samples} animation(s) of {m['frames']} frames, {m['sampler']} sampler at temperature "
+                   f"{m['temperature']:g}, "
                    f"{m['network_calls']} network calls, {m['sampling_seconds']:.1f} s -> {out}")
         echo_files(res.files)
 
@@ -163,8 +169,8 @@ def register(app: typer.Typer) -> None:
     def demo_cmd(
         out: Path = typer.Option(Path("demo_out"), "--out", "-o", help="Output folder."),
         samples: int = typer.Option(2, help="Samples per expression."),
-        sampler: str = typer.Option("dpm++2m-sde", help="dpm++2m-sde | consistent | ddim | dpm++2m | unipc | "
-                                                         "independent | shared."),
+        sampler: str = typer.Option("ddim", help="ddim (at temperature 1.5) | dpm++2m-sde | consistent | dpm++2m | "
+                                                  "unipc | independent | shared."),
         steps: int = typer.Option(10, help="Steps of ddim / dpm++2m(-sde) / unipc."),
         ckpt: Optional[Path] = typer.Option(None, "--ckpt", help="Checkpoint (default: the shipped model)."),
         device: Optional[str] = typer.Option(None, help="cpu | cuda."),

@@ -81,10 +81,14 @@ SAMPLERS = ("consistent", "independent", "shared", "ddim", "dpm++2m", "dpm++2m-s
 # samplers that run a trajectory of ``steps`` network calls (the others run all T steps)
 FEW_STEP_SAMPLERS = ("ddim", "dpm++2m", "dpm++2m-sde", "unipc")
 MULTISTEP_SAMPLERS = ("dpm++2m", "dpm++2m-sde", "unipc")
-DEFAULT_STEPS = {"ddim": 50, "dpm++2m": 20, "dpm++2m-sde": 10, "unipc": 20}
-#: what generate, demo and evaluate use unless told: the fastest sampler measured within 5% of the
-#: paper's DDPM-1000 consistent sampler on paired held-out animations (README "Samplers")
-DEFAULT_SAMPLER = "dpm++2m-sde"
+DEFAULT_STEPS = {"ddim": 10, "dpm++2m": 20, "dpm++2m-sde": 10, "unipc": 20}
+#: what generate and demo use unless told (session 23): deterministic DDIM over 10 network calls,
+#: at :data:`animateme.diffusion.settings.DDIM_TEMPERATURE`. Cross-validated against the previous
+#: default (dpm++2m-sde-10 at temperature 1, the fastest sampler within 5% of the paper's DDPM-1000)
+#: on 48 held-out animations: the same error a take and a mean of takes, takes 27% more varied
+#: (README "How good is it"). ``animateme evaluate`` keeps dpm++2m-sde-10 at temperature 1, the
+#: model's learned distribution, as the paper's table scores it.
+DEFAULT_SAMPLER = "ddim"
 
 _MASK64 = (1 << 64) - 1
 
@@ -387,8 +391,8 @@ def sample(
         seed: noise seed; sample s of a call with ``seed`` always gets the same noise.
         branch_step: t_s, the number of final steps that frames 1..K-1 are denoised over (None = T:
             every frame from the shared initial noise; the paper's setting is 400 of 1000).
-        steps: network calls of a few-step sampler (``ddim`` default 50, ``dpm++2m`` / ``unipc``
-            default 20); the other samplers run all T steps.
+        steps: network calls of a few-step sampler (``ddim`` and ``dpm++2m-sde`` default 10,
+            ``dpm++2m`` / ``unipc`` default 20); the other samplers run all T steps.
         eta: DDIM stochasticity (0 deterministic, 1 DDPM-like).
         temperature: scales every noise draw (the initial noise and each step's z_t); 1 samples
             the learned distribution, < 1 trades diversity for samples closer to the conditional

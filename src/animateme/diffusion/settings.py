@@ -23,26 +23,47 @@ import torch
 from ..errors import AnimateMeError
 from .samplers import DEFAULT_SAMPLER, DEFAULT_STEPS, FEW_STEP_SAMPLERS, SAMPLERS
 
-__all__ = ["SamplingSettings", "split_anchor", "check_temperature", "sampling_preset", "PAPER_BRANCH_FRACTION", "SAMPLING_PRESETS"]
+__all__ = ["SamplingSettings", "split_anchor", "check_temperature", "default_temperature", "sampling_preset",
+           "PAPER_BRANCH_FRACTION", "SAMPLING_PRESETS", "DDIM_TEMPERATURE"]
 
 PAPER_BRANCH_FRACTION = 0.4  # the paper's t_s = 400 of T = 1,000 (``branch_step="paper"``)
+
+#: ``animateme generate``'s temperature for deterministic DDIM (eta 0), where it scales only the
+#: initial noise that all frames of a take share. The network's map from that noise to a
+#: performance contracts: at temperature 1 the takes vary about half as much as real performances
+#: do (0.39-0.44x their spread around the class mean), and 1.5 brings them to ~0.6x for ~7% on a
+#: take's error (cross-validated, docs/NOTES.md sessions 22-23). It is what :class:`SamplingSettings`
+#: (so ``animateme generate`` and the geometry pipeline) uses for DDIM unless told; every other
+#: sampler, texture sampling, ``sample`` and ``animateme evaluate`` sample at 1.
+DDIM_TEMPERATURE = 1.5
 
 
 SAMPLING_PRESETS = ("paper",)
 
 
-def sampling_preset(name: str, sampler: str = DEFAULT_SAMPLER, steps: int | None = None,
+def sampling_preset(name: str, sampler: str | None = None, steps: int | None = None,
                     branch_step: int | str | None = None) -> tuple[str, int | None, int | str | None]:
     """(sampler, steps, branch_step) of the named sampling preset over the given ones: ``"paper"``
     is DDPM over all T steps with consistent noise and t_s = 0.4 T (``branch_step="paper"``, unless
-    a branch step is given); it takes no other sampler (the default aside) and no ``steps``.
-    What ``animateme generate --preset`` does."""
+    a branch step is given), so at temperature 1 (:func:`default_temperature`); it takes no other
+    sampler (None: none given) and no ``steps``. What ``animateme generate --preset`` does."""
     if name not in SAMPLING_PRESETS:
         raise AnimateMeError(f"--preset: expected {' | '.join(SAMPLING_PRESETS)}, found {name!r}")
-    if sampler not in (DEFAULT_SAMPLER, "consistent") or steps is not None:
+    if sampler not in (None, "consistent") or steps is not None:
         raise AnimateMeError("--preset paper: sets --sampler consistent (all T steps); "
                              f"found --sampler {sampler} --steps {steps}")
     return "consistent", None, branch_step if branch_step is not None else "paper"
+
+
+def default_temperature(sampler: str, eta: float = 0.0) -> float:
+    """``animateme generate``'s temperature when none is given: :data:`DDIM_TEMPERATURE` for
+    deterministic DDIM (eta 0), else 1 (the learned distribution; the stochastic samplers draw
+    fresh noise every step, and the paper's DDPM samples at 1)."""
+    try:
+        deterministic = sampler == "ddim" and float(eta) == 0.0
+    except (TypeError, ValueError):  # a bad eta: SamplingSettings names it
+        deterministic = False
+    return DDIM_TEMPERATURE if deterministic else 1.0
 
 
 def check_temperature(temperature: float, flag: str = "temperature") -> float:
@@ -61,7 +82,8 @@ class SamplingSettings:
     """How to sample: ``sampler`` (one of ``SAMPLERS``), ``steps`` (network calls of a few-step
     sampler; None = its ``DEFAULT_STEPS``; the others run all T), ``branch_step`` (t_s; None = the
     caller's default for the schedule, see the module docstring; ``"paper"`` = 0.4 T), ``eta`` (DDIM stochasticity,
-    [0, 1]), ``temperature`` (noise scale, [0, 2]), ``anchor`` (the neutral anchor: subtract from
+    [0, 1]), ``temperature`` (noise scale, [0, 2]; None = :func:`default_temperature`: 1.5 for
+    deterministic DDIM, else 1; texture sampling passes 1), ``anchor`` (the neutral anchor: subtract from
     every frame of a take that take's own output at the neutral signal, so the animation starts
     exactly at the given neutral; see :class:`animateme.pipelines.GeometryPipeline` and, in image
     space, :class:`animateme.texture.pipeline.TexturePipeline`)."""
@@ -70,7 +92,7 @@ class SamplingSettings:
     steps: int | None = None
     branch_step: int | str | None = None
     eta: float = 0.0
-    temperature: float = 1.0
+    temperature: float | None = None
     anchor: bool = True
 
     def __post_init__(self):
@@ -86,6 +108,8 @@ class SamplingSettings:
                 raise AnimateMeError(f"branch-step: expected an integer >= 0, found {b}")
             object.__setattr__(self, "branch_step", int(b))
         object.__setattr__(self, "eta", check_number(self.eta, "eta", 0.0, 1.0))
+        if self.temperature is None:
+            object.__setattr__(self, "temperature", default_temperature(self.sampler, self.eta))
         object.__setattr__(self, "temperature", check_temperature(self.temperature))
         if not isinstance(self.anchor, (bool, np.bool_)):
             raise AnimateMeError(f"anchor: expected true or false, found {self.anchor!r}")

@@ -83,7 +83,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
     """
     pipe = model if isinstance(model, TexturePipeline) else TexturePipeline.from_model(_load_model(model))
     if settings is None:
-        settings = SamplingSettings(sampler, steps, branch_step, eta, anchor=anchor)
+        settings = SamplingSettings(sampler, steps, branch_step, eta, 1.0, anchor=anchor)
     return pipe(neutral_texture, signal, label, samples=samples, seed=seed, settings=settings, sample_ids=sample_ids,
                 max_batch=max_batch, stats=stats, progress=progress, return_latents=return_latents)
 
@@ -164,7 +164,7 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     if bad:
         raise AnimateMeError(f"formats: expected some of {', '.join(FORMATS)}, found {', '.join(sorted(bad))}")
     if settings is None:
-        settings = SamplingSettings(sampler, steps, branch_step, eta, anchor=anchor)  # every sampling check
+        settings = SamplingSettings(sampler, steps, branch_step, eta, 1.0, anchor=anchor)  # every sampling check
     seed = check_number(seed, "seed", 0, None, integer=True)
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
     fps = check_number(fps, "fps", 1, 240, integer=True)

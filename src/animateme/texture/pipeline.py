@@ -102,7 +102,7 @@ class TexturePipeline:
 
     def resolve(self, settings: SamplingSettings | None = None) -> SamplingSettings:
         """``settings`` (default: the defaults) checked against this schedule, branch step resolved."""
-        return (settings or SamplingSettings()).for_schedule(self.num_steps, self.default_branch_step)
+        return (settings or SamplingSettings(temperature=1.0)).for_schedule(self.num_steps, self.default_branch_step)
 
     def _inputs(self, neutral_texture, signal, label, samples):
         size, m = self.size, len(self.classes)
