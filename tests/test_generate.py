@@ -255,3 +255,14 @@ def test_the_cli_defaults_to_ddim_10_at_temperature_1_5(trained, tmp_path, capsy
     cli = np.load(tmp_path / "o0ddim" / "animation.npz")
     np.testing.assert_allclose(cli["deformations"], api.deformations, atol=1e-6)
     assert api.metadata["temperature"] == 1.5
+
+
+def test_the_strip_title_names_the_sampler_and_its_temperature():
+    from animateme.generation import _strip_title
+
+    meta = {"expression": {"high_smile": 1.0}, "intensity": 1.0, "frames": 40, "fps": 24, "sampler": "ddim",
+            "temperature": 1.5, "seed": 0}
+    title = _strip_title(meta)
+    assert "high_smile=1" in title and "ddim sampler at temperature 1.5, seed 0" in title
+    meta.pop("temperature")                     # an older animation.npz's metadata
+    assert "ddim sampler, seed 0" in _strip_title(meta)

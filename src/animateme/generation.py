@@ -691,7 +691,9 @@ def _strip_title(meta: dict) -> str:
     else:
         what = "+".join(f"{c}={w:g}" for c, w in (meta.get("expression") or {}).items()) or "neutral"
     return (f"{what}   {intensity_text(meta)}, {meta.get('frames')} frames at "
-            f"{meta.get('fps', DEFAULT_FPS):g} fps, {meta.get('sampler')} sampler, seed {meta.get('seed')}")
+            f"{meta.get('fps', DEFAULT_FPS):g} fps, {meta.get('sampler')} sampler"
+            + (f" at temperature {meta['temperature']:g}" if "temperature" in meta else "")
+            + f", seed {meta.get('seed')}")
 
 
 def render_preview(animations: np.ndarray, faces: np.ndarray, *, size: int = DEFAULT_RENDER_SIZE,
