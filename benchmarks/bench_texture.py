@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     for ts in branches:
         t2 = time.perf_counter()
         preds[ts] = pipe(gt[:, 0], td.signal[te], td.label[te], seed=0,
-                         settings=SamplingSettings("ddim", steps=a.eval_steps, branch_step=ts, temperature=1.0))
+                         settings=SamplingSettings("ddim", steps=a.eval_steps, branch_step=ts))
         times[ts] = round(time.perf_counter() - t2, 1)
     res["sample_s"] = times
     # per-frame independent noise on the same DDIM trajectory: every frame its own "sample"
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     sub = te[:n_ind]
     t3 = time.perf_counter()
     ind = pipe(np.repeat(td.textures[sub, 0], K, 0), td.signal[sub].reshape(n_ind * K, 1, -1),
-               np.repeat(td.label[sub], K, 0), settings=SamplingSettings("ddim", steps=a.eval_steps, temperature=1.0),
+               np.repeat(td.label[sub], K, 0), settings=SamplingSettings("ddim", steps=a.eval_steps),
                seed=0, sample_ids=list(range(n_ind * K))).reshape(n_ind, K, a.size, a.size, 3)
     res["sample_independent_s"] = round(time.perf_counter() - t3, 1)
     with torch.no_grad():

@@ -43,7 +43,7 @@ def test_geometry_pipeline_from_a_checkpoint_samples_what_generate_and_the_hand_
     r = generate(neu, f"{ds.classes[1]}=0.7,{ds.classes[2]}=0.3", 0.8, frames=4, samples=2, seed=3,
                  sampler="ddim", steps=5, checkpoint=str(ckpt))
     settings = SamplingSettings("ddim", steps=5)
-    assert settings.temperature == 1.5 == r.metadata["temperature"]  # deterministic DDIM's default, both ways
+    assert pipe.resolve(settings).temperature == 1.5 == r.metadata["temperature"]  # deterministic DDIM's default, both ways
     d = pipe(neu, r.signal, samples=2, seed=3, settings=settings)
     assert d.shape == (2, 4, ds.num_vertices, 3) and d.dtype == np.float32
     np.testing.assert_array_equal(d, r.deformations)          # generate() composes this pipeline
@@ -150,7 +150,8 @@ def test_texture_pipeline_from_a_checkpoint_samples_what_sample_textures_does(tm
     assert (pipe.num_steps, pipe.default_branch_step, pipe.size, pipe.classes) == (50, 40, model.size, model.classes)
     nt = neutral_texture(tpl.vertices, tpl.faces, skin=1, size=model.size, layout=layout)
     sig = (np.linspace(0, 1, 3)[:, None] * np.array([[0.2, 0.9]])).astype(np.float32)
-    st = SamplingSettings("ddim", steps=4, temperature=1.0)   # texture sampling's (geometry's DDIM default: 1.5)
+    st = SamplingSettings("ddim", steps=4)                   # textures resolve it at 1 (geometry's DDIM: 1.5)
+    assert pipe.resolve(st).temperature == 1.0
     a = pipe(nt, sig, seed=2, settings=st)
     assert a.shape == (1, 3, model.size, model.size, 3) and a.dtype == np.uint8
     np.testing.assert_array_equal(a, sample_textures(model, nt, sig, seed=2, sampler="ddim", steps=4))

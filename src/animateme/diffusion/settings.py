@@ -32,9 +32,10 @@ PAPER_BRANCH_FRACTION = 0.4  # the paper's t_s = 400 of T = 1,000 (``branch_step
 #: initial noise that all frames of a take share. The network's map from that noise to a
 #: performance contracts: at temperature 1 the takes vary about half as much as real performances
 #: do (0.39-0.44x their spread around the class mean), and 1.5 brings them to ~0.6x for ~7% on a
-#: take's error (cross-validated, docs/NOTES.md sessions 22-23). It is what :class:`SamplingSettings`
-#: (so ``animateme generate`` and the geometry pipeline) uses for DDIM unless told; every other
-#: sampler, texture sampling, ``sample`` and ``animateme evaluate`` sample at 1.
+#: take's error (cross-validated, docs/NOTES.md sessions 22-23). It is what geometry sampling
+#: (``animateme generate``, the geometry pipeline) uses for DDIM unless told
+#: (:meth:`SamplingSettings.for_schedule`); every other sampler, texture sampling, ``sample`` and
+#: ``animateme evaluate`` sample at 1.
 DDIM_TEMPERATURE = 1.5
 
 
@@ -82,8 +83,9 @@ class SamplingSettings:
     """How to sample: ``sampler`` (one of ``SAMPLERS``), ``steps`` (network calls of a few-step
     sampler; None = its ``DEFAULT_STEPS``; the others run all T), ``branch_step`` (t_s; None = the
     caller's default for the schedule, see the module docstring; ``"paper"`` = 0.4 T), ``eta`` (DDIM stochasticity,
-    [0, 1]), ``temperature`` (noise scale, [0, 2]; None = :func:`default_temperature`: 1.5 for
-    deterministic DDIM, else 1; texture sampling passes 1), ``anchor`` (the neutral anchor: subtract from
+    [0, 1]), ``temperature`` (noise scale, [0, 2]; None = the caller's default, resolved by
+    :meth:`for_schedule` like the branch step: :func:`default_temperature` for geometry, 1.5 for
+    deterministic DDIM, else 1; 1 for textures), ``anchor`` (the neutral anchor: subtract from
     every frame of a take that take's own output at the neutral signal, so the animation starts
     exactly at the given neutral; see :class:`animateme.pipelines.GeometryPipeline` and, in image
     space, :class:`animateme.texture.pipeline.TexturePipeline`)."""
@@ -108,16 +110,18 @@ class SamplingSettings:
                 raise AnimateMeError(f"branch-step: expected an integer >= 0, found {b}")
             object.__setattr__(self, "branch_step", int(b))
         object.__setattr__(self, "eta", check_number(self.eta, "eta", 0.0, 1.0))
-        if self.temperature is None:
-            object.__setattr__(self, "temperature", default_temperature(self.sampler, self.eta))
-        object.__setattr__(self, "temperature", check_temperature(self.temperature))
+        if self.temperature is not None:  # None: the caller's default, resolved by for_schedule
+            object.__setattr__(self, "temperature", check_temperature(self.temperature))
         if not isinstance(self.anchor, (bool, np.bool_)):
             raise AnimateMeError(f"anchor: expected true or false, found {self.anchor!r}")
         object.__setattr__(self, "anchor", bool(self.anchor))
 
-    def for_schedule(self, num_steps: int, default_branch_step: int | None = None) -> "SamplingSettings":
+    def for_schedule(self, num_steps: int, default_branch_step: int | None = None,
+                     default_temp: float | None = None) -> "SamplingSettings":
         """These settings checked against a schedule of T = ``num_steps`` steps, with the branch step
-        resolved (None -> ``default_branch_step``, itself None = T). Raises AnimateMeError."""
+        resolved (None -> ``default_branch_step``, itself None = T) and the temperature (None ->
+        ``default_temp``, itself None = :func:`default_temperature`, the geometry's; the texture
+        pipeline passes 1). Raises AnimateMeError."""
         T = int(num_steps)
         b = self.branch_step
         if b is None:
@@ -130,7 +134,10 @@ class SamplingSettings:
             raise AnimateMeError(f"steps: the {self.sampler} sampler runs all {T} steps; use --sampler ddim for fewer")
         if self.steps is not None and not 1 <= self.steps <= T:
             raise AnimateMeError(f"steps: expected 1..{T}, found {self.steps}")
-        return replace(self, branch_step=b)
+        temp = self.temperature
+        if temp is None:
+            temp = default_temperature(self.sampler, self.eta) if default_temp is None else float(default_temp)
+        return replace(self, branch_step=b, temperature=temp)
 
     def network_steps(self, num_steps: int) -> int:
         """Trajectory length: ``steps`` (or the sampler's default) of a few-step sampler, else T."""

@@ -76,7 +76,7 @@ def evaluate_texture(checkpoint, data, *, texture_root=None, samples: int = 1, s
     model = _load_model(checkpoint, device)
     pipe = TexturePipeline.from_model(model)
     settings = pipe.resolve(SamplingSettings(sampler, steps if sampler in FEW_STEP_SAMPLERS else None,
-                                             branch_step, temperature=1.0, anchor=anchor))  # before any sampling
+                                             branch_step, anchor=anchor))  # before any sampling
     branch_step = settings.branch_step
     ck_name = (str(checkpoint) if isinstance(checkpoint, (str, Path)) else
                SHIPPED_TEXTURE_MODEL if checkpoint is None else "object")

@@ -23,7 +23,7 @@ from ..diffusion.samplers import SamplerStats
 from ..diffusion.settings import SamplingSettings
 from ..errors import AnimateMeError
 from ..expression import animation_signal, parse_expression, progression_curve, reorder_classes
-from .pipeline import (TEXTURE_BRANCH_STEP, TexturePipeline, default_texture_branch_step,  # noqa: F401
+from .pipeline import (TEXTURE_BRANCH_STEP, TEXTURE_TEMPERATURE, TexturePipeline, default_texture_branch_step,  # noqa: F401
                        label_from_signal)
 
 __all__ = ["TexturedResult", "TexturePipeline", "sample_textures", "generate_textured", "write_textured_outputs",
@@ -83,7 +83,7 @@ def sample_textures(model, neutral_texture, signal, label=None, *, samples: int 
     """
     pipe = model if isinstance(model, TexturePipeline) else TexturePipeline.from_model(_load_model(model))
     if settings is None:
-        settings = SamplingSettings(sampler, steps, branch_step, eta, 1.0, anchor=anchor)
+        settings = SamplingSettings(sampler, steps, branch_step, eta, anchor=anchor)
     return pipe(neutral_texture, signal, label, samples=samples, seed=seed, settings=settings, sample_ids=sample_ids,
                 max_batch=max_batch, stats=stats, progress=progress, return_latents=return_latents)
 
@@ -164,14 +164,15 @@ def generate_textured(animation=None, faces=None, neutral_texture=None, *, check
     if bad:
         raise AnimateMeError(f"formats: expected some of {', '.join(FORMATS)}, found {', '.join(sorted(bad))}")
     if settings is None:
-        settings = SamplingSettings(sampler, steps, branch_step, eta, 1.0, anchor=anchor)  # every sampling check
+        settings = SamplingSettings(sampler, steps, branch_step, eta, anchor=anchor)  # every sampling check
     seed = check_number(seed, "seed", 0, None, integer=True)
     render_size = check_number(render_size, "render-size", 16, 4096, integer=True)
     fps = check_number(fps, "fps", 1, 240, integer=True)
     if out is not None:
         check_output_dir(out, overwrite=overwrite)
     model = _load_model(checkpoint, device)
-    settings = settings.for_schedule(model.schedule.num_steps, default_texture_branch_step(model))
+    settings = settings.for_schedule(model.schedule.num_steps, default_texture_branch_step(model),
+                                     default_temp=TEXTURE_TEMPERATURE)
     layout = model.layout
     meta_geo: dict = {}
     if animation is None:

@@ -17,11 +17,15 @@ from ..diffusion.settings import SamplingSettings, split_anchor
 from ..errors import AnimateMeError
 from .autoencoder import images_to_tensor, tensor_to_images
 
-__all__ = ["TexturePipeline", "label_from_signal", "default_texture_branch_step", "TEXTURE_BRANCH_STEP"]
+__all__ = ["TexturePipeline", "label_from_signal", "default_texture_branch_step", "TEXTURE_BRANCH_STEP",
+           "TEXTURE_TEMPERATURE"]
 
 # Texture t_s of T = 1000 (0.8 T on another schedule): the texture LDM commits to a frame's content
 # earlier in the reverse process than the geometry (docs/NOTES.md "Default branch steps").
 TEXTURE_BRANCH_STEP = 800
+# Textures are sampled at the texture LDM's learned distribution when the settings leave the
+# temperature None (geometry's deterministic DDIM defaults to 1.5, animateme.diffusion.settings).
+TEXTURE_TEMPERATURE = 1.0
 
 
 def default_texture_branch_step(model) -> int:
@@ -102,7 +106,8 @@ class TexturePipeline:
 
     def resolve(self, settings: SamplingSettings | None = None) -> SamplingSettings:
         """``settings`` (default: the defaults) checked against this schedule, branch step resolved."""
-        return (settings or SamplingSettings(temperature=1.0)).for_schedule(self.num_steps, self.default_branch_step)
+        return (settings or SamplingSettings()).for_schedule(self.num_steps, self.default_branch_step,
+                                                        default_temp=TEXTURE_TEMPERATURE)
 
     def _inputs(self, neutral_texture, signal, label, samples):
         size, m = self.size, len(self.classes)
