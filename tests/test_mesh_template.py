@@ -227,3 +227,22 @@ def test_tiny_mesh_hierarchy_is_robust():
 
 def test_build_is_deterministic(sphere, sphere_template):
     assert Template.build(*sphere) == sphere_template
+
+
+def test_a_mesh_the_decimator_collapses_away_still_gets_a_level():
+    # the 4th level of a 300-vertex synthetic face: fast_simplification collapses all 5 vertices
+    # away when asked for 2 (``animateme data prepare`` on a 300-vertex face used to fail there)
+    from animateme.mesh.hierarchy import build_hierarchy, decimate
+
+    v = np.array([[-0.01019, -0.10056, 0.0766], [-0.01159, -0.08837, 0.08266], [0.01355, 0.07635, 0.06985],
+                  [-0.05691, 0.07718, 0.03864], [0.02809, 0.09258, 0.05145]], np.float32)
+    f = np.array([[3, 0, 1], [0, 2, 1], [1, 4, 3], [1, 0, 4]])
+    keep, cf, assign = decimate(v, f, 2)
+    assert len(keep) == 3 and len(set(keep.tolist())) == 3          # decimate's floor of 3 vertices
+    assert cf.shape == (0, 3) and assign.min() >= 0 and np.array_equal(assign[keep], np.arange(3))
+    lv, lf, down, up = build_hierarchy(v, f, (4,))
+    assert [len(x) for x in lv] == [5, 3]
+    assert np.allclose(np.asarray(up[0].sum(axis=1)).ravel(), 1.0)
+    assert np.array_equal(np.asarray(down[0].sum(axis=1)).ravel(), np.ones(3))
+    x = np.random.default_rng(0).normal(size=(3, 2)).astype(np.float32)
+    assert np.allclose(up[0] @ x, x[assign])                          # nearest kept vertex

@@ -18,6 +18,22 @@ import scipy.sparse as sp
 from animateme.errors import AnimateMeError
 
 
+def _spread_subset(v: np.ndarray, referenced: np.ndarray, n_target: int):
+    """``decimate``'s fallback: ``n_target`` referenced vertices picked farthest-first, no faces,
+    every vertex assigned to its nearest kept one."""
+    pool = np.flatnonzero(referenced)
+    chosen = [int(pool[0])]
+    d = np.linalg.norm(v[pool] - v[chosen[0]], axis=1)
+    while len(chosen) < min(n_target, pool.size):
+        j = int(pool[int(np.argmax(d))])
+        chosen.append(j)
+        d = np.minimum(d, np.linalg.norm(v[pool] - v[j], axis=1))
+    keep = np.asarray(chosen, dtype=np.int64)
+    assign = np.argmin(np.linalg.norm(v[:, None, :] - v[keep][None], axis=2), axis=1).astype(np.int64)
+    assign[~referenced] = -1
+    return keep, np.zeros((0, 3), dtype=np.int64), assign
+
+
 def decimate(
     vertices: np.ndarray, faces: np.ndarray, n_target: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -66,6 +82,10 @@ def decimate(
         return keep, remap[f64], remap
     dec_points, dec_faces, mapping = fs.replay_simplification(v64, f64, collapses)
     mapping = np.asarray(mapping, dtype=np.int64)
+    if not (mapping >= 0).any():
+        # the decimator collapsed a tiny mesh (a few vertices) away entirely: keep n_target of
+        # its vertices spread out instead, with no faces (up-sampling then takes the nearest)
+        return _spread_subset(v64, referenced, n_target)
     dec_faces = np.asarray(dec_faces, dtype=np.int64).reshape(-1, 3)
     m = int(dec_points.shape[0])
     survivor = referenced.copy()
