@@ -54,6 +54,7 @@ time (memory: about clones x 12 expressions x the prepared animation size, plus 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
@@ -65,12 +66,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from bench_generalisation import spec_mm  # noqa: E402  the same specificity as the model's rows
+
 MEDIAN_ITERS, MEDIAN_TOL = 60, 1e-6     # Weiszfeld: converged to well under 0.001 mm here
 SHRINK = 0.75
-
-
-def spec_mm(gen: np.ndarray, gt: np.ndarray) -> float:
-    return float(np.linalg.norm(gen - gt, axis=-1).mean() * 1e3)
 
 
 def extrapolate(sizes, errors) -> float:
@@ -98,14 +97,6 @@ def group_errors(estimates: dict, gt: np.ndarray) -> dict:
     out = {m: float(np.mean([spec_mm(e, gt) for e in est])) for m, est in estimates.items()}
     out["inf"] = extrapolate(list(out), list(out.values())) if len(out) >= 2 else float("nan")
     return out
-
-
-def _prepare_config(data: str):
-    from animateme.data.prepare import PrepareConfig
-    side = Path(str(data) + ".json")
-    pjson = json.loads(side.read_text("utf-8"))["config"] if side.is_file() else {}
-    return PrepareConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in pjson.items()
-                            if k in PrepareConfig.__dataclass_fields__ and k not in ("test_subjects",)})
 
 
 def _synth_prepare(work: Path, identities, meta: dict, pcfg):
@@ -169,10 +160,10 @@ def main(argv=None) -> int:
 
     meta = json.loads((Path(a.synth) / "meta.json").read_text("utf-8"))
     folds = [PreparedDataset.load(p) for p in a.data]
-    pcfg = _prepare_config(a.data[0])
-    for p in a.data[1:]:
-        other = _prepare_config(p)
-        if other != pcfg:
+    # the clones are prepared as the dataset was, with no held-out split of their own
+    pcfg = dataclasses.replace(folds[0].config, test_subjects=None)
+    for p, ds in zip(a.data[1:], folds[1:]):
+        if dataclasses.replace(ds.config, test_subjects=None) != pcfg:
             ap.error(f"--data {p}: prepared with other settings than {a.data[0]} (only the held-out split may differ)")
     by_name = {s["name"]: s["index"] for s in meta["subjects"]}
     nv = folds[0].deformations.shape[2]

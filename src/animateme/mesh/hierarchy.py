@@ -18,17 +18,24 @@ import scipy.sparse as sp
 from animateme.errors import AnimateMeError
 
 
+def farthest_point_sampling(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
+    """Indices int64 [count] of a farthest-point sample of points [P,3], starting at ``start``."""
+    pts = np.asarray(points, dtype=np.float64)
+    count = int(min(count, pts.shape[0]))
+    chosen = [int(start)]
+    dist = np.linalg.norm(pts - pts[start], axis=1)
+    for _ in range(count - 1):
+        i = int(dist.argmax())
+        chosen.append(i)
+        dist = np.minimum(dist, np.linalg.norm(pts - pts[i], axis=1))
+    return np.asarray(chosen, dtype=np.int64)
+
+
 def _spread_subset(v: np.ndarray, referenced: np.ndarray, n_target: int):
     """``decimate``'s fallback: ``n_target`` referenced vertices picked farthest-first, no faces,
     every vertex assigned to its nearest kept one."""
     pool = np.flatnonzero(referenced)
-    chosen = [int(pool[0])]
-    d = np.linalg.norm(v[pool] - v[chosen[0]], axis=1)
-    while len(chosen) < min(n_target, pool.size):
-        j = int(pool[int(np.argmax(d))])
-        chosen.append(j)
-        d = np.minimum(d, np.linalg.norm(v[pool] - v[j], axis=1))
-    keep = np.asarray(chosen, dtype=np.int64)
+    keep = pool[farthest_point_sampling(v[pool], n_target)]
     assign = np.argmin(np.linalg.norm(v[:, None, :] - v[keep][None], axis=2), axis=1).astype(np.int64)
     assign[~referenced] = -1
     return keep, np.zeros((0, 3), dtype=np.int64), assign

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from ...errors import AnimateMeError
+from ...mesh.hierarchy import farthest_point_sampling
 from ...utils import from_known_fields, resolve_device
 from ...data.prepare import PreparedDataset, as_dataset
 from .common import (Baseline, BaselineRun, SpiralDecoder, blob_array, check_template, cosine_lr, module_state, rng,
@@ -53,19 +54,6 @@ class MO3DGANConfig:
         out = from_known_fields(cls, d)
         out.channels = tuple(out.channels)
         return out
-
-
-def farthest_point_sampling(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
-    """Indices int64 [count] of a farthest-point sample of points [P,3], starting at ``start``."""
-    pts = np.asarray(points, dtype=np.float64)
-    count = int(min(count, pts.shape[0]))
-    chosen = [int(start)]
-    dist = np.linalg.norm(pts - pts[start], axis=1)
-    for _ in range(count - 1):
-        i = int(dist.argmax())
-        chosen.append(i)
-        dist = np.minimum(dist, np.linalg.norm(pts - pts[i], axis=1))
-    return np.asarray(chosen, dtype=np.int64)
 
 
 def select_landmarks(data: PreparedDataset, count: int = 68, landmarks=None) -> tuple[np.ndarray, str]:
